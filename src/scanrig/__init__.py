@@ -1,0 +1,8 @@
+"""scanrig: rig raw 3D human scans automatically."""
+from .interior import InteriorCloud, interior_cloud
+from .io import Scan, ScanError, load_scan
+from .skeleton import JOINT_NAMES, PARENTS
+
+__all__ = ["InteriorCloud", "interior_cloud", "Scan", "ScanError", "load_scan",
+           "JOINT_NAMES", "PARENTS"]
+__version__ = "0.1.0"

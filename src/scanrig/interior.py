@@ -1,0 +1,426 @@
+"""The interior point cloud: sphere centres inside the body with their |SDF| radii.
+
+The paper's first stage, made fast and robust to raw scans:
+
+1. Surface. Holes are capped (a fan over each boundary loop, so distances near a hole
+   are measured to where the skin would be) and, for very large meshes, the triangles
+   are clustered onto a grid: a simplicial map keeps a closed surface closed, so the
+   winding number is unchanged away from the surface.
+2. Canonical grid. Everything happens in the body's principal-axis frame with a cubic
+   grid centred on its centroid. That grid maps onto itself under axis flips and
+   permutations, so rotating, moving or rescaling the scan moves the cells with it and
+   the centres follow the scan exactly.
+3. Octree. Cells are split while they touch the surface, down to `cell_size`, using a
+   k-d tree of surface samples for the unsigned distance; leaves that do not touch
+   the surface are between 0.9 and 2.6 of their size deep, so they are finer where the
+   body is thinner.
+4. Inside test, once, on every leaf: the generalized winding number of the triangle
+   soup (libigl's fast winding number, Barnes-Hut), which does not need a watertight
+   mesh; point clouds use the sign of (q - p) . n over the nearest oriented points.
+5. Sphere packing, largest first: a leaf becomes a sphere unless it lies within
+   `overlap` x (r_i + r_j) of a bigger accepted sphere (overlap ~0.85: nearly disjoint
+   spheres); `overlap` is tuned in a pass or two to give about `n_spheres` spheres.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import igl
+import numpy as np
+import scipy.ndimage
+import scipy.sparse
+import scipy.sparse.csgraph
+from scipy.spatial import cKDTree
+
+from .io import Scan
+
+MAX_WINDING_FACES = 60_000   # larger meshes are grid-clustered for the inside test...
+WINDING_SPACING = 0.007       # ...on a 7 mm grid (about 60k faces for an adult)
+MAX_DISTANCE_SAMPLES = 300_000
+
+
+@dataclasses.dataclass
+class InteriorCloud:
+    """Sphere centres inside a body.
+
+    centers : (n, 3) float64, metres, in the scan's own axes (input coordinates x scale)
+    radii : (n,) float64, metres, |SDF| at each centre (distance to the surface)
+    scale : float, metres per input unit: input coordinates = centers / scale
+    """
+    centers: np.ndarray
+    radii: np.ndarray
+    scale: float = 1.0
+
+    @property
+    def to_input(self) -> np.ndarray:
+        """(4, 4) float: homogeneous transform from `centers` back to the input frame."""
+        matrix = np.eye(4)
+        matrix[:3, :3] /= self.scale
+        return matrix
+
+    def centers_in_input(self) -> np.ndarray:
+        """(n, 3) float: the centres in the input's own frame and units."""
+        return self.centers / self.scale
+
+    def __len__(self) -> int:
+        return len(self.radii)
+
+
+def interior_cloud(scan: Scan, *, n_spheres: int = 2200,
+                   cell_size: float = 0.01) -> InteriorCloud:
+    """Build the interior point cloud of a scan.
+
+    Parameters
+    ----------
+    scan : Scan
+      a loaded scan (mesh or point cloud)
+    n_spheres : int
+      about how many sphere centres to return
+    cell_size : float
+      smallest octree cell, metres; thinner parts than half of it get no centre
+
+    Returns
+    -------
+    cloud : InteriorCloud
+    """
+    if n_spheres < 1:
+        raise ValueError(f"n_spheres must be >= 1, got {n_spheres}")
+    if not 0 < cell_size < 1:
+        raise ValueError(f"cell_size must be in (0, 1) metres, got {cell_size}")
+    points_m = scan.vertices * scan.scale
+    if scan.is_point_cloud:
+        surface = _PointSurface(points_m, scan.normals)
+    else:
+        surface = _MeshSurface(points_m, scan.faces)
+    centers, radii = _leaf_cells(surface, cell_size)
+    inside = surface.inside(centers)
+    centers, radii = centers[inside], radii[inside]
+    keep = _pack_spheres(centers, radii, n_spheres)
+    centers_m = centers[keep] @ surface.rotation.T + surface.origin
+    return InteriorCloud(centers=centers_m, radii=radii[keep], scale=scan.scale)
+
+
+# ---------------------------------------------------------------- surfaces
+
+def _principal_frame(points):
+    """Origin (3,) and rotation (3, 3) (columns = axes) of the points' principal axes.
+
+    Any frame that moves with the scan keeps the grid invariant; the principal axes
+    of the vertices are one that costs O(n).
+    """
+    origin = points.mean(axis=0)
+    centred = points[:: max(1, len(points) // 200_000)] - origin
+    _, axes = np.linalg.eigh(centred.T @ centred)
+    if np.linalg.det(axes) < 0:
+        axes[:, 2] *= -1  # a reflection would turn the winding numbers inside out
+    return origin, axes
+
+
+class _MeshSurface:
+    """A triangle mesh in its principal frame: distance samples and winding numbers."""
+
+    def __init__(self, vertices, faces):
+        self.origin, self.rotation = _principal_frame(vertices)
+        vertices = (vertices - self.origin) @ self.rotation
+        if len(faces) > MAX_WINDING_FACES:
+            wn_vertices, wn_faces = _cluster_vertices(vertices, faces, WINDING_SPACING)
+        else:
+            wn_vertices, wn_faces = vertices, faces
+        cap_vertices, cap_faces = _hole_caps(wn_vertices, wn_faces)
+        self.wn_vertices = np.vstack([wn_vertices, cap_vertices])
+        self.wn_faces = np.ascontiguousarray(np.vstack([wn_faces, cap_faces]))
+        if len(vertices) <= MAX_DISTANCE_SAMPLES:
+            samples = [vertices, _face_samples(vertices, faces, spacing=0.004)]
+        else:  # a dense mesh: its faces alone sample it finely enough
+            samples = [_face_samples(vertices, faces, spacing=0.003)]
+        samples.append(_face_samples(self.wn_vertices, cap_faces, spacing=0.004))
+        samples = np.vstack(samples)
+        self.tree = cKDTree(samples)
+        self.extent = np.abs(samples).max()
+
+    def inside(self, queries):
+        """(q,) bool: generalized winding number > 1/2."""
+        if len(queries) == 0:
+            return np.zeros(0, bool)
+        winding = igl.fast_winding_number(self.wn_vertices, self.wn_faces,
+                                          np.ascontiguousarray(queries))
+        return winding > 0.5
+
+
+class _PointSurface:
+    """An oriented point cloud in its principal frame.
+
+    Inside test: the mean of sign((q - p) . n) over the k nearest oriented points is
+    negative (Hoppe et al. 1992). Robust to holes far from q and needs no mesh; we
+    measured it against the mesh winding number (see benchmarks/interior.py).
+    """
+
+    K = 8
+    NORMAL_SPACING = 0.006  # normals are estimated and voted on a 6 mm grid
+
+    def __init__(self, points, normals):
+        self.origin, self.rotation = _principal_frame(points)
+        points = (points - self.origin) @ self.rotation
+        if len(points) > MAX_DISTANCE_SAMPLES:
+            distance_points = _voxel_means(points, 0.0025)
+        else:
+            distance_points = points
+        self.tree = cKDTree(distance_points)
+        self.extent = np.abs(distance_points).max()
+        if normals is None:
+            self.points = _voxel_means(points, self.NORMAL_SPACING)
+            self.normals = _oriented_normals(self.points)
+        else:
+            self.points, self.normals = _voxel_means(points, self.NORMAL_SPACING, normals @ self.rotation)
+        self.vote_tree = cKDTree(self.points)
+
+    def inside(self, queries):
+        if len(queries) == 0:
+            return np.zeros(0, bool)
+        _, index = self.vote_tree.query(queries, k=self.K, workers=-1)
+        offset = queries[:, None, :] - self.points[index]
+        offset /= np.maximum(np.linalg.norm(offset, axis=2, keepdims=True), 1e-12)
+        return np.einsum("qkd,qkd->q", offset, self.normals[index]) < 0
+
+
+def _hole_caps(vertices, faces):
+    """Triangles that close every hole: a fan from each boundary loop's centroid.
+
+    A boundary is where the faces' directed edges do not cancel (the chain boundary),
+    so non-manifold scans and clustered meshes are handled alike. Each boundary edge
+    a -> b gets the cap triangle (b, a, centre), which keeps the orientation.
+
+    Returns cap_vertices (c, 3) float and cap_faces (f, 3) int indexing
+    vstack([vertices, cap_vertices]).
+    """
+    n = len(vertices)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    low, high = edges.min(axis=1), edges.max(axis=1)
+    sign = np.where(edges[:, 0] < edges[:, 1], 1, -1)
+    keys, inverse = np.unique(low * n + high, return_inverse=True)
+    net = np.bincount(inverse, sign, minlength=len(keys))
+    open_edge = net != 0
+    if not open_edge.any():
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    a, b = keys[open_edge] // n, keys[open_edge] % n
+    forward = net[open_edge] > 0
+    a, b = np.where(forward, a, b), np.where(forward, b, a)  # directed as the faces use them
+    graph = scipy.sparse.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+    _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    loop_vertices = np.unique(np.concatenate([a, b]))
+    loops, loop_of_vertex = np.unique(label[loop_vertices], return_inverse=True)
+    centre = np.stack([np.bincount(loop_of_vertex, vertices[loop_vertices, i], len(loops))
+                       for i in range(3)], axis=1)
+    centre /= np.bincount(loop_of_vertex, minlength=len(loops))[:, None]
+    cap = n + np.searchsorted(loops, label[a])
+    return centre, np.column_stack([b, a, cap]).astype(np.int64)
+
+
+def _grid_cells(points, spacing):
+    """Grid voxel of each point, on a grid centred on the origin.
+
+    Returns cell : (n,) int, the voxel's index among the occupied ones, and
+    count : (c,) int, points per occupied voxel.
+    """
+    keys = np.floor(points / spacing).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, cell, count = np.unique(flat, return_inverse=True, return_counts=True)
+    return cell.ravel(), count
+
+
+def _cluster_vertices(vertices, faces, spacing):
+    """Vertex clustering on a grid: (vertices, faces) of the coarser triangle soup.
+
+    Faces that collapse are dropped; the chain stays closed where the input was.
+    """
+    cell, count = _grid_cells(vertices, spacing)
+    means = np.stack([np.bincount(cell, vertices[:, i]) for i in range(3)], axis=1)
+    means /= count[:, None]
+    faces = cell[faces]
+    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    return means, np.ascontiguousarray(faces[keep])
+
+
+def _face_samples(vertices, faces, spacing):
+    """(s, 3) float: points spread evenly over the faces, about one per spacing^2.
+
+    A face that needs m points is cut into L^2 equal sub-triangles (L = round(sqrt(m)))
+    and gets their centroids, so there are no random gaps; a face smaller than one
+    sample gets its centroid with probability area / spacing^2 (seeded, in face order,
+    so the samples move with the mesh under any rigid transform).
+    """
+    if len(faces) == 0:
+        return np.zeros((0, 3))
+    v0, v1, v2 = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    e1, e2 = v1 - v0, v2 - v0
+    doubled = np.sqrt((e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]) ** 2
+                      + (e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]) ** 2
+                      + (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) ** 2)
+    expected = 0.5 * doubled / spacing ** 2
+    level = np.rint(np.sqrt(expected)).astype(np.int64)
+    small = level == 0
+    small[small] = np.random.default_rng(0).random(small.sum()) < expected[small]
+    level[small] = 1
+    out = []
+    for lvl in np.unique(level[level > 0]).tolist():
+        u, v = _subtriangle_centroids(lvl)
+        f = np.flatnonzero(level == lvl)
+        out.append((v0[f, None] + u[None, :, None] * e1[f, None] + v[None, :, None] * e2[f, None])
+                   .reshape(-1, 3))
+    return np.vstack(out) if out else np.zeros((0, 3))
+
+
+def _subtriangle_centroids(level):
+    """Barycentric (u, v) of the centroids of the level^2 sub-triangles of a triangle."""
+    i, j = np.meshgrid(np.arange(level), np.arange(level), indexing="ij")
+    up = (i + j) < level
+    # upward sub-triangles (i, j), (i+1, j), (i, j+1); downward (i+1, j), (i, j+1), (i+1, j+1)
+    u = np.concatenate([(i[up] + 1 / 3), (i[(i + j) < level - 1] + 2 / 3)]) / level
+    v = np.concatenate([(j[up] + 1 / 3), (j[(i + j) < level - 1] + 2 / 3)]) / level
+    return u, v
+
+
+def _voxel_means(points, spacing, normals=None):
+    """Average points (and normals) per grid voxel centred on the origin."""
+    cell, count = _grid_cells(points, spacing)
+    means = np.stack([np.bincount(cell, points[:, i]) for i in range(3)], axis=1) / count[:, None]
+    if normals is None:
+        return means
+    summed = np.stack([np.bincount(cell, normals[:, i]) for i in range(3)], axis=1)
+    return means, summed / np.maximum(np.linalg.norm(summed, axis=1, keepdims=True), 1e-12)
+
+
+def _oriented_normals(points, k=10):
+    """(n, 3) float: unit normals, estimated and consistently oriented outwards.
+
+    Local PCA gives each normal up to sign. Signs are propagated along a minimum
+    spanning tree of the k-nearest-neighbour graph, cheap between near-parallel normals
+    (Hoppe et al. 1992), cut where neighbouring normals differ by more than 45 deg, so
+    that a wrong jump (finger to finger, arm to torso) cannot flip a whole region. Each
+    piece then takes the sign most of its points vote for: the normal should point
+    towards the nearest voxel that a flood fill from the grid's border reaches.
+    """
+    tree = cKDTree(points)
+    distance, index = tree.query(points, k=k, workers=-1)
+    neighbours = points[index] - points[index].mean(axis=1, keepdims=True)
+    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", neighbours, neighbours))
+    normals = vectors[:, :, 0]
+    rows = np.repeat(np.arange(len(points)), k - 1)
+    cols = index[:, 1:].ravel()
+    agreement = np.abs(np.einsum("ij,ij->i", normals[rows], normals[cols]))
+    weight = 1.0 - agreement + 1e-3 * distance[:, 1:].ravel() / max(distance[:, 1].mean(), 1e-12)
+    graph = scipy.sparse.coo_matrix((weight, (rows, cols)), shape=(len(points),) * 2).tocsr()
+    forest = scipy.sparse.csgraph.minimum_spanning_tree(graph + graph.T).tocoo()
+    smooth = forest.data < 1.0 - np.cos(np.radians(45))
+    forest = scipy.sparse.coo_matrix((forest.data[smooth] + 1e-12, (forest.row[smooth], forest.col[smooth])),
+                                     shape=forest.shape).tocsr()
+    count, piece = scipy.sparse.csgraph.connected_components(forest, directed=False)
+    # sign relative to each piece's root, by breadth-first propagation
+    relative = np.zeros(len(points), bool)
+    roots = np.full(count, -1)
+    roots[piece[::-1]] = np.arange(len(points))[::-1]  # first point of each piece
+    for root in roots.tolist():
+        order, predecessor = scipy.sparse.csgraph.breadth_first_order(
+            forest, root, directed=False, return_predecessors=True)
+        child, parent = order[1:], predecessor[order[1:]]
+        disagree = (np.einsum("ij,ij->i", normals[parent], normals[child]) < 0).tolist()
+        for c, par, d in zip(child.tolist(), parent.tolist(), disagree):
+            relative[c] = relative[par] ^ d  # a parent comes before its children
+    normals = np.where(relative[:, None], -normals, normals)
+    vote = np.sign(np.einsum("ij,ij->i", normals, _towards_outside(points)))
+    flip_piece = np.bincount(piece, vote, minlength=count) < 0
+    return np.where(flip_piece[piece][:, None], -normals, normals)
+
+
+def _towards_outside(points, voxel=0.015):
+    """(n, 3) float: direction from each point to the nearest surely-outside voxel.
+
+    Points are splatted into a grid, thickened by one voxel (which seals holes of up to
+    about 4 voxels), and the empty space connected to the grid's border is outside.
+    """
+    low = points.min(axis=0) - 3 * voxel
+    keys = np.floor((points - low) / voxel).astype(np.int64)
+    occupied = np.zeros(keys.max(axis=0) + 4, bool)
+    occupied[tuple(keys.T)] = True
+    occupied = scipy.ndimage.binary_dilation(occupied, iterations=1)
+    labels, _ = scipy.ndimage.label(~occupied)
+    outside = labels == labels[0, 0, 0]
+    outside_centres = (np.argwhere(outside) + 0.5) * voxel + low
+    _, nearest = cKDTree(outside_centres).query(points, workers=-1)
+    return outside_centres[nearest] - points
+
+
+# ---------------------------------------------------------------- octree
+
+def _leaf_cells(surface, cell_size):
+    """Leaf cells of the surface octree: centres (c, 3) and depths (c,), metres.
+
+    Start from a cubic grid of 16 cm cells centred on the origin and split every cell
+    that touches the surface, down to `cell_size`. A leaf that does not touch the
+    surface is a child of one that does, so its depth d lies between 0.87 and 2.6 times
+    its size: cells come out finer where the body is thinner, as the paper's octree.
+    Leaves are kept when at least cell_size / 2 deep; the inside test comes later.
+    """
+    levels = max(0, int(np.ceil(np.log2(0.16 / cell_size))))
+    size = cell_size * 2 ** levels
+    half_count = int(np.ceil(surface.extent / size))
+    axis = (np.arange(-half_count, half_count) + 0.5) * size
+    cells = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    children = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) / 4.0
+    leaves, depths = [], []
+    while len(cells):
+        finest = size <= cell_size * (1 + 1e-9)
+        half_diagonal = size * np.sqrt(3) / 2
+        # a child of a touching cell is nearer than 2.6 x its size: the bound loses nothing
+        depth, _ = surface.tree.query(cells, distance_upper_bound=3 * size, workers=-1)
+        split = depth <= half_diagonal if not finest else np.zeros(len(cells), bool)
+        leaf = ~split & (depth >= 0.5 * cell_size) & np.isfinite(depth)
+        leaves.append(cells[leaf])
+        depths.append(depth[leaf])
+        cells = (cells[split][:, None, :] + children[None] * size).reshape(-1, 3)
+        size /= 2
+    return np.vstack(leaves), np.concatenate(depths)
+
+
+# ---------------------------------------------------------------- packing
+
+def _pack_spheres(centers, radii, n_spheres):
+    """Indices of the spheres kept by greedy packing, largest first, about n_spheres."""
+    order = np.argsort(-radii, kind="stable")
+    if len(radii) <= n_spheres:
+        return order
+    tree = cKDTree(centers)
+    tried = []  # (log overlap, log count) of each pass
+    overlap = 0.85  # about 2,200 spheres on an adult body with 1 cm cells
+    for _ in range(5):
+        kept = _greedy_packing(tree, centers, radii, order, overlap)
+        if abs(len(kept) - n_spheres) <= 0.1 * n_spheres:  # "about" n_spheres
+            break
+        tried.append((np.log(overlap), np.log(len(kept))))
+        # the count falls about as overlap^-1.9; later passes use the measured slope
+        slope = -1.9
+        if len(tried) >= 2 and tried[-1][0] != tried[-2][0]:
+            slope = min(-0.5, (tried[-1][1] - tried[-2][1]) / (tried[-1][0] - tried[-2][0]))
+        overlap = float(np.exp(tried[-1][0] + (np.log(n_spheres) - tried[-1][1]) / slope))
+    return kept
+
+
+def _greedy_packing(tree, centers, radii, order, overlap):
+    """Accept spheres in `order`; each accepted one blocks the smaller ones it overlaps.
+
+    Spheres i and j overlap when |c_i - c_j| < overlap x (r_i + r_j). A later sphere is
+    never larger, so the ball of radius 2 x overlap x r_i around i holds all it blocks.
+    """
+    blocked = np.zeros(len(radii), bool)
+    kept = []
+    for i in order.tolist():
+        if blocked[i]:
+            continue
+        kept.append(i)
+        near = tree.query_ball_point(centers[i], 2 * overlap * radii[i])
+        offset = centers[near] - centers[i]
+        reach = overlap * (radii[i] + radii[near])
+        blocked[np.asarray(near)[np.einsum("ij,ij->i", offset, offset) < reach * reach]] = True
+    return np.asarray(kept, np.int64)

@@ -1,0 +1,443 @@
+"""Load scans (meshes or point clouds) into clean arrays, and write files atomically.
+
+A raw scan arrives in any of the common formats and units, with NaNs, duplicate and
+degenerate faces, floor slabs and floating debris. `load_scan` turns it into a `Scan`
+whose arrays are clean, or raises `ScanError` with a message a user understands.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import scipy.ndimage
+import scipy.sparse
+import scipy.sparse.csgraph
+import trimesh
+from scipy.spatial import cKDTree
+
+from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
+
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+POINT_SUFFIXES = (".ply", ".xyz", ".npy")
+MAX_FACES = 20_000_000
+MIN_POINTS = 100
+
+
+class ScanError(ValueError):
+    """A scan that cannot be rigged; the message is meant for the user."""
+
+
+@dataclasses.dataclass
+class Scan:
+    """A cleaned scan in its own frame and units.
+
+    vertices : (n, 3) float64, in `units`
+    faces : (m, 3) int64, or None for a point cloud
+    normals : (n, 3) float64 unit vectors, or None (point clouds only)
+    units : 'm', 'cm' or 'mm'
+    source : where it came from (a path), for messages
+    """
+    vertices: np.ndarray
+    faces: np.ndarray | None
+    units: str
+    normals: np.ndarray | None = None
+    source: str = "<array>"
+
+    @property
+    def scale(self) -> float:
+        """Metres per unit of this scan."""
+        return UNIT_SCALE[self.units]
+
+    @property
+    def is_point_cloud(self) -> bool:
+        return self.faces is None
+
+
+def load_scan(source, units: str = "auto", *, max_faces: int = MAX_FACES,
+              min_points: int = MIN_POINTS) -> Scan:
+    """Load and clean a scan.
+
+    Parameters
+    ----------
+    source : path-like, trimesh.Trimesh, trimesh.PointCloud, (V, F) tuple or (n, 3|6) array
+      a file (.obj .ply .stl .off .glb .gltf meshes; .ply .xyz .npy points, optionally
+      with normals as columns 3..5) or geometry already in memory
+    units : 'auto', 'm', 'cm' or 'mm'
+      'auto' picks the unit in which the body is 0.5 to 2.5 m tall
+    max_faces : int
+      larger scans are refused (memory and time grow with size)
+    min_points : int
+      scans with fewer vertices after cleaning are refused
+
+    Returns
+    -------
+    scan : Scan
+    """
+    if units != "auto" and units not in UNIT_SCALE:
+        raise ScanError(f"unknown units {units!r}; use auto, m, cm or mm")
+    name = str(source) if isinstance(source, (str, os.PathLike)) else "<array>"
+    vertices, faces, normals = _read(source, max_faces)
+    if faces is not None and len(faces) > max_faces:
+        raise ScanError(f"{len(faces):,} faces is over the limit of {max_faces:,}")
+    _check_shape(vertices[np.isfinite(vertices).all(axis=1)])
+    if faces is None:
+        vertices, normals = _clean_points(vertices, normals)
+    else:
+        vertices, faces = _clean_mesh(vertices, faces)
+    if len(vertices) == 0:
+        raise ScanError("the scan contains no usable geometry")
+    if len(vertices) < min_points:
+        raise ScanError(f"only {len(vertices)} points; a scan needs at least {min_points}")
+    units = _resolve_units(vertices, units)
+    return Scan(vertices=vertices, faces=faces, units=units, normals=normals, source=name)
+
+
+# ---------------------------------------------------------------- reading
+
+def _read(source, max_faces):
+    """(vertices (n,3) float64, faces (m,3) int64 or None, normals (n,3) or None)."""
+    if isinstance(source, trimesh.Trimesh):
+        return _from_trimesh(source)
+    if isinstance(source, trimesh.PointCloud):
+        return np.asarray(source.vertices, np.float64), None, None
+    if isinstance(source, tuple) and len(source) == 2:
+        return _as_vertices(source[0]), _as_faces(source[1]), None
+    if isinstance(source, np.ndarray):
+        return _from_point_array(source)
+    if not isinstance(source, (str, os.PathLike)):
+        raise ScanError(f"cannot read a scan from a {type(source).__name__}")
+    path = Path(source)
+    if not path.exists():
+        raise ScanError("file not found")
+    if not path.is_file():
+        raise ScanError("not a file")
+    suffix = path.suffix.lower()
+    if suffix not in MESH_SUFFIXES + POINT_SUFFIXES:
+        raise ScanError(f"unsupported file type {suffix or '(none)'}; use one of "
+                        + " ".join(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES))))
+    if path.stat().st_size == 0:
+        raise ScanError("the file is empty")
+    if suffix == ".npy":
+        try:
+            array = np.load(path, allow_pickle=False)
+        except Exception:
+            raise ScanError("not a readable .npy array") from None
+        return _from_point_array(array)
+    if suffix == ".xyz":
+        return _from_point_array(_read_xyz(path))
+    if suffix == ".ply":
+        _check_ply_header(path, max_faces)
+    try:
+        loaded = trimesh.load(path, process=False, force=None)
+    except Exception as error:
+        reason = str(error).splitlines()[0][:120] if str(error) else type(error).__name__
+        raise ScanError(f"not a readable {suffix[1:].upper()} mesh ({reason})") from None
+    if isinstance(loaded, trimesh.Scene):
+        # a glTF scene: bake every node's transform into one mesh
+        meshes = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh)]
+        clouds = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.PointCloud)]
+        if meshes:
+            loaded = trimesh.util.concatenate(meshes)
+        elif clouds:
+            loaded = trimesh.PointCloud(np.vstack([c.vertices for c in clouds]))
+        else:
+            raise ScanError("the file holds no mesh or point cloud")
+    if isinstance(loaded, trimesh.Trimesh):
+        if len(loaded.faces) == 0:
+            return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded)
+        return _from_trimesh(loaded)
+    if isinstance(loaded, trimesh.PointCloud):
+        return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded)
+    raise ScanError("the file holds no mesh or point cloud")
+
+
+def _from_trimesh(mesh):
+    return _as_vertices(mesh.vertices), _as_faces(mesh.faces), None
+
+
+def _as_vertices(vertices):
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ScanError(f"vertices must be an (n, 3) array, got shape {vertices.shape}")
+    return vertices
+
+
+def _as_faces(faces):
+    faces = np.asarray(faces)
+    if faces.size == 0:
+        return np.zeros((0, 3), np.int64)
+    if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+        raise ScanError(f"faces must be an (m, 3) integer array, got {faces.dtype} {faces.shape}")
+    return faces.astype(np.int64)
+
+
+def _from_point_array(array):
+    if not np.issubdtype(array.dtype, np.number) or array.ndim != 2 or array.shape[1] not in (3, 6):
+        raise ScanError(f"a point array must be (n, 3) or (n, 6) numbers, got {array.dtype} {array.shape}")
+    array = array.astype(np.float64)
+    normals = array[:, 3:6] if array.shape[1] == 6 else None
+    return array[:, :3], None, normals
+
+
+def _read_xyz(path):
+    try:
+        array = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
+    except Exception:
+        raise ScanError("not a readable .xyz file (expected 3 or 6 numbers per line)") from None
+    if array.shape[1] not in (3, 6):
+        raise ScanError(f"an .xyz file needs 3 or 6 numbers per line, found {array.shape[1]}")
+    return array
+
+
+def _check_ply_header(path, max_faces):
+    """Refuse an over-sized PLY from its header, before reading the body."""
+    with open(path, "rb") as file:
+        head = file.read(4096)
+    if not head.startswith(b"ply"):
+        raise ScanError("not a PLY file (missing 'ply' header)")
+    for line in head.split(b"\n"):
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == b"element" and parts[1] == b"face":
+            count = int(parts[2]) if parts[2].isdigit() else 0
+            if count > max_faces:
+                raise ScanError(f"{count:,} faces is over the limit of {max_faces:,}")
+        if line.strip() == b"end_header":
+            break
+
+
+def _ply_normals(geometry):
+    """Per-vertex normals stored in a PLY's vertex element, if any."""
+    raw = geometry.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
+    if raw is None or not all(k in raw.dtype.names for k in ("nx", "ny", "nz")):
+        return None
+    return np.column_stack([raw["nx"], raw["ny"], raw["nz"]]).astype(np.float64)
+
+
+# ---------------------------------------------------------------- cleaning
+
+def _clean_mesh(vertices, faces):
+    """Drop bad vertices and faces, then debris and flat pieces (floors, walls)."""
+    if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ScanError("the mesh has faces that point at missing vertices")
+    finite = np.isfinite(vertices).all(axis=1)
+    faces = faces[finite[faces].all(axis=1)]
+    vertices, faces = _weld(vertices, faces)
+    finite = np.isfinite(vertices).all(axis=1)
+    # degenerate: a repeated index or (numerically) zero area
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
+                  & (faces[:, 0] != faces[:, 2])]
+    if len(faces) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    area = _face_areas(vertices, faces)
+    extent = np.ptp(vertices[finite], axis=0).max()
+    keep = area > 1e-14 * extent ** 2
+    faces, area = faces[keep], area[keep]
+    # duplicates: the same three vertices in any order
+    ordered = np.sort(faces, axis=1)
+    order = np.lexsort((ordered[:, 2], ordered[:, 1], ordered[:, 0]))
+    repeat = np.zeros(len(faces), bool)
+    repeat[order[1:]] = (ordered[order[1:]] == ordered[order[:-1]]).all(axis=1)
+    faces, area = faces[~repeat], area[~repeat]
+    if len(faces) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    faces = _keep_body_components(vertices, faces, area)
+    # drop unreferenced vertices, keeping the original order of the others
+    used = np.zeros(len(vertices), bool)
+    used[faces] = True
+    remap = np.cumsum(used) - 1
+    return vertices[used], remap[faces]
+
+
+def _weld(vertices, faces):
+    """Merge vertices at exactly the same position (STL soups, UV and normal seams).
+
+    Without it every seam would look like a hole and every STL triangle like a piece.
+    """
+    order = np.lexsort((vertices[:, 2], vertices[:, 1], vertices[:, 0]))
+    ordered = vertices[order]
+    new = np.ones(len(order), bool)
+    new[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
+    group = np.cumsum(new) - 1
+    canonical = np.empty(len(order), np.int64)
+    canonical[order] = group
+    return ordered[new], canonical[faces]
+
+
+def _face_areas(vertices, faces):
+    """(m,) float: triangle areas."""
+    v0 = vertices[faces[:, 0]]
+    e1, e2 = vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0
+    return 0.5 * np.sqrt((e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]) ** 2
+                         + (e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]) ** 2
+                         + (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) ** 2)
+
+
+def _keep_body_components(vertices, faces, area):
+    """Keep the connected pieces that make up the body; drop debris and flat slabs."""
+    n = len(vertices)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
+    graph = scipy.sparse.coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])),
+                                    shape=(n, n))
+    count, vertex_label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    # number the pieces that have faces 0..k-1 (unreferenced vertices are pieces too)
+    present = np.zeros(count, bool)
+    present[vertex_label[faces[:, 0]]] = True
+    if present.sum() == 1:
+        return faces
+    label = (np.cumsum(present) - 1)[vertex_label[faces[:, 0]]]
+    keep = _body_pieces(vertices[faces[:, 0]], area, label, int(present.sum()))
+    return faces[keep[label]]
+
+
+def _body_pieces(points, weight, label, count):
+    """Which of `count` labelled pieces to keep: the big, non-flat ones.
+
+    points : (n, 3) float, weight : (n,) float (area or 1), label : (n,) int in [0, count)
+    Returns keep : (count,) bool
+    """
+    total = np.bincount(label, weight, minlength=count)
+    mean = np.stack([np.bincount(label, weight * points[:, i], minlength=count)
+                     for i in range(3)], axis=1) / np.maximum(total, 1e-300)[:, None]
+    centred = points - mean[label]
+    cov = np.empty((count, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            cov[:, i, j] = cov[:, j, i] = np.bincount(
+                label, weight * centred[:, i] * centred[:, j], minlength=count)
+    cov /= np.maximum(total, 1e-300)[:, None, None]
+    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(cov), 0))  # ascending
+    # a piece thinner than 3 % of its length is a floor, wall or turntable, never a body
+    flat = spread[:, 0] < 0.03 * np.maximum(spread[:, 2], 1e-300)
+    solid = np.where(flat, 0.0, total)
+    if solid.max() <= 0:
+        return total >= total.max()  # all flat: keep the largest, the shape check decides
+    big = solid >= 0.1 * solid.max()
+    # a small piece is the body's too (a hand cut off by a hole) when it touches a big
+    # one; debris floats further off, and a duplicate layer (a misaligned re-scan of a
+    # patch of skin) lies along the big piece for most of its length
+    small = np.flatnonzero((solid > 0) & ~big)
+    if len(small) == 0:
+        return big
+    in_big = big[label]
+    extent = np.ptp(points[in_big], axis=0).max()
+    tree = cKDTree(points[in_big][:: max(1, in_big.sum() // 200_000)])
+    in_small = np.isin(label, small)
+    gap, _ = tree.query(points[in_small], distance_upper_bound=0.02 * extent)
+    close = np.bincount(label[in_small], np.isfinite(gap), minlength=count)
+    share = close / np.maximum(np.bincount(label[in_small], minlength=count), 1)
+    near = (share > 0) & (share < 0.5)
+    return big | near
+
+
+def _clean_points(vertices, normals):
+    finite = np.isfinite(vertices).all(axis=1)
+    if normals is not None:
+        finite &= np.isfinite(normals).all(axis=1)
+    vertices = vertices[finite]
+    normals = normals[finite] if normals is not None else None
+    if len(vertices) == 0:
+        return vertices, normals
+    _, first = np.unique(vertices, axis=0, return_index=True)
+    first = np.sort(first)
+    vertices = vertices[first]
+    normals = normals[first] if normals is not None else None
+    if normals is not None:
+        length = np.linalg.norm(normals, axis=1)
+        normals = normals / np.where(length > 0, length, 1.0)[:, None]
+        if (length == 0).mean() > 0.5:
+            normals = None  # mostly missing: estimate them later instead
+    keep = _point_body_mask(vertices)
+    return vertices[keep], (normals[keep] if normals is not None else None)
+
+
+def _point_body_mask(points):
+    """Drop point clusters that are debris or flat (floor) by voxel connectivity."""
+    extent = np.ptp(points, axis=0).max()
+    if extent <= 0 or len(points) < 10:
+        return np.ones(len(points), bool)
+    # voxels of 1/60 of the extent link points of one body, debris stays apart
+    voxel = extent / 60.0
+    keys = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
+    grid = np.zeros(keys.max(axis=0) + 1, bool)
+    grid[tuple(keys.T)] = True
+    labels, count = scipy.ndimage.label(grid, structure=np.ones((3, 3, 3)))
+    if count <= 1:
+        return np.ones(len(points), bool)
+    label = labels[tuple(keys.T)] - 1
+    keep = _body_pieces(points, np.ones(len(points)), label, count)
+    return keep[label]
+
+
+def _check_shape(vertices):
+    if len(vertices) < 3:
+        return  # too few to have a shape: the point count check says so
+    centred = vertices - vertices.mean(axis=0)
+    spread = np.linalg.svd(centred[:: max(1, len(centred) // 100_000)], compute_uv=False)
+    if spread[0] <= 0:
+        raise ScanError("all points are the same point")
+    if spread[1] < 1e-3 * spread[0]:
+        raise ScanError("all points lie on a line; this is not a body")
+    if spread[2] < 1e-3 * spread[0]:
+        raise ScanError("all points lie in a plane; this is not a body")
+
+
+def _resolve_units(vertices, units):
+    extent = float(np.ptp(vertices, axis=0).max())
+    lo, hi = HUMAN_EXTENT_M
+    if units == "auto":
+        detected = detect_units(extent)
+        if detected is None:
+            raise ScanError(f"its size ({extent:.4g} units across) is not a human's in m, cm "
+                            f"or mm; is it a person? (say --units if it is)")
+        return detected
+    metres = extent * UNIT_SCALE[units]
+    if not lo / 5 <= metres <= hi * 2:
+        hint = detect_units(extent)
+        raise ScanError(f"in {units} it is {metres:.3g} m across, not a human size"
+                        + (f"; did you mean --units {hint}?" if hint else ""))
+    return units
+
+
+# ---------------------------------------------------------------- writing
+
+@contextlib.contextmanager
+def atomic_write(path, mode: str = "wb"):
+    """Open a temporary file beside `path`; rename it onto `path` only on success.
+
+    A crash or an exception leaves no half-written `path` behind.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode) as file:
+            yield file
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def write_points_ply(path, points, **scalars):
+    """Write a binary PLY point cloud with optional per-point float properties, atomically.
+
+    points : (n, 3) float; scalars : name -> (n,) float (e.g. radius=...)
+    """
+    points = np.asarray(points, np.float32)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + [(k, "<f4") for k in scalars]
+    table = np.empty(len(points), dtype=fields)
+    table["x"], table["y"], table["z"] = points.T
+    for name, values in scalars.items():
+        table[name] = values
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
+    header += [f"property float {name}" for name, _ in fields] + ["end_header"]
+    with atomic_write(path) as file:
+        file.write(("\n".join(header) + "\n").encode("ascii"))
+        file.write(table.tobytes())

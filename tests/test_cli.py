@@ -1,0 +1,43 @@
+import subprocess
+import sys
+
+import numpy as np
+import trimesh
+
+from scanrig.cli import main
+
+
+def test_interior_command_writes_ply(tmp_path, body, capsys):
+    scan = tmp_path / "person.obj"
+    trimesh.Trimesh(body.vertices * 100.0, body.faces).export(scan)  # centimetres
+    assert main(["interior", str(scan), "--out", str(tmp_path / "out")]) == 0
+    cloud = trimesh.load(tmp_path / "out" / "person.interior.ply")
+    points = np.asarray(cloud.vertices)
+    assert 1800 <= len(points) <= 2600
+    # written in the input's frame and units (cm)
+    assert np.ptp(points[:, 1]) > 100.0
+    assert "units cm" in capsys.readouterr().out
+
+
+def test_errors_are_one_line_and_exit_2(tmp_path, body, capsys):
+    good = tmp_path / "good.ply"
+    body.export(good)
+    bad = tmp_path / "bad.stl"
+    bad.write_bytes(b"solid nothing\nendsolid\n")
+    code = main(["interior", str(tmp_path / "missing.obj"), str(bad), str(good)])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2
+    assert err[0].startswith("scanrig: error: ") and "missing.obj: file not found" in err[0]
+    assert err[1].startswith(f"scanrig: error: {bad}: ")
+    assert (tmp_path / "good.interior.ply").exists()
+    assert not (tmp_path / "bad.interior.ply").exists()
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_bad_arguments_exit_2(capsys):
+    result = subprocess.run([sys.executable, "-m", "scanrig", "interior", "x.obj", "--units", "km"],
+                            capture_output=True, text=True)
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "invalid choice" in result.stderr
+    assert "Traceback" not in result.stderr

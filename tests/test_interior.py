@@ -1,0 +1,83 @@
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from scanrig import interior_cloud, load_scan
+from scanrig.interior import _hole_caps
+
+from conftest import punch_holes, random_rotation, winding
+
+
+def test_sphere_centres_and_radii_are_exact(ball):
+    cloud = interior_cloud(load_scan(ball), n_spheres=300)
+    distance_to_centre = np.linalg.norm(cloud.centers, axis=1)
+    assert (distance_to_centre < 0.5).all()
+    # |SDF| of a sphere is 0.5 - |c|; faceting and 4 mm samples cost well under 2 mm
+    assert np.abs(cloud.radii - (0.5 - distance_to_centre)).max() < 0.002
+    assert 250 <= len(cloud) <= 350
+
+
+def test_holed_sphere_inside_test(ball):
+    rng = np.random.default_rng(0)
+    centres = ball.vertices[rng.choice(len(ball.vertices), 5, replace=False)]
+    holed = punch_holes(ball, centres, radius=0.15)
+    assert not holed.is_watertight
+    cloud = interior_cloud(load_scan(holed), n_spheres=300)
+    assert (np.linalg.norm(cloud.centers, axis=1) < 0.5).all()
+    # the caps put the skin back where it was: radii still match the intact sphere
+    error = np.abs(cloud.radii - (0.5 - np.linalg.norm(cloud.centers, axis=1)))
+    assert np.percentile(error, 95) < 0.01
+
+
+def test_hole_caps_close_the_chain(ball):
+    holed = punch_holes(ball, [ball.vertices[0], ball.vertices[100]], radius=0.1)
+    cap_vertices, cap_faces = _hole_caps(np.asarray(holed.vertices), np.asarray(holed.faces))
+    assert len(cap_vertices) == 2
+    closed = trimesh.Trimesh(np.vstack([holed.vertices, cap_vertices]),
+                             np.vstack([holed.faces, cap_faces]), process=False)
+    assert closed.is_watertight and closed.is_winding_consistent
+
+
+def test_holed_damaged_body(body):
+    rng = np.random.default_rng(1)
+    centres = body.triangles_center[rng.choice(len(body.faces), 6, replace=False)]
+    holed = punch_holes(body, centres, radius=0.05)
+    noisy = trimesh.Trimesh(holed.vertices + rng.normal(scale=0.002, size=holed.vertices.shape),
+                            holed.faces, process=False)
+    cloud = interior_cloud(load_scan(noisy))
+    assert np.mean(winding(body, cloud.centers) > 0.5) >= 0.995
+    assert 1800 <= len(cloud) <= 2600
+
+
+def test_deterministic(body):
+    scan = load_scan(body)
+    a, b = interior_cloud(scan), interior_cloud(scan)
+    assert np.array_equal(a.centers, b.centers) and np.array_equal(a.radii, b.radii)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_invariant_to_rotation_translation_and_millimetres(body, seed):
+    cloud = interior_cloud(load_scan(body))
+    rotation = random_rotation(seed)
+    shift = np.array([0.7, -1.3, 2.0])
+    scan = load_scan(((body.vertices @ rotation.T + shift) * 1000.0, body.faces))
+    assert scan.units == "mm"
+    moved = interior_cloud(scan)
+    assert abs(len(moved) - len(cloud)) <= 0.02 * len(cloud)
+    back = (moved.centers - shift) @ rotation
+    gap, _ = cKDTree(cloud.centers).query(back)
+    assert gap.max() < 0.001
+    # the input-frame view is in millimetres
+    assert np.allclose(moved.centers_in_input(), moved.centers * 1000.0)
+    assert np.allclose((moved.to_input @ np.append(moved.centers[0], 1))[:3], moved.centers[0] * 1000)
+
+
+@pytest.mark.parametrize("with_normals", [True, False])
+def test_point_cloud_input(body, with_normals):
+    points, face = trimesh.sample.sample_surface(body, 60000, seed=0)
+    array = np.hstack([points, body.face_normals[face]]) if with_normals else points
+    cloud = interior_cloud(load_scan(array))
+    inside = np.mean(winding(body, cloud.centers) > 0.5)
+    assert inside >= (0.98 if with_normals else 0.95)
+    assert 1800 <= len(cloud) <= 2600

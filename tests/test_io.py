@@ -1,0 +1,212 @@
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from scanrig.io import ScanError, atomic_write, load_scan, write_points_ply
+from scanrig.units import detect_units
+
+
+# ---------------------------------------------------------------- formats
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply", ".stl", ".off", ".glb"])
+def test_every_mesh_format_loads(tmp_path, body, suffix):
+    path = tmp_path / f"scan{suffix}"
+    body.export(path)
+    scan = load_scan(path)
+    assert scan.faces is not None and len(scan.faces) == len(body.faces)
+    assert scan.units == "m"
+    assert np.allclose(np.ptp(scan.vertices, axis=0), body.extents, atol=1e-5)
+
+
+def test_gltf_scene_is_flattened_with_node_transforms(tmp_path, body):
+    scene = trimesh.Scene()
+    moved = np.eye(4)
+    moved[:3, 3] = [10.0, 0, 0]
+    scene.add_geometry(body, transform=moved)
+    path = tmp_path / "scene.gltf"
+    scene.export(path)
+    scan = load_scan(path)
+    assert np.allclose(scan.vertices.min(axis=0), body.bounds[0] + [10, 0, 0], atol=1e-4)
+
+
+def test_point_cloud_formats(tmp_path, body):
+    points = body.sample(3000, seed=1) if hasattr(body, "sample") else body.vertices
+    points = np.asarray(points)
+    normals = np.tile([0.0, 0.0, 2.0], (len(points), 1))
+    np.save(tmp_path / "p.npy", np.hstack([points, normals]))
+    np.savetxt(tmp_path / "p.xyz", points)
+    trimesh.PointCloud(points).export(tmp_path / "p.ply")
+    with_normals = load_scan(tmp_path / "p.npy")
+    assert with_normals.is_point_cloud and np.allclose(with_normals.normals, [0, 0, 1])
+    for name in ("p.xyz", "p.ply"):
+        scan = load_scan(tmp_path / name)
+        assert scan.is_point_cloud and len(scan.vertices) == len(np.unique(points, axis=0))
+
+
+def test_ply_point_normals_are_read(tmp_path, body):
+    points = np.asarray(body.vertices)
+    write_points_ply(tmp_path / "n.ply", points, nx=np.ones(len(points)), ny=np.zeros(len(points)),
+                     nz=np.zeros(len(points)))
+    scan = load_scan(tmp_path / "n.ply")
+    assert scan.is_point_cloud and np.allclose(scan.normals, [1, 0, 0])
+
+
+def test_in_memory_inputs(body):
+    assert len(load_scan(body).faces) == len(body.faces)
+    assert len(load_scan((body.vertices, body.faces)).faces) == len(body.faces)
+    assert load_scan(np.asarray(body.vertices)).is_point_cloud
+
+
+# ---------------------------------------------------------------- units
+
+def test_detect_units():
+    assert detect_units(1.8) == "m"
+    assert detect_units(180.0) == "cm"
+    assert detect_units(1800.0) == "mm"
+    assert detect_units(0.7) == "m"  # a child, or a body lying curled
+    assert detect_units(10.0) is None
+
+
+@pytest.mark.parametrize("scale,units", [(1.0, "m"), (100.0, "cm"), (1000.0, "mm")])
+def test_units_auto_and_given(body, scale, units):
+    assert load_scan((body.vertices * scale, body.faces)).units == units
+    assert load_scan((body.vertices * scale, body.faces), units=units).units == units
+
+
+def test_absurd_given_units_are_refused(body):
+    with pytest.raises(ScanError, match="did you mean --units mm"):
+        load_scan((body.vertices * 1000, body.faces), units="m")
+
+
+# ---------------------------------------------------------------- rejections
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ScanError, match="file not found"):
+        load_scan(tmp_path / "nope.obj")
+
+
+def test_unsupported_suffix(tmp_path):
+    path = tmp_path / "scan.docx"
+    path.write_bytes(b"hello")
+    with pytest.raises(ScanError, match="unsupported file type .docx"):
+        load_scan(path)
+
+
+def test_empty_file(tmp_path):
+    (tmp_path / "empty.obj").write_bytes(b"")
+    with pytest.raises(ScanError, match="the file is empty"):
+        load_scan(tmp_path / "empty.obj")
+
+
+@pytest.mark.parametrize("name,content", [
+    ("bad.ply", b"this is not a ply file at all\x00\x01"),
+    ("bad.glb", b"glTF-garbage-garbage-garbage"),
+    ("bad.npy", b"\x93NUMPY garbage"),
+    ("bad.xyz", b"1 2\n3 4 5 6\nseven\n"),
+])
+def test_unreadable_files(tmp_path, name, content):
+    (tmp_path / name).write_bytes(content)
+    with pytest.raises(ScanError) as info:
+        load_scan(tmp_path / name)
+    assert "\n" not in str(info.value)
+
+
+def test_text_that_is_not_a_mesh(tmp_path):
+    (tmp_path / "notes.obj").write_text("hello world\nthis is text\n")
+    with pytest.raises(ScanError, match="no (usable geometry|mesh)"):
+        load_scan(tmp_path / "notes.obj")
+
+
+def test_too_few_points():
+    with pytest.raises(ScanError, match="only 10 points"):
+        load_scan(np.random.default_rng(0).random((10, 3)))
+
+
+def test_collinear_and_planar():
+    t = np.linspace(0, 1.7, 500)
+    with pytest.raises(ScanError, match="on a line"):
+        load_scan(np.column_stack([t, 2 * t, 3 * t]))
+    grid = np.random.default_rng(0).random((500, 2)) * 1.7
+    with pytest.raises(ScanError, match="in a plane"):
+        load_scan(np.column_stack([grid, np.zeros(500)]))
+
+
+def test_not_human_sized(ball):
+    with pytest.raises(ScanError, match="not a human's"):
+        load_scan((ball.vertices * 10, ball.faces))  # 10 units across: 10 m, 10 cm or 1 cm
+
+
+def test_size_limit(tmp_path, body):
+    with pytest.raises(ScanError, match="over the limit of 1,000"):
+        load_scan(body, max_faces=1000)
+    body.export(tmp_path / "big.ply")
+    with pytest.raises(ScanError, match="over the limit of 1,000"):
+        load_scan(tmp_path / "big.ply", max_faces=1000)
+
+
+def test_faces_pointing_at_missing_vertices(body):
+    faces = body.faces.copy()
+    faces[0, 0] = len(body.vertices) + 5
+    with pytest.raises(ScanError, match="missing vertices"):
+        load_scan((body.vertices, faces))
+
+
+# ---------------------------------------------------------------- cleaning
+
+def test_cleaning_drops_bad_geometry(body):
+    v = np.vstack([body.vertices, [[np.nan, 0, 0], [5, 5, 5]]])  # a NaN and an unused vertex
+    nan = len(body.vertices)
+    f = np.vstack([body.faces,
+                   [[nan, 0, 1]],               # touches a NaN vertex
+                   [[0, 0, 1]],                 # repeated index
+                   body.faces[:10, [1, 2, 0]],  # duplicates (rotated order)
+                   [[0, 1, 0]]])
+    scan = load_scan((v, f))
+    assert len(scan.faces) == len(body.faces)
+    assert len(scan.vertices) == len(body.vertices)
+    assert np.isfinite(scan.vertices).all()
+
+
+def test_cleaning_drops_debris_and_floor_keeps_body(body):
+    debris = trimesh.creation.icosphere(subdivisions=1, radius=0.03)
+    debris.apply_translation([1.0, 1.0, 0.8])
+    floor = trimesh.creation.box(extents=[2.0, 0.01, 2.0])
+    floor.apply_translation([0, -0.05, 0])
+    scan = load_scan(trimesh.util.concatenate([body, debris, floor]))
+    assert len(scan.faces) == len(body.faces)
+    assert np.allclose(np.ptp(scan.vertices, axis=0), body.extents)
+
+
+def test_cleaning_keeps_a_hand_cut_off_by_a_hole(body):
+    # a 2 cm band of missing faces across the left forearm leaves the hand on its own
+    x = body.triangles_center[:, 0]
+    band = (x > 0.38) & (x < 0.40)
+    faces = body.faces[~band]
+    scan = load_scan((body.vertices, faces))
+    assert len(scan.faces) == len(faces)
+    assert scan.vertices[:, 0].max() > 0.5
+
+
+def test_point_cloud_cleaning_drops_debris_and_nan(body):
+    points = np.asarray(body.vertices)
+    rng = np.random.default_rng(0)
+    junk = rng.normal(scale=0.01, size=(20, 3)) + [1.5, 1.5, 1.5]
+    scan = load_scan(np.vstack([points, junk, [[np.inf, 0, 0]], points[:50]]))
+    assert len(scan.vertices) == len(np.unique(points, axis=0))
+
+
+# ---------------------------------------------------------------- writing
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "out.json"
+    with pytest.raises(RuntimeError):
+        with atomic_write(target, "w") as file:
+            file.write("{half")
+            raise RuntimeError("crash")
+    assert not target.exists() and list(tmp_path.iterdir()) == []
+    with atomic_write(target, "w") as file:
+        json.dump({"ok": 1}, file)
+    assert json.loads(target.read_text()) == {"ok": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
