@@ -86,6 +86,30 @@ def run_size(subdivisions: int, runs: int) -> dict:
     return result
 
 
+def point_clouds() -> list:
+    """The point-cloud inside test on 100k points sampled from the body, +-normals, damaged too."""
+    mesh = body(0)
+    rows = []
+    for damaged in (False, True):
+        points, face = trimesh.sample.sample_surface(mesh, 100_000, seed=0)
+        normals = mesh.face_normals[face]
+        if damaged:  # 2 mm noise and six holes of ~15 % of the points
+            rng = np.random.default_rng(1)
+            seeds = points[rng.choice(len(points), 6, replace=False)]
+            gap = np.min(np.linalg.norm(points[:, None] - seeds[None], axis=2), axis=1)
+            keep = gap > np.quantile(gap, 0.15)
+            points = points[keep] + rng.normal(scale=0.002, size=(keep.sum(), 3))
+            normals = normals[keep]
+        for with_normals in (True, False):
+            array = np.hstack([points, normals]) if with_normals else points
+            start = time.perf_counter()
+            cloud = scanrig.interior_cloud(load_scan(array))
+            seconds = time.perf_counter() - start
+            rows.append({"damaged": damaged, "normals": with_normals, "seconds": seconds,
+                         "centres": len(cloud), **robustness(mesh, cloud)})
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5)
@@ -93,7 +117,7 @@ def main():
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
-        print(json.dumps(run_size(args.child, args.runs)))
+        print(json.dumps(run_size(args.child, args.runs) if args.child >= 0 else point_clouds()))
         return
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"python {platform.python_version()}, body: {BODY.name}")
@@ -102,6 +126,8 @@ def main():
         out = subprocess.run([sys.executable, __file__, "--child", str(level), "--runs", str(args.runs)],
                              capture_output=True, text=True, check=True)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    out = subprocess.run([sys.executable, __file__, "--child", "-1"], capture_output=True, text=True, check=True)
+    cloud_rows = json.loads(out.stdout.strip().splitlines()[-1])
     print(f"\n| faces | median of {args.runs} (s) | peak RSS (MB) | centres | deterministic |")
     print("|---:|---:|---:|---:|:---:|")
     for r in rows:
@@ -123,6 +149,14 @@ def main():
         v = r["invariance"]
         print(f"| {r['faces']:,} | {v['units']} | {v['count']} | {v['count_change_pct']:.2f} | "
               f"{v['moved_max_mm']:.4f} | {v['moved_p99_mm']:.4f} |")
+
+    print("\npoint clouds (100k points sampled from the 26.7k-face body; damaged = 2 mm noise and"
+          " six holes removing 15 % of the points); inside test = oriented-point vote")
+    print("| damaged | normals | time (s) | centres | inside % | radius err p95 (mm) |")
+    print("|:---:|:---:|---:|---:|---:|---:|")
+    for r in cloud_rows:
+        print(f"| {'yes' if r['damaged'] else 'no'} | {'given' if r['normals'] else 'estimated'} | "
+              f"{r['seconds']:.3f} | {r['centres']} | {r['inside_pct']:.2f} | {r['radius_err_p95_mm']:.2f} |")
 
 
 if __name__ == "__main__":

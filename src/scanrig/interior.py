@@ -15,7 +15,8 @@ The paper's first stage, made fast and robust to raw scans:
    the surface are between 0.9 and 2.6 of their size deep, so they are finer where the
    body is thinner.
 4. Inside test, once, on every leaf: the generalized winding number of the triangle
-   soup (libigl's fast winding number, Barnes-Hut), which does not need a watertight
+   soup (Barnes-Hut fast winding numbers, point-cloud-utils' build of libigl's; the
+   fastest of those measured in benchmarks/inside_libs.py), which needs no watertight
    mesh; point clouds use the sign of (q - p) . n over the nearest oriented points.
 5. Sphere packing, largest first: a leaf becomes a sphere unless it lies within
    `overlap` x (r_i + r_j) of a bigger accepted sphere (overlap ~0.85: nearly disjoint
@@ -25,8 +26,8 @@ from __future__ import annotations
 
 import dataclasses
 
-import igl
 import numpy as np
+import point_cloud_utils as pcu
 import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.csgraph
@@ -109,7 +110,7 @@ def _principal_frame(points):
     of the vertices are one that costs O(n).
     """
     origin = points.mean(axis=0)
-    centred = points[:: max(1, len(points) // 200_000)] - origin
+    centred = points - origin
     _, axes = np.linalg.eigh(centred.T @ centred)
     if np.linalg.det(axes) < 0:
         axes[:, 2] *= -1  # a reflection would turn the winding numbers inside out
@@ -129,6 +130,7 @@ class _MeshSurface:
         cap_vertices, cap_faces = _hole_caps(wn_vertices, wn_faces)
         self.wn_vertices = np.vstack([wn_vertices, cap_vertices])
         self.wn_faces = np.ascontiguousarray(np.vstack([wn_faces, cap_faces]))
+        self.cap_faces = cap_faces  # into wn_vertices
         if len(vertices) <= MAX_DISTANCE_SAMPLES:
             samples = [vertices, _face_samples(vertices, faces, spacing=0.004)]
         else:  # a dense mesh: its faces alone sample it finely enough
@@ -142,8 +144,8 @@ class _MeshSurface:
         """(q,) bool: generalized winding number > 1/2."""
         if len(queries) == 0:
             return np.zeros(0, bool)
-        winding = igl.fast_winding_number(self.wn_vertices, self.wn_faces,
-                                          np.ascontiguousarray(queries))
+        winding = pcu.triangle_soup_fast_winding_number(self.wn_vertices, self.wn_faces,
+                                                        np.ascontiguousarray(queries))
         return winding > 0.5
 
 
@@ -246,8 +248,8 @@ def _cluster_vertices(vertices, faces, spacing):
 def _face_samples(vertices, faces, spacing):
     """(s, 3) float: points spread evenly over the faces, about one per spacing^2.
 
-    A face that needs m points is cut into L^2 equal sub-triangles (L = round(sqrt(m)))
-    and gets their centroids, so there are no random gaps; a face smaller than one
+    A face that needs m points is cut into L^2 equal sub-triangles (L = round(sqrt(m)),
+    or more for a sliver) and gets their centroids, so there are no random gaps; a face smaller than one
     sample gets its centroid with probability area / spacing^2 (seeded, in face order,
     so the samples move with the mesh under any rigid transform).
     """
@@ -259,7 +261,9 @@ def _face_samples(vertices, faces, spacing):
                       + (e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]) ** 2
                       + (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) ** 2)
     expected = 0.5 * doubled / spacing ** 2
-    level = np.rint(np.sqrt(expected)).astype(np.int64)
+    longest = np.sqrt(np.maximum.reduce([(e1 ** 2).sum(1), (e2 ** 2).sum(1), ((v2 - v1) ** 2).sum(1)]))
+    # slivers (hole caps are fans of them) get cut finer so their long side has no gaps
+    level = np.maximum(np.rint(np.sqrt(expected)), np.rint(longest / (2 * spacing))).astype(np.int64)
     small = level == 0
     small[small] = np.random.default_rng(0).random(small.sum()) < expected[small]
     level[small] = 1
@@ -392,19 +396,28 @@ def _pack_spheres(centers, radii, n_spheres):
     if len(radii) <= n_spheres:
         return order
     tree = cKDTree(centers)
-    tried = []  # (log overlap, log count) of each pass
+    best = None
+    tried = []  # (log overlap, log count), one per pass
     overlap = 0.85  # about 2,200 spheres on an adult body with 1 cm cells
-    for _ in range(5):
+    for _ in range(6):
         kept = _greedy_packing(tree, centers, radii, order, overlap)
+        if best is None or abs(len(kept) - n_spheres) < abs(len(best) - n_spheres):
+            best = kept
         if abs(len(kept) - n_spheres) <= 0.1 * n_spheres:  # "about" n_spheres
             break
         tried.append((np.log(overlap), np.log(len(kept))))
-        # the count falls about as overlap^-1.9; later passes use the measured slope
+        # the count falls about as overlap^-1.9; later passes use the measured slope,
+        # kept inside the bracket of the passes so far
         slope = -1.9
         if len(tried) >= 2 and tried[-1][0] != tried[-2][0]:
             slope = min(-0.5, (tried[-1][1] - tried[-2][1]) / (tried[-1][0] - tried[-2][0]))
-        overlap = float(np.exp(tried[-1][0] + (np.log(n_spheres) - tried[-1][1]) / slope))
-    return kept
+        guess = tried[-1][0] + (np.log(n_spheres) - tried[-1][1]) / slope
+        below = [x for x, n in tried if n < np.log(n_spheres)]  # overlaps too large
+        above = [x for x, n in tried if n > np.log(n_spheres)]  # overlaps too small
+        if below and above and not max(above) < guess < min(below):
+            guess = 0.5 * (max(above) + min(below))
+        overlap = float(np.exp(guess))
+    return best
 
 
 def _greedy_packing(tree, centers, radii, order, overlap):

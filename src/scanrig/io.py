@@ -256,15 +256,20 @@ def _weld(vertices, faces):
     """Merge vertices at exactly the same position (STL soups, UV and normal seams).
 
     Without it every seam would look like a hole and every STL triangle like a piece.
+    The first copy of each vertex is kept, in the input's order, so the result does not
+    depend on where the scan sits in space.
     """
     order = np.lexsort((vertices[:, 2], vertices[:, 1], vertices[:, 0]))
     ordered = vertices[order]
     new = np.ones(len(order), bool)
     new[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
-    group = np.cumsum(new) - 1
-    canonical = np.empty(len(order), np.int64)
-    canonical[order] = group
-    return ordered[new], canonical[faces]
+    group = np.empty(len(order), np.int64)
+    group[order] = np.cumsum(new) - 1
+    first = np.full(new.sum(), len(order), np.int64)
+    np.minimum.at(first, group, np.arange(len(order)))
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return vertices[np.sort(first)], rank[group][faces]
 
 
 def _face_areas(vertices, faces):
