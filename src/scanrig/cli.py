@@ -46,6 +46,27 @@ def _interior(args) -> int:
     return EXIT_USAGE if failed else EXIT_OK
 
 
+def _synth(args) -> int:
+    from .synth.dataset import DatasetError, synthesize
+    from .synth.sample import MOTIONS
+
+    if args.n < 1:
+        print("scanrig: error: --n must be at least 1", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        summary = synthesize(args.out, args.n, args.seed, workers=args.workers,
+                             scheduler=args.scheduler, motions=args.motions or MOTIONS,
+                             progress=not args.quiet)
+    except DatasetError as error:
+        print(f"scanrig: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    for index, reason in sorted(summary["failed"].items()):
+        print(f"scanrig: error: sample {index}: {reason}", file=sys.stderr)
+    print(f"{args.out}: {summary['made']} made, {summary['skipped']} already there, "
+          f"{len(summary['failed'])} failed")
+    return EXIT_INTERNAL if summary["failed"] else EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="scanrig", description="Rig raw 3D human scans automatically.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -55,6 +76,16 @@ def build_parser() -> argparse.ArgumentParser:
     interior.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
     interior.add_argument("--n-spheres", type=int, default=2200, help="about how many points")
     interior.set_defaults(run=_interior)
+
+    synth = sub.add_parser("synth", help="make a synthetic dataset of damaged scans with ground truth")
+    synth.add_argument("--n", type=int, required=True, help="number of samples (0..n-1)")
+    synth.add_argument("--out", required=True, help="dataset folder (resumes if it exists)")
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--workers", type=int, default=2, help="local worker processes (0: in this process)")
+    synth.add_argument("--scheduler", help="address of a Dask scheduler to run on instead")
+    synth.add_argument("--motions", help="folder of BVH clips to pose from (default ../shared/data/motions)")
+    synth.add_argument("--quiet", action="store_true", help="no progress bar")
+    synth.set_defaults(run=_synth)
     return parser
 
 

@@ -132,7 +132,7 @@ class _MeshSurface:
         self.wn_faces = np.ascontiguousarray(np.vstack([wn_faces, cap_faces]))
         self.cap_faces = cap_faces  # into wn_vertices
         if len(vertices) <= MAX_DISTANCE_SAMPLES:
-            samples = [vertices, _face_samples(vertices, faces, spacing=0.004)]
+            samples = [vertices, _face_samples(vertices, faces, spacing=0.004, vertices_cover=True)]
         else:  # a dense mesh: its faces alone sample it finely enough
             samples = [_face_samples(vertices, faces, spacing=0.003)]
         samples.append(_face_samples(self.wn_vertices, cap_faces, spacing=0.004))
@@ -245,16 +245,18 @@ def _cluster_vertices(vertices, faces, spacing):
     return means, np.ascontiguousarray(faces[keep])
 
 
-def _face_samples(vertices, faces, spacing):
+def _face_samples(vertices, faces, spacing, return_faces=False, vertices_cover=False):
     """(s, 3) float: points spread evenly over the faces, about one per spacing^2.
 
     A face that needs m points is cut into L^2 equal sub-triangles (L = round(sqrt(m)),
     or more for a sliver) and gets their centroids, so there are no random gaps; a face smaller than one
     sample gets its centroid with probability area / spacing^2 (seeded, in face order,
     so the samples move with the mesh under any rigid transform).
+    With return_faces, also the face of each sample. With vertices_cover, faces no
+    longer than `spacing` get none: the mesh's own vertices sample them well enough.
     """
     if len(faces) == 0:
-        return np.zeros((0, 3))
+        return (np.zeros((0, 3)), np.zeros(0, np.int64)) if return_faces else np.zeros((0, 3))
     v0, v1, v2 = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
     e1, e2 = v1 - v0, v2 - v0
     doubled = np.sqrt((e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]) ** 2
@@ -267,13 +269,17 @@ def _face_samples(vertices, faces, spacing):
     small = level == 0
     small[small] = np.random.default_rng(0).random(small.sum()) < expected[small]
     level[small] = 1
-    out = []
+    if vertices_cover:
+        level[longest <= spacing] = 0
+    out, owner = [np.zeros((0, 3))], [np.zeros(0, np.int64)]
     for lvl in np.unique(level[level > 0]).tolist():
         u, v = _subtriangle_centroids(lvl)
         f = np.flatnonzero(level == lvl)
         out.append((v0[f, None] + u[None, :, None] * e1[f, None] + v[None, :, None] * e2[f, None])
                    .reshape(-1, 3))
-    return np.vstack(out) if out else np.zeros((0, 3))
+        owner.append(np.repeat(f, len(u)))
+    points = np.vstack(out)
+    return (points, np.concatenate(owner)) if return_faces else points
 
 
 def _subtriangle_centroids(level):

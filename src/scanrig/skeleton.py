@@ -1,5 +1,7 @@
 """The 21-joint skeleton: the single source of truth for joint names and parents."""
 
+import numpy as np
+
 JOINT_NAMES = (
     "hips", "spine", "chest", "neck", "head",
     "l_clavicle", "l_shoulder", "l_elbow", "l_hand",
@@ -35,3 +37,59 @@ def _mirror(name: str) -> str:
 
 # index of each joint's left/right counterpart (itself on the midline)
 MIRROR = tuple(JOINT_INDEX[_mirror(n)] for n in JOINT_NAMES)
+
+
+# leaf joints get a virtual bone past them: to the top of the head, the fingertips, the
+# toe tips, as this multiple of the bone that leads to them
+_LEAF_BONES = (("head", "neck", 1.6), ("l_hand", "l_elbow", 0.7), ("r_hand", "r_elbow", 0.7),
+               ("l_toe", "l_ankle", 0.4), ("r_toe", "r_ankle", 0.4))
+
+
+def bone_segments(joints):
+    """The skeleton's bones as segments.
+
+    joints : (21, 3) float
+    Returns ends (s, 2, 3) float, start (s,) int and end (s,) int joint indices; a
+    virtual leaf bone has end -1.
+    """
+    starts, ends, first, last = [], [], [], []
+    for child, parent in enumerate(PARENTS):
+        if parent >= 0:
+            starts.append(joints[parent])
+            ends.append(joints[child])
+            first.append(parent)
+            last.append(child)
+    for leaf, base, length in _LEAF_BONES:
+        i, j = JOINT_INDEX[leaf], JOINT_INDEX[base]
+        starts.append(joints[i])
+        ends.append(joints[i] + length * (joints[i] - joints[j]))
+        first.append(i)
+        last.append(-1)
+    return np.stack([np.array(starts), np.array(ends)], axis=1), np.array(first), np.array(last)
+
+
+def nearest_bone(points, joints):
+    """For each point, its nearest bone.
+
+    points : (n, 3) float, joints : (21, 3) float
+    Returns start (n,) int and end (n,) int joint of that bone (end -1 for a leaf's
+    virtual bone) and t (n,) float in [0, 1], the position along it.
+    """
+    ends, first, last = bone_segments(joints)
+    a, ab = ends[:, 0], ends[:, 1] - ends[:, 0]
+    t = np.einsum("nsd,sd->ns", points[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-12)
+    t = np.clip(t, 0, 1)
+    gap = np.linalg.norm(points[:, None] - (a[None] + t[..., None] * ab[None]), axis=2)
+    best = gap.argmin(axis=1)
+    return first[best], last[best], t[np.arange(len(points)), best]
+
+
+def part_labels(points, joints):
+    """(n,) int: the body part (0..20) of each point, the region around joint k.
+
+    A point belongs to its nearest bone, and then to the end of that bone it is nearer
+    (a leaf's virtual bone belongs to the leaf). So the region of joint k surrounds k
+    along the skeleton, and a hand resting on a thigh does not take the thigh's points.
+    """
+    start, end, t = nearest_bone(points, joints)
+    return np.where((t >= 0.5) & (end >= 0), end, start)

@@ -1,0 +1,300 @@
+"""Scan damage: what a body scanner and photogrammetry do to a clean body.
+
+Every operation takes an upright body mesh in metres (body frame: +X left, +Y up, +Z
+facing) and a seeded generator, and returns the damaged arrays; `damage_scan` draws
+which ones to apply, with what strength, and records it.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.ndimage
+import trimesh
+from scipy.spatial import cKDTree
+
+from ..skeleton import JOINT_INDEX, JOINT_NAMES, nearest_bone
+
+J = JOINT_INDEX
+
+# probability of each operation
+PROBABILITY = {
+    "clothing": 0.75, "decimate": 0.3, "noise": 0.7, "holes": 0.6, "chunk": 0.2,
+    "floor": 0.35, "debris": 0.4, "prop": 0.2,
+}
+
+
+def damage_scan(vertices, faces, joints, rng):
+    """Apply a random selection of damage operations.
+
+    vertices : (v, 3) float, faces : (f, 3) int, joints : (21, 3) float (body frame, m)
+    Returns vertices, faces, is_body (v,) bool (False for props, floor and debris),
+    and a record: dict operation -> its parameters.
+    """
+    record = {}
+    if rng.random() < PROBABILITY["clothing"]:
+        vertices, faces, record["clothing"] = clothe_and_remesh(vertices, faces, joints, rng)
+    if rng.random() < PROBABILITY["decimate"] and len(faces) > 30_000:
+        keep = float(rng.uniform(0.3, 0.7))
+        vertices, faces = decimate(vertices, faces, keep)
+        record["decimate"] = {"kept": keep}
+    if rng.random() < PROBABILITY["noise"]:
+        sigma = float(rng.uniform(0.0005, 0.003))
+        vertices = vertices + rng.normal(scale=sigma, size=vertices.shape)
+        record["noise"] = {"sigma_m": sigma}
+    if rng.random() < PROBABILITY["holes"]:
+        vertices, faces, record["holes"] = holes(vertices, faces, joints, rng)
+    if rng.random() < PROBABILITY["chunk"]:
+        faces, record["chunk"] = missing_chunk(vertices, faces, rng)
+    is_body = np.ones(len(vertices), bool)
+    extras = []
+    if rng.random() < PROBABILITY["floor"]:
+        extras.append(floor(vertices, rng))
+        record["floor"] = {"kind": extras[-1][2]}
+    if rng.random() < PROBABILITY["debris"]:
+        extras.append(debris(vertices, rng))
+        record["debris"] = {"pieces": extras[-1][2]}
+    if rng.random() < PROBABILITY["prop"]:
+        extras.append(prop(vertices, rng))
+        record["prop"] = {"kind": extras[-1][2]}
+    for extra_v, extra_f, _ in extras:
+        faces = np.vstack([faces, extra_f + len(vertices)])
+        vertices = np.vstack([vertices, extra_v])
+        is_body = np.concatenate([is_body, np.zeros(len(extra_v), bool)])
+    return vertices, faces, is_body, record
+
+
+# ---------------------------------------------------------------- clothing and re-meshing
+
+def clothe_and_remesh(vertices, faces, joints, rng, voxel=None):
+    """Clothing and hair bulk, a skirt or dress now and then, shoes; re-meshed by
+    marching cubes at scanner resolution, as photogrammetry meshes come out.
+
+    The body's signed distance on a grid is lowered by a per-region offset (tops,
+    trousers, hair on the top and back of the head, shoes), and a skirt is the union
+    with a flared tube around both thighs.
+    """
+    voxel = float(rng.uniform(0.007, 0.010)) if voxel is None else voxel
+    offsets = {
+        "torso": rng.uniform(0.0, 0.03) * (rng.random() < 0.85),
+        "arms": rng.uniform(0.0, 0.02) * (rng.random() < 0.6),
+        "legs": rng.uniform(0.0, 0.025) * (rng.random() < 0.8),
+        "hair": rng.uniform(0.0, 0.04) * (rng.random() < 0.7),
+        "shoes": rng.uniform(0.005, 0.02) * (rng.random() < 0.7),
+    }
+    skirt = _skirt(joints, rng) if rng.random() < 0.15 else None
+    band = max(offsets.values()) + 2 * voxel  # offsets move the surface only this far
+    low = vertices.min(axis=0) - band
+    shape = np.ceil((vertices.max(axis=0) + band - low) / voxel).astype(int) + 1
+    field = _offset_field(vertices, faces, _vertex_offsets(vertices, joints, offsets), low, shape, voxel, band)
+    if skirt is not None:
+        grid = low + voxel * np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+        field = np.minimum(field, skirt(grid.reshape(-1, 3)).reshape(shape))
+    from skimage.measure import marching_cubes
+
+    verts, tris, _, _ = marching_cubes(field, level=0.0, spacing=(voxel,) * 3)
+    return verts + low, tris.astype(np.int64), {
+        "voxel_m": round(voxel, 4), "skirt": skirt is not None,
+        **{k: round(float(v), 4) for k, v in offsets.items()}}
+
+
+def _offset_field(vertices, faces, vertex_offset, low, shape, voxel, band):
+    """(shape) float: the body's signed distance (negative inside) minus the offset of
+    the nearest body vertex, on a grid; exact where it is near zero.
+
+    Inside is the filled voxelised surface (the posed body is closed). A first pass
+    measures to the centres of the surface voxels; the voxels that pass puts within
+    1.5 voxels of the offset surface get the exact distance to dense surface samples,
+    and the surface voxels among them their side from the sample's normal.
+    """
+    from ..interior import _face_samples
+
+    points_on_faces, face = _face_samples(vertices, faces, 0.5 * voxel, return_faces=True,
+                                          vertices_cover=True)
+    samples = np.vstack([vertices, points_on_faces])
+    sample_vertex = np.concatenate([np.arange(len(vertices)), faces[face, 0]])
+    keys = np.clip(np.floor((samples - low) / voxel).astype(int), 0, np.array(shape) - 1)
+    shell = np.zeros(shape, bool)
+    shell[tuple(keys.T)] = True
+    shell_vertex = np.zeros(shape, np.int64)
+    shell_vertex[tuple(keys.T)] = sample_vertex
+    inside = scipy.ndimage.binary_fill_holes(shell) & ~shell
+    field = np.where(inside, -band, band)
+    # the band, dilated on a grid twice as coarse (8x cheaper), then brought back
+    coarse = np.zeros(tuple((np.array(shape) + 1) // 2), bool)
+    coarse[tuple((keys // 2).T)] = True
+    coarse = scipy.ndimage.binary_dilation(coarse, iterations=int(np.ceil(band / (2 * voxel))))
+    near = coarse.repeat(2, 0).repeat(2, 1).repeat(2, 2)[: shape[0], : shape[1], : shape[2]]
+    cells = np.argwhere(near)
+    points = low + voxel * cells
+    shell_cells = np.argwhere(shell)
+    rough, nearest = cKDTree(low + voxel * shell_cells).query(points, distance_upper_bound=band, workers=-1)
+    found = nearest < len(shell_cells)
+    offset = np.zeros(len(points))
+    offset[found] = vertex_offset[shell_vertex[tuple(shell_cells[nearest[found]].T)]]
+    side = np.where(inside[tuple(cells.T)], -1.0, 1.0)
+    on_shell = shell[tuple(cells.T)]
+    side[on_shell] = -1.0  # unless refined below, a surface voxel is under any offset
+    values = side * np.minimum(rough, band) - offset
+    refine = np.abs(values) < 1.5 * voxel + 0.87 * voxel
+    exact, index = cKDTree(samples).query(points[refine], workers=-1)
+    facing = np.einsum("ij,ij->i", points[refine] - samples[index],
+                       _vertex_normals(vertices, faces)[sample_vertex[index]])
+    refined_side = np.where(on_shell[refine], np.where(facing < 0, -1.0, 1.0), side[refine])
+    values[refine] = refined_side * exact - offset[refine]
+    field[near] = values
+    return field
+
+
+def _vertex_normals(vertices, faces):
+    return np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals)
+
+
+def _vertex_offsets(vertices, joints, offsets):
+    """(v,) float: the clothing offset at each body vertex, from the bone it is nearest."""
+    region_of_joint = {}
+    for name in JOINT_NAMES:
+        if name in ("hips", "spine", "chest") or "clavicle" in name or "shoulder" in name:
+            region_of_joint[name] = "torso"
+        elif "elbow" in name:
+            region_of_joint[name] = "arms"
+        elif "hip" in name or "knee" in name:
+            region_of_joint[name] = "legs"
+        elif "ankle" in name or "toe" in name:
+            region_of_joint[name] = "shoes"
+        else:
+            region_of_joint[name] = None  # neck, head and hands stay bare (hair: below)
+    bone, _, _ = nearest_bone(vertices, joints)
+    out = np.zeros(len(vertices))
+    for k, name in enumerate(JOINT_NAMES):
+        if region_of_joint[name] is not None:
+            out[bone == k] = offsets[region_of_joint[name]]
+    # hair: the top and back of the head
+    head, neck = joints[J["head"]], joints[J["neck"]]
+    up = (head - neck) / max(np.linalg.norm(head - neck), 1e-9)
+    out[(bone == J["head"]) & (((vertices - head) @ up) > 0.02)] = offsets["hair"]
+    return out
+
+
+def _skirt(joints, rng):
+    """SDF of a flared tube (a skirt or dress) around both thighs."""
+    hips = joints[J["hips"]]
+    knees = 0.5 * (joints[J["l_knee"]] + joints[J["r_knee"]])
+    top_y = hips[1] + (0.2 if rng.random() < 0.4 else 0.0)  # a dress starts higher
+    hem_y = float(rng.uniform(knees[1] - 0.15, hips[1] - 0.15))
+    half_width = 0.5 * np.linalg.norm(joints[J["l_hip"]] - joints[J["r_hip"]]) + 0.08
+    flare = rng.uniform(0.0, 0.25)
+    centre = 0.5 * (hips + knees)
+
+    def sdf(points):
+        y = points[:, 1]
+        t = np.clip((top_y - y) / max(top_y - hem_y, 1e-3), 0, 1)
+        radius = half_width * (1 + flare * t)
+        radial = np.hypot(points[:, 0] - centre[0], (points[:, 2] - centre[2]) * 1.3) - radius
+        vertical = np.maximum(y - top_y, hem_y - y)
+        return np.maximum(radial, vertical)
+    return sdf
+
+
+# ---------------------------------------------------------------- geometry damage
+
+def decimate(vertices, faces, keep):
+    """Quadric decimation to `keep` of the faces (fast-simplification)."""
+    import fast_simplification
+
+    v, f = fast_simplification.simplify(vertices.astype(np.float32), faces.astype(np.int32), 1.0 - keep)
+    return v.astype(np.float64), f.astype(np.int64)
+
+
+def holes(vertices, faces, joints, rng):
+    """Holes where scanners miss: armpits, crotch, soles, top of the head, anywhere."""
+    up = np.array([0.0, 1.0, 0.0])
+    sites = {
+        "l_armpit": 0.6 * joints[J["l_shoulder"]] + 0.4 * joints[J["chest"]] - 0.07 * up,
+        "r_armpit": 0.6 * joints[J["r_shoulder"]] + 0.4 * joints[J["chest"]] - 0.07 * up,
+        "crotch": joints[J["hips"]] - 0.08 * up,
+        "l_sole": joints[J["l_ankle"]] - 0.08 * up,
+        "r_sole": joints[J["r_ankle"]] - 0.08 * up,
+        "head_top": joints[J["head"]] + 0.2 * up,
+    }
+    chosen = [name for name in sites if rng.random() < 0.35]
+    centres = [sites[name] for name in chosen]
+    for _ in range(rng.integers(0, 4)):
+        centres.append(vertices[faces[rng.integers(len(faces)), 0]])
+        chosen.append("random")
+    if not centres:
+        return vertices, faces, {"sites": []}
+    # holes sit on the skin: move each site to the nearest vertex
+    _, nearest = cKDTree(vertices).query(np.array(centres))
+    radii = rng.uniform(0.02, 0.07, len(centres))
+    centre_of_face = vertices[faces].mean(axis=1)
+    keep = np.ones(len(faces), bool)
+    for vertex, radius in zip(nearest, radii):
+        keep &= np.linalg.norm(centre_of_face - vertices[vertex], axis=1) > radius
+    return vertices, faces[keep], {"sites": chosen, "radii_m": [round(float(r), 3) for r in radii]}
+
+
+def missing_chunk(vertices, faces, rng):
+    """A bite out of the surface: faces within a ball, beyond a plane through its centre."""
+    centre = vertices[faces[rng.integers(len(faces)), 0]]
+    radius = rng.uniform(0.06, 0.15)
+    normal = rng.normal(size=3)
+    normal /= np.linalg.norm(normal)
+    centre_of_face = vertices[faces].mean(axis=1)
+    gone = (np.linalg.norm(centre_of_face - centre, axis=1) < radius) & ((centre_of_face - centre) @ normal > -0.3 * radius)
+    return faces[~gone], {"radius_m": round(float(radius), 3)}
+
+
+def floor(vertices, rng):
+    """A floor slab under the feet, or a few fragments of one."""
+    foot_y = vertices[:, 1].min()
+    centre = np.array([vertices[:, 0].mean(), foot_y, vertices[:, 2].mean()])
+    thickness = rng.uniform(0.005, 0.03)
+    gap = rng.uniform(-0.003, 0.01)
+    if rng.random() < 0.5:
+        size = rng.uniform(0.8, 2.0, 2)
+        slab = trimesh.creation.box(extents=[size[0], thickness, size[1]])
+        slab.apply_translation(centre + [0, -gap - thickness / 2, 0])
+        return np.asarray(slab.vertices), np.asarray(slab.faces), "slab"
+    pieces = []
+    for _ in range(rng.integers(2, 7)):
+        size = rng.uniform(0.05, 0.3, 2)
+        piece = trimesh.creation.box(extents=[size[0], thickness, size[1]])
+        piece.apply_translation(centre + [rng.uniform(-0.5, 0.5), -gap - thickness / 2, rng.uniform(-0.5, 0.5)])
+        pieces.append(piece)
+    merged = trimesh.util.concatenate(pieces)
+    return np.asarray(merged.vertices), np.asarray(merged.faces), "fragments"
+
+
+def debris(vertices, rng):
+    """Small floating blobs near the body (dust, background reconstructed by mistake)."""
+    count = int(rng.integers(1, 7))
+    centre, extent = vertices.mean(axis=0), np.ptp(vertices, axis=0)
+    blobs = []
+    for _ in range(count):
+        blob = trimesh.creation.icosphere(subdivisions=1, radius=rng.uniform(0.005, 0.03))
+        blob.vertices = blob.vertices * rng.uniform(0.6, 1.4, 3)
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        blob.apply_translation(centre + direction * (0.5 * extent.max() + rng.uniform(0.15, 0.6)))
+        blobs.append(blob)
+    merged = trimesh.util.concatenate(blobs)
+    return np.asarray(merged.vertices), np.asarray(merged.faces), count
+
+
+def prop(vertices, rng):
+    """A fragment of the scanner: a pole beside the body or a turntable under it."""
+    foot_y = vertices[:, 1].min()
+    centre = vertices.mean(axis=0)
+    if rng.random() < 0.5:
+        height = rng.uniform(0.3, 1.2)
+        pole = trimesh.creation.cylinder(radius=rng.uniform(0.015, 0.04), height=height, sections=16)
+        pole.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+        angle = rng.uniform(0, 2 * np.pi)
+        distance = 0.5 * np.ptp(vertices[:, [0, 2]], axis=0).max() + rng.uniform(0.1, 0.4)
+        pole.apply_translation([centre[0] + distance * np.cos(angle), foot_y + height / 2 + rng.uniform(0, 0.5),
+                                centre[2] + distance * np.sin(angle)])
+        return np.asarray(pole.vertices), np.asarray(pole.faces), "pole"
+    thickness = rng.uniform(0.02, 0.05)
+    table = trimesh.creation.cylinder(radius=rng.uniform(0.35, 0.6), height=thickness, sections=48)
+    table.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    table.apply_translation([centre[0], foot_y - thickness / 2 - rng.uniform(0, 0.01), centre[2]])
+    return np.asarray(table.vertices), np.asarray(table.faces), "turntable"

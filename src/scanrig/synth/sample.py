@@ -1,0 +1,129 @@
+"""One synthetic scan with its ground truth, from a seed and an index alone.
+
+body (anny phenotype) -> pose (named, blended or mocap) -> damage (upright, metres)
+-> placement (rotation, translation, units) -> ground truth: joints, up and facing,
+skin weights, and the interior cloud with part labels and attention targets, so that
+training never recomputes geometry.
+"""
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from ..interior import interior_cloud
+from ..io import load_scan
+from ..skeleton import part_labels
+from ..units import UNIT_SCALE
+from .body import rest_body, sample_phenotype
+from .damage import damage_scan
+from .pose import bvh_poses, limbs_collide, mocap_pose, pose_body, sample_procedural_pose
+
+GENERATOR_VERSION = "1"
+MOTIONS = Path(__file__).resolve().parents[4] / "shared" / "data" / "motions"
+DEFAULTS = {
+    "yaw_only_share": 0.3,     # the rest get a uniform rotation on SO(3)
+    "mocap_share": 0.4,        # poses from the motion clips, when there are any
+    "units": {"m": 0.4, "cm": 0.3, "mm": 0.3},
+    "attention_sigma_m": 0.05,  # attention = 1 / (1 + d / sigma), d to the nearest joint
+    "n_spheres": 2200,
+}
+
+
+@functools.lru_cache(maxsize=4)
+def _clips(folder: str):
+    return bvh_poses(Path(folder)) if Path(folder).is_dir() else []
+
+
+def make_sample(seed: int, index: int, params: dict | None = None, motions=MOTIONS) -> dict:
+    """Every array of one sample; the same (seed, index, params) give the same sample."""
+    params = {**DEFAULTS, **(params or {})}
+    rng = np.random.default_rng([seed, index])
+    phenotype = sample_phenotype(rng)
+    body = rest_body(phenotype)
+    clips = _clips(str(motions))
+    for _ in range(20):  # resample the pose until no limb goes through the body
+        if clips and rng.random() < params["mocap_share"]:
+            name, frames = clips[rng.integers(len(clips))]
+            pose = mocap_pose(name, frames[rng.integers(len(frames))], rng)
+        else:
+            pose = sample_procedural_pose(rng)
+        vertices, heads, _ = pose_body(body, pose)
+        joints = body.joints(heads)
+        if not limbs_collide(body, joints):
+            break
+    weights = body.joint_weights()
+    # feet on the floor in the upright frame, before damage
+    ground = vertices[:, 1].min()
+    vertices[:, 1] -= ground
+    joints[:, 1] -= ground
+    height = float(np.ptp(vertices[:, 1]))
+    scan_v, scan_f, is_body, damage = damage_scan(vertices, body.faces, joints, rng)
+    # ground truth weights follow the nearest skin point of the clean posed body
+    _, nearest = cKDTree(vertices).query(scan_v, workers=1)
+    scan_weights = weights[nearest]
+
+    rotation, yaw_only = _placement_rotation(rng, params["yaw_only_share"])
+    translation = rng.uniform(-1.5, 1.5, 3)
+    names = sorted(params["units"])
+    units = names[rng.choice(len(names), p=np.array([params["units"][n] for n in names]))]
+    scale = UNIT_SCALE[units]
+    placed_v = (scan_v @ rotation.T + translation) / scale
+    placed_joints = (joints @ rotation.T + translation) / scale
+
+    scan = load_scan((placed_v, scan_f), units=units)
+    cloud = interior_cloud(scan, n_spheres=params["n_spheres"])
+    joints_m = placed_joints * scale
+    labels = part_labels(cloud.centers, joints_m)
+    joint_distance = np.linalg.norm(cloud.centers[:, None] - joints_m[None], axis=2).min(axis=1)
+    attention = 1.0 / (1.0 + joint_distance / params["attention_sigma_m"])
+    skin_index, skin_weight = _top_weights(scan_weights, 4)
+    meta = {"generator": GENERATOR_VERSION, "seed": seed, "index": index, "phenotype": phenotype,
+            "pose": pose.name, "damage": damage, "yaw_only": yaw_only, "units": units}
+    return {
+        "vertices": placed_v.astype(np.float32),
+        "faces": scan_f.astype(np.int32),
+        "is_body": is_body,
+        "units": np.array(units),
+        "joints": placed_joints.astype(np.float32),
+        "up": (rotation @ [0.0, 1.0, 0.0]).astype(np.float32),
+        "facing": (rotation @ [0.0, 0.0, 1.0]).astype(np.float32),
+        "rotation": rotation.astype(np.float32),
+        "translation_m": translation.astype(np.float32),
+        "height_m": np.float32(height),
+        "skin_index": skin_index.astype(np.uint8),
+        "skin_weight": skin_weight.astype(np.float16),
+        "interior_centers_m": cloud.centers.astype(np.float32),
+        "interior_radii_m": cloud.radii.astype(np.float32),
+        "labels": labels.astype(np.uint8),
+        "attention": attention.astype(np.float32),
+        "joint_distance_m": joint_distance.astype(np.float32),
+        "meta": np.array(json.dumps(meta)),
+    }
+
+
+def _placement_rotation(rng, yaw_only_share):
+    """(3, 3) rotation of the body frame into the scan frame, and whether yaw only."""
+    if rng.random() < yaw_only_share:
+        yaw = rng.uniform(0, 2 * np.pi)
+        return Rotation.from_rotvec([0.0, yaw, 0.0]).as_matrix(), True
+    return Rotation.random(random_state=int(rng.integers(2 ** 31))).as_matrix(), False
+
+
+def _top_weights(weights, k):
+    """The k largest weights per row, renormalised: index (n, k) and weight (n, k)."""
+    index = np.argsort(-weights, axis=1)[:, :k]
+    value = np.take_along_axis(weights, index, axis=1)
+    return index, value / np.maximum(value.sum(axis=1, keepdims=True), 1e-12)
+
+
+def dense_weights(sample) -> np.ndarray:
+    """(v, 21) float32: a sample's skin weights, back from their top-4 storage."""
+    index, value = sample["skin_index"].astype(np.int64), sample["skin_weight"].astype(np.float32)
+    dense = np.zeros((len(index), 21), np.float32)
+    np.put_along_axis(dense, index, value, axis=1)
+    return dense
