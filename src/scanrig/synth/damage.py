@@ -72,7 +72,7 @@ def clothe_and_remesh(vertices, faces, joints, rng, voxel=None):
     trousers, hair on the top and back of the head, shoes), and a skirt is the union
     with a flared tube around both thighs.
     """
-    voxel = float(rng.uniform(0.007, 0.010)) if voxel is None else voxel
+    voxel = float(rng.uniform(0.008, 0.012)) if voxel is None else voxel
     offsets = {
         "torso": rng.uniform(0.0, 0.03) * (rng.random() < 0.85),
         "arms": rng.uniform(0.0, 0.02) * (rng.random() < 0.6),
@@ -80,7 +80,8 @@ def clothe_and_remesh(vertices, faces, joints, rng, voxel=None):
         "hair": rng.uniform(0.0, 0.04) * (rng.random() < 0.7),
         "shoes": rng.uniform(0.005, 0.02) * (rng.random() < 0.7),
     }
-    skirt = _skirt(joints, rng) if rng.random() < 0.15 else None
+    standing = joints[J["hips"], 1] - 0.5 * (joints[J["l_knee"], 1] + joints[J["r_knee"], 1]) > 0.3
+    skirt = _skirt(joints, rng) if standing and rng.random() < 0.2 else None
     band = max(offsets.values()) + 2 * voxel  # offsets move the surface only this far
     low = vertices.min(axis=0) - band
     shape = np.ceil((vertices.max(axis=0) + band - low) / voxel).astype(int) + 1

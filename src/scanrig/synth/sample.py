@@ -39,12 +39,10 @@ def _clips(folder: str):
     return bvh_poses(Path(folder)) if Path(folder).is_dir() else []
 
 
-def make_sample(seed: int, index: int, params: dict | None = None, motions=MOTIONS) -> dict:
-    """Every array of one sample; the same (seed, index, params) give the same sample."""
-    params = {**DEFAULTS, **(params or {})}
-    rng = np.random.default_rng([seed, index])
-    phenotype = sample_phenotype(rng)
-    body = rest_body(phenotype)
+def clean_body(rng: np.random.Generator, params: dict, motions=MOTIONS):
+    """The undamaged posed body of a sample, upright, feet at y = 0 (the first draws
+    of its generator): (rest body, posed vertices (v, 3), joints (21, 3), pose)."""
+    body = rest_body(sample_phenotype(rng))
     clips = _clips(str(motions))
     for _ in range(20):  # resample the pose until no limb goes through the body
         if clips and rng.random() < params["mocap_share"]:
@@ -56,11 +54,19 @@ def make_sample(seed: int, index: int, params: dict | None = None, motions=MOTIO
         joints = body.joints(heads)
         if not limbs_collide(body, joints):
             break
-    weights = body.joint_weights()
-    # feet on the floor in the upright frame, before damage
     ground = vertices[:, 1].min()
     vertices[:, 1] -= ground
     joints[:, 1] -= ground
+    return body, vertices, joints, pose
+
+
+def make_sample(seed: int, index: int, params: dict | None = None, motions=MOTIONS) -> dict:
+    """Every array of one sample; the same (seed, index, params) give the same sample."""
+    params = {**DEFAULTS, **(params or {})}
+    rng = np.random.default_rng([seed, index])
+    body, vertices, joints, pose = clean_body(rng, params, motions)
+    phenotype = body.phenotype
+    weights = body.joint_weights()
     height = float(np.ptp(vertices[:, 1]))
     scan_v, scan_f, is_body, damage = damage_scan(vertices, body.faces, joints, rng)
     # ground truth weights follow the nearest skin point of the clean posed body

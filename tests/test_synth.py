@@ -1,0 +1,181 @@
+"""The data engine. These tests build anny's cache on first use (about a minute)."""
+import json
+import os
+
+import numpy as np
+import pytest
+import trimesh
+
+pytest.importorskip("anny")
+
+from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, N_JOINTS, PARENTS, part_labels  # noqa: E402
+from scanrig.synth import damage  # noqa: E402
+from scanrig.synth.body import rest_body, sample_phenotype  # noqa: E402
+from scanrig.synth.dataset import DatasetError, load_sample, sample_path, synthesize  # noqa: E402
+from scanrig.synth.pose import NAMED_POSES, Pose, _directions, _flatten, limbs_collide, pose_body  # noqa: E402
+from scanrig.synth.sample import DEFAULTS, clean_body, dense_weights, make_sample  # noqa: E402
+
+from conftest import winding  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def posed():
+    """An average body in the A-pose: (rest body, vertices, joints)."""
+    body = rest_body({})
+    vertices, heads, _ = pose_body(body, Pose("a_pose", _directions(_flatten(NAMED_POSES["a_pose"]))))
+    return body, vertices, body.joints(heads)
+
+
+@pytest.fixture(scope="module")
+def sample():
+    return make_sample(seed=3, index=5)
+
+
+# ---------------------------------------------------------------- bodies and poses
+
+def test_phenotypes_span_people():
+    rng = np.random.default_rng(0)
+    heights = [np.ptp(rest_body(sample_phenotype(rng)).vertices[:, 1]) for _ in range(12)]
+    assert 1.1 < min(heights) and max(heights) < 2.2 and np.ptp(heights) > 0.2
+
+
+def test_body_frame_and_weights(posed):
+    body, vertices, joints = posed
+    left = joints[JOINT_INDEX["l_shoulder"]] - joints[JOINT_INDEX["r_shoulder"]]
+    assert left[0] > 0.2  # the character's left is +x
+    assert joints[JOINT_INDEX["head"], 1] > joints[JOINT_INDEX["hips"], 1] > joints[JOINT_INDEX["l_ankle"], 1]
+    weights = body.joint_weights()
+    assert weights.shape == (len(body.vertices), N_JOINTS)
+    assert np.allclose(weights.sum(axis=1), 1) and (weights >= 0).all()
+
+
+@pytest.mark.parametrize("name", sorted(NAMED_POSES))
+def test_named_poses_keep_bone_lengths_and_limbs_apart(name, posed):
+    body = posed[0]
+    _, heads, _ = pose_body(body, Pose(name, _directions(_flatten(NAMED_POSES[name]))))
+    joints, rest = body.joints(heads), body.joints()
+    for child, parent in enumerate(PARENTS):
+        if parent >= 0:
+            assert np.linalg.norm(joints[child] - joints[parent]) == pytest.approx(
+                np.linalg.norm(rest[child] - rest[parent]), abs=1e-9)
+    assert not limbs_collide(body, joints)
+
+
+def test_knees_and_elbows_bend_one_way(posed):
+    body = posed[0]
+    spec = _flatten(NAMED_POSES["sitting"])
+    _, heads, _ = pose_body(body, Pose("sit", _directions(spec)))
+    j = body.joints(heads)
+    # sitting: thighs forward (+z), shins down from the knees
+    assert j[JOINT_INDEX["l_knee"], 2] - j[JOINT_INDEX["l_hip"], 2] > 0.2
+    assert j[JOINT_INDEX["l_ankle"], 1] < j[JOINT_INDEX["l_knee"], 1] - 0.2
+    # elbows flex forwards
+    assert j[JOINT_INDEX["l_hand"], 2] > j[JOINT_INDEX["l_elbow"], 2]
+
+
+def test_part_labels_follow_the_skeleton(posed):
+    _, vertices, joints = posed
+    labels = part_labels(vertices, joints)
+    assert set(labels) == set(range(N_JOINTS))
+    # points right at a joint get its label
+    assert (part_labels(joints + 1e-4, joints) == np.arange(N_JOINTS)).mean() > 0.9
+
+
+# ---------------------------------------------------------------- damage operations
+
+def test_clothing_remesh_is_closed_and_bigger(posed):
+    body, vertices, joints = posed
+    v, f, record = damage.clothe_and_remesh(vertices, body.faces, joints, np.random.default_rng(4), voxel=0.01)
+    mesh = trimesh.Trimesh(v, f)
+    clean = trimesh.Trimesh(vertices, body.faces)
+    assert mesh.is_watertight and mesh.volume > 0
+    assert mesh.volume >= 0.95 * clean.volume
+    assert record["voxel_m"] == 0.01
+
+
+def test_decimate_holes_chunk_remove_faces(posed):
+    body, vertices, joints = posed
+    rng = np.random.default_rng(1)
+    v, f = damage.decimate(vertices, body.faces, 0.5)
+    assert 0.4 * len(body.faces) < len(f) < 0.6 * len(body.faces)
+    _, holed, record = damage.holes(vertices, body.faces, joints, np.random.default_rng(7))
+    assert len(holed) < len(body.faces) and record["sites"]
+    assert not trimesh.Trimesh(vertices, holed).is_watertight
+    chunked, _ = damage.missing_chunk(vertices, body.faces, rng)
+    assert len(chunked) < len(body.faces)
+
+
+@pytest.mark.parametrize("operation", [damage.floor, damage.debris, damage.prop])
+def test_extras_are_separate_pieces_the_loader_drops(operation, posed):
+    from scanrig.io import load_scan
+
+    body, vertices, _ = posed
+    extra_v, extra_f, _ = operation(vertices, np.random.default_rng(2))
+    all_v = np.vstack([vertices, extra_v])
+    all_f = np.vstack([body.faces, extra_f + len(vertices)])
+    scan = load_scan((all_v, all_f))
+    assert len(scan.faces) == len(body.faces)
+
+
+# ---------------------------------------------------------------- samples
+
+def test_sample_is_deterministic(sample):
+    again = make_sample(seed=3, index=5)
+    for key, value in sample.items():
+        assert np.array_equal(value, again[key]), key
+
+
+def test_sample_ground_truth(sample):
+    meta = json.loads(str(sample["meta"]))
+    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
+    rng = np.random.default_rng([3, 5])
+    body, vertices, _, _ = clean_body(rng, DEFAULTS)
+    rotation, shift = sample["rotation"].astype(float), sample["translation_m"].astype(float)
+    joints = (sample["joints"].astype(float) * scale - shift) @ rotation
+    inside = winding(trimesh.Trimesh(vertices, body.faces, process=False), joints) > 0.5
+    surface = np.isin(np.arange(N_JOINTS), [JOINT_INDEX[n] for n in ("head", "l_toe", "r_toe")])
+    assert (inside | surface).all()
+    assert np.allclose(np.linalg.det(rotation), 1, atol=1e-5)
+    assert np.allclose(sample["up"], rotation[:, 1], atol=1e-6)
+    left = np.cross(sample["up"], sample["facing"])
+    assert (sample["joints"][JOINT_INDEX["l_hip"]] - sample["joints"][JOINT_INDEX["r_hip"]]) @ left > 0
+    # interior cloud: labelled, with attention in (0, 1], inside the scan's bounds
+    n = len(sample["interior_radii_m"])
+    assert 1500 < n < 3000 and len(sample["labels"]) == n and sample["labels"].max() < N_JOINTS
+    assert (0 < sample["attention"]).all() and (sample["attention"] <= 1).all()
+    weights = dense_weights(sample)
+    assert weights.shape == (len(sample["vertices"]), N_JOINTS)
+    assert np.allclose(weights.sum(axis=1), 1, atol=1e-2)
+    assert meta["index"] == 5 and meta["seed"] == 3
+
+
+# ---------------------------------------------------------------- datasets
+
+def test_dataset_resume_and_manifest(tmp_path):
+    out = tmp_path / "ds"
+    first = synthesize(out, 2, seed=9, workers=0, progress=False)
+    assert first["made"] == 2 and not first["failed"]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["seed"] == 9 and manifest["generator"] and manifest["splits"]["counts"]["test"] == 1
+    # an interrupted run: one sample gone, one half-written temp file left behind
+    kept = sample_path(out, 0).read_bytes()
+    sample_path(out, 1).unlink()
+    (out / "samples" / ".000001.npz.abc.tmp").write_bytes(b"half")
+    second = synthesize(out, 3, seed=9, workers=0, progress=False)
+    assert second == {"made": 2, "skipped": 1, "failed": {}}
+    assert sample_path(out, 0).read_bytes() == kept
+    assert load_sample(sample_path(out, 2))["meta"]["index"] == 2
+    with pytest.raises(DatasetError, match="another seed"):
+        synthesize(out, 3, seed=10, workers=0, progress=False)
+
+
+def test_dask_path_on_a_local_cluster(tmp_path):
+    from dask.distributed import LocalCluster
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        summary = synthesize(tmp_path / "ds", 2, seed=9, scheduler=cluster.scheduler_address, progress=False)
+    assert summary["made"] == 2 and not summary["failed"]
+    local = make_sample(9, 1)
+    remote = load_sample(sample_path(tmp_path / "ds", 1))
+    assert np.array_equal(local["joints"], remote["joints"])
