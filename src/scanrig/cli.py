@@ -47,6 +47,13 @@ def _interior(args) -> int:
 
 
 def _synth(args) -> int:
+    import importlib.util
+
+    missing = [m for m in ("anny", "skimage", "fast_simplification") if importlib.util.find_spec(m) is None]
+    if missing:
+        print(f"scanrig: error: synth needs {', '.join(missing)}: pip install 'scanrig[synth]'",
+              file=sys.stderr)
+        return EXIT_USAGE
     from .synth.dataset import DatasetError, synthesize
     from .synth.sample import MOTIONS
 
