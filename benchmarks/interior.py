@@ -110,6 +110,28 @@ def point_clouds() -> list:
     return rows
 
 
+REALVAL = ROOT.parent / "shared" / "data" / "realval"
+
+
+def realval() -> list:
+    """The 20 real meshes of ../shared/data/realval, each turned by a seeded SO(3)
+    rotation and given in mm: time, count, and share of centres inside the mesh."""
+    rows = []
+    for folder in sorted(p for p in REALVAL.glob("*") if (p / "rest.ply").exists()):
+        mesh = trimesh.load(folder / "rest.ply", process=False)
+        rotation = Rotation.random(random_state=len(rows)).as_matrix()
+        start = time.perf_counter()
+        scan = load_scan(((mesh.vertices @ rotation.T) * 1000.0, mesh.faces))
+        cloud = scanrig.interior_cloud(scan)
+        seconds = time.perf_counter() - start
+        upright = cloud.centers @ rotation
+        winding = igl.fast_winding_number(np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64), upright)
+        rows.append({"name": folder.name, "faces": len(mesh.faces), "kept": len(scan.faces),
+                     "watertight": bool(mesh.is_watertight), "seconds": seconds, "centres": len(cloud),
+                     "inside_pct": 100 * float(np.mean(winding > 0.5))})
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5)
@@ -117,7 +139,8 @@ def main():
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
-        print(json.dumps(run_size(args.child, args.runs) if args.child >= 0 else point_clouds()))
+        work = {-1: point_clouds, -2: realval}.get(args.child, lambda: run_size(args.child, args.runs))
+        print(json.dumps(work()))
         return
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"python {platform.python_version()}, body: {BODY.name}")
@@ -128,6 +151,10 @@ def main():
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     out = subprocess.run([sys.executable, __file__, "--child", "-1"], capture_output=True, text=True, check=True)
     cloud_rows = json.loads(out.stdout.strip().splitlines()[-1])
+    real_rows = []
+    if REALVAL.is_dir():
+        out = subprocess.run([sys.executable, __file__, "--child", "-2"], capture_output=True, text=True, check=True)
+        real_rows = json.loads(out.stdout.strip().splitlines()[-1])
     print(f"\n| faces | median of {args.runs} (s) | peak RSS (MB) | centres | deterministic |")
     print("|---:|---:|---:|---:|:---:|")
     for r in rows:
@@ -157,6 +184,16 @@ def main():
     for r in cloud_rows:
         print(f"| {'yes' if r['damaged'] else 'no'} | {'given' if r['normals'] else 'estimated'} | "
               f"{r['seconds']:.3f} | {r['centres']} | {r['inside_pct']:.2f} | {r['radius_err_p95_mm']:.2f} |")
+
+    if real_rows:
+        print("\nreal meshes (../shared/data/realval, each under a seeded SO(3) rotation, in mm; load + interior)")
+        print("| mesh | faces | kept by cleaning | watertight | time (s) | centres | inside the mesh % |")
+        print("|---|---:|---:|:---:|---:|---:|---:|")
+        for r in real_rows:
+            print(f"| {r['name']} | {r['faces']:,} | {r['kept']:,} | {'yes' if r['watertight'] else 'no'} | "
+                  f"{r['seconds']:.2f} | {r['centres']} | {r['inside_pct']:.1f} |")
+        print(f"| median | | | | {np.median([r['seconds'] for r in real_rows]):.2f} | "
+              f"{np.median([r['centres'] for r in real_rows]):.0f} | {min(r['inside_pct'] for r in real_rows):.1f} (min) |")
 
 
 if __name__ == "__main__":

@@ -49,7 +49,8 @@ def _model():
         import torch
 
         torch.set_num_threads(1)  # one sample per process; the processes are the parallelism
-        model = anny.Anny(rig="game_engine", topology="anny-noeyes-notongue")
+        # we skin ourselves (pose.py); "lbs" also keeps anny from starting NVIDIA warp
+        model = anny.Anny(rig="game_engine", topology="anny-noeyes-notongue", skinning_method="lbs")
     return model
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 from pathlib import Path
 
@@ -107,7 +108,7 @@ def synthesize(out, n: int, seed: int, *, workers: int = 2, scheduler: str | Non
         for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(name, "1")
         cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+                               dashboard_address=None, silence_logs=logging.ERROR)
     client = Client(scheduler or cluster)
     try:
         futures = client.map(write_sample, [args[0]] * len(pending), [seed] * len(pending), pending,
