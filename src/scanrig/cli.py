@@ -74,6 +74,19 @@ def _synth(args) -> int:
     return EXIT_INTERNAL if summary["failed"] else EXIT_OK
 
 
+def _train(args) -> int:
+    from .train import train_orient
+
+    if not (Path(args.data) / "manifest.json").exists():
+        print(f"scanrig: error: {args.data}: not a dataset from scanrig synth (no manifest.json)",
+              file=sys.stderr)
+        return EXIT_USAGE
+    metrics = train_orient(args.data, args.out, epochs_up=args.epochs_up,
+                           epochs_facing=args.epochs_facing, seed=args.seed, progress=not args.quiet)
+    print(f"{args.out}: validation {metrics}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="scanrig", description="Rig raw 3D human scans automatically.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -93,6 +106,16 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--motions", help="folder of BVH clips to pose from (default ../shared/data/motions)")
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
     synth.set_defaults(run=_synth)
+
+    train = sub.add_parser("train", help="train the models on a synthetic dataset")
+    train.add_argument("model", choices=["orient"])
+    train.add_argument("--data", required=True, help="a dataset folder from scanrig synth")
+    train.add_argument("--out", required=True, help="weights file (a checkpoint beside it resumes)")
+    train.add_argument("--epochs-up", type=int, default=60)
+    train.add_argument("--epochs-facing", type=int, default=30)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--quiet", action="store_true")
+    train.set_defaults(run=_train)
     return parser
 
 

@@ -1,0 +1,291 @@
+"""Orientation: the up axis and the facing direction of a body in any 3D rotation, and
+the canonical frame they define.
+
+Up: the cloud is put in its principal-axis frame (which removes most of the rotation)
+and a small point network (shared MLP, max pooling) regresses the up vector in that
+frame; training turns the clouds at random first, so it learns every case the axes
+leave open (T-poses, crouches, raised arms).
+
+Facing, as the paper: the up-aligned cloud is cut into K horizontal slices, each
+becomes a 64x64 binary image, a Vision Transformer predicts one facing vector per
+slice and an MLP merges the slice vectors into one.
+
+Canonical frame: up = +Y, facing = +Z, the character's left = +X, hips at the origin,
+metres. `CanonicalFrame` maps the input frame there and back exactly.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+WEIGHTS = Path(__file__).parent / "weights" / "orient.pt"
+
+
+# ---------------------------------------------------------------- the canonical frame
+
+@dataclasses.dataclass
+class Orientation:
+    """up, facing : (3,) unit vectors in the input frame (facing is orthogonal to up);
+    confidence : float in [0, 1]."""
+    up: np.ndarray
+    facing: np.ndarray
+    confidence: float = 1.0
+
+
+@dataclasses.dataclass
+class CanonicalFrame:
+    """The rigid map from an input frame to the canonical one (and back).
+
+    rotation : (3, 3) float, rows are the canonical axes (left, up, facing) in input axes
+    origin : (3,) float, the canonical origin (the hips), input frame, metres
+    scale : float, metres per input unit
+    """
+    rotation: np.ndarray
+    origin: np.ndarray
+    scale: float = 1.0
+
+    @classmethod
+    def from_orientation(cls, up, facing, origin, scale: float = 1.0) -> "CanonicalFrame":
+        """A frame from up and facing (facing is made orthogonal to up)."""
+        up = _unit(np.asarray(up, float))
+        facing = np.asarray(facing, float)
+        facing = _unit(facing - (facing @ up) * up)
+        left = np.cross(up, facing)
+        return cls(np.stack([left, up, facing]), np.asarray(origin, float), float(scale))
+
+    def to_canonical(self, points) -> np.ndarray:
+        """(n, 3) input-frame points (input units) -> canonical metres."""
+        return (np.asarray(points, float) * self.scale - self.origin) @ self.rotation.T
+
+    def to_input(self, points) -> np.ndarray:
+        """(n, 3) canonical metres -> input-frame points in input units."""
+        return (np.asarray(points, float) @ self.rotation + self.origin) / self.scale
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """(4, 4): homogeneous input -> canonical."""
+        m = np.eye(4)
+        m[:3, :3] = self.rotation * self.scale
+        m[:3, 3] = -self.rotation @ self.origin
+        return m
+
+
+def _unit(v):
+    return v / max(np.linalg.norm(v), 1e-12)
+
+
+# ---------------------------------------------------------------- inputs of the networks
+
+def principal_frame(points, weights=None) -> np.ndarray:
+    """(3, 3) rotation whose rows are the cloud's principal axes, largest spread first,
+    each signed so that the third moment along it is positive (right-handed)."""
+    w = np.ones(len(points)) if weights is None else np.asarray(weights, float)
+    centred = points - (w @ points) / w.sum()
+    cov = (centred * w[:, None]).T @ centred / w.sum()
+    _, vectors = np.linalg.eigh(cov)
+    axes = vectors[:, ::-1].T.copy()
+    skew = np.einsum("ij,nj->ni", axes, centred) ** 3
+    axes *= np.where(w @ skew >= 0, 1.0, -1.0)[:, None]
+    if np.linalg.det(axes) < 0:
+        axes[2] *= -1
+    return axes
+
+
+def up_input(centers, radii, n_points: int, rng=None):
+    """The up network's input: (n_points, 4) float32 (x, y, z, r in the principal
+    frame, centred, divided by the cloud's RMS size) and that frame (3, 3)."""
+    weights = radii ** 3  # volume: the trunk outweighs the limbs, as the mass does
+    axes = principal_frame(centers, weights)
+    centred = centers - (weights @ centers) / weights.sum()
+    size = np.sqrt((weights @ (centred ** 2).sum(1)) / weights.sum())
+    index = _choose(len(centers), n_points, rng)
+    local = centred[index] @ axes.T / size
+    return np.column_stack([local, radii[index] / size]).astype(np.float32), axes
+
+
+def _choose(n, k, rng):
+    if rng is None:  # inference: a fixed, even subset
+        return np.linspace(0, n - 1, k).astype(np.int64) if n >= k else np.arange(k) % n
+    return rng.choice(n, k, replace=n < k)
+
+
+def align_up(up) -> np.ndarray:
+    """(3, 3): the smallest rotation taking `up` to +Y."""
+    up = _unit(np.asarray(up, float))
+    y = np.array([0.0, 1.0, 0.0])
+    axis = np.cross(up, y)
+    s, c = np.linalg.norm(axis), float(up @ y)
+    if s < 1e-9:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = axis / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * K + (1 - c) * K @ K
+
+
+def slice_images(centers, radii, up, slices: int, size: int) -> np.ndarray:
+    """(slices, size, size) float32 binary images of horizontal slices of the cloud.
+
+    The cloud is turned so that `up` is +Y; slice k holds the spheres whose centre
+    lies in the k-th of `slices` equal bands of height, drawn as discs on the X-Z
+    plane (image rows: Z, columns: X), in a square window that fits the whole body.
+    """
+    points = centers @ align_up(up).T
+    height = points[:, 1]
+    low, high = np.percentile(height, [1, 99])
+    band = np.clip(((height - low) / max(high - low, 1e-6) * slices).astype(int), 0, slices - 1)
+    # centred on the mean, so that turning the cloud about up turns the image about its centre
+    flat = points[:, [0, 2]] - points[:, [0, 2]].mean(axis=0)
+    half = np.max(np.linalg.norm(flat, axis=1) + radii) * 1.02
+    per_pixel = size / (2 * half)
+    centre = (flat + half) * per_pixel - 0.5           # pixel coordinates (col = x, row = z)
+    reach = np.maximum(radii * per_pixel, 0.5)          # disc radius in pixels
+    r = int(np.ceil(reach.max()))
+    offsets = np.stack(np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)), -1).reshape(-1, 2)
+    # stamp every disc at once: each centre's nearest pixel plus every offset that fits
+    pixel = np.rint(centre)[:, None, :] + offsets[None]
+    inside = ((pixel - centre[:, None, :]) ** 2).sum(-1) <= reach[:, None] ** 2
+    inside &= ((pixel >= 0) & (pixel < size)).all(-1)
+    which, _ = np.nonzero(inside)
+    col, row = pixel[inside].astype(np.int64).T
+    images = np.zeros((slices, size, size), np.float32)
+    images[band[which], row, col] = 1.0
+    return images
+
+
+def yaw_of(direction, up) -> np.ndarray:
+    """(2,) float: a direction in the up-aligned frame's X-Z plane, as (x, z), unit."""
+    d = align_up(up) @ np.asarray(direction, float)
+    return _unit(np.array([d[0], d[2]]))
+
+
+# ---------------------------------------------------------------- the networks
+
+@dataclasses.dataclass
+class OrientConfig:
+    """Hyper-parameters, saved with the weights."""
+    up_points: int = 1024
+    slices: int = 8
+    image: int = 64
+    patch: int = 8
+    dim: int = 64
+    depth: int = 3
+    heads: int = 4
+    mlp_dim: int = 128
+
+
+def _torch():
+    import torch
+    return torch
+
+
+def build_models(config: OrientConfig):
+    """(UpNet, FacingViT) for a config."""
+    torch = _torch()
+    nn = torch.nn
+
+    class UpNet(nn.Module):
+        """PointNet: a shared MLP per point, max pooling, an MLP to the up vector."""
+
+        def __init__(self):
+            super().__init__()
+            widths = [4, 64, 128, 256]
+            layers = []
+            for a, b in zip(widths[:-1], widths[1:]):
+                layers += [nn.Conv1d(a, b, 1), nn.BatchNorm1d(b), nn.ReLU()]
+            self.points = nn.Sequential(*layers)
+            self.head = nn.Sequential(nn.Linear(256, 128), nn.BatchNorm1d(128), nn.ReLU(), nn.Linear(128, 3))
+
+        def forward(self, x):                       # x: (b, n, 4)
+            features = self.points(x.transpose(1, 2))  # (b, 256, n)
+            return self.head(features.max(dim=2).values)  # (b, 3), in the principal frame
+
+    class FacingViT(nn.Module):
+        """Per slice: patches -> tokens -> Transformer -> a facing vector (x, z);
+        an MLP merges the slice vectors into one."""
+
+        def __init__(self):
+            super().__init__()
+            c = config
+            tokens = (c.image // c.patch) ** 2
+            self.embed = nn.Linear(c.patch * c.patch, c.dim)
+            self.cls = nn.Parameter(torch.zeros(1, 1, c.dim))
+            self.position = nn.Parameter(torch.randn(1, tokens + 1, c.dim) * 0.02)
+            self.slice_position = nn.Parameter(torch.randn(1, c.slices, c.dim) * 0.02)
+            layer = nn.TransformerEncoderLayer(c.dim, c.heads, c.mlp_dim, dropout=0.0,
+                                               batch_first=True, norm_first=True)
+            self.encoder = nn.TransformerEncoder(layer, c.depth, enable_nested_tensor=False)
+            self.norm = nn.LayerNorm(c.dim)
+            self.slice_head = nn.Linear(c.dim, 2)
+            self.merge = nn.Sequential(nn.Linear(c.slices * (2 + c.dim), 128), nn.ReLU(), nn.Linear(128, 2))
+
+        def forward(self, images):                  # images: (b, k, h, w)
+            c = config
+            b, k, h, w = images.shape
+            p = c.patch
+            # (b k) (h/p w/p) (p p): non-overlapping patches as tokens
+            patches = images.reshape(b * k, h // p, p, w // p, p).permute(0, 1, 3, 2, 4)
+            tokens = self.embed(patches.reshape(b * k, -1, p * p))
+            tokens = torch.cat([self.cls.expand(b * k, -1, -1), tokens], dim=1) + self.position
+            encoded = self.norm(self.encoder(tokens)[:, 0]).reshape(b, k, c.dim)
+            encoded = encoded + self.slice_position
+            per_slice = self.slice_head(encoded)    # (b, k, 2)
+            merged = self.merge(torch.cat([per_slice, encoded], dim=2).reshape(b, -1))
+            return merged, per_slice
+
+    return UpNet(), FacingViT()
+
+
+# ---------------------------------------------------------------- inference
+
+class OrientationModel:
+    """The trained networks, loaded once."""
+
+    def __init__(self, path=WEIGHTS):
+        torch = _torch()
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        self.config = OrientConfig(**state["config"])
+        self.up_net, self.facing_net = build_models(self.config)
+        self.up_net.load_state_dict(state["up"])
+        self.facing_net.load_state_dict(state["facing"])
+        self.up_net.eval()
+        self.facing_net.eval()
+
+    def predict_up(self, centers, radii) -> np.ndarray:
+        torch = _torch()
+        x, axes = up_input(centers, radii, self.config.up_points)
+        with torch.no_grad():
+            local = self.up_net(torch.from_numpy(x)[None])[0].numpy()
+        return _unit(local @ axes)
+
+    def predict_facing(self, centers, radii, up):
+        """(facing (3,) unit, orthogonal to up; confidence in [0, 1])."""
+        torch = _torch()
+        images = slice_images(centers, radii, up, self.config.slices, self.config.image)
+        with torch.no_grad():
+            merged, per_slice = self.facing_net(torch.from_numpy(images)[None])
+        xz = _unit(merged[0].numpy())
+        slices = per_slice[0].numpy()
+        slices /= np.maximum(np.linalg.norm(slices, axis=1, keepdims=True), 1e-9)
+        confidence = float(np.clip(np.linalg.norm(slices.mean(axis=0)), 0, 1))
+        facing = align_up(up).T @ np.array([xz[0], 0.0, xz[1]])
+        return _unit(facing), confidence
+
+
+_MODEL = None
+
+
+def estimate_orientation(cloud, *, up=None, model: OrientationModel | None = None) -> Orientation:
+    """Up and facing of an interior cloud, in the cloud's frame.
+
+    cloud : InteriorCloud; up : (3,) known up vector (the `--up` option), or None
+    """
+    global _MODEL
+    if model is None:
+        if _MODEL is None:
+            _MODEL = OrientationModel()
+        model = _MODEL
+    up = model.predict_up(cloud.centers, cloud.radii) if up is None else _unit(np.asarray(up, float))
+    facing, confidence = model.predict_facing(cloud.centers, cloud.radii, up)
+    return Orientation(up=up, facing=facing, confidence=confidence)

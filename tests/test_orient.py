@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+
+from scanrig.orient import (CanonicalFrame, OrientConfig, align_up, build_models, principal_frame,
+                            slice_images, up_input, yaw_of)
+
+from conftest import random_rotation
+
+
+def test_canonical_frame_round_trip_is_exact():
+    rotation = random_rotation(3)
+    frame = CanonicalFrame.from_orientation(up=rotation[:, 1], facing=rotation[:, 2] + 0.1 * rotation[:, 1],
+                                            origin=[0.3, -1.0, 2.0], scale=0.001)
+    points = np.random.default_rng(0).normal(size=(50, 3)) * 1000
+    canonical = frame.to_canonical(points)
+    assert np.allclose(frame.to_input(canonical), points, atol=1e-9)
+    homogeneous = np.column_stack([points, np.ones(50)]) @ frame.matrix.T
+    assert np.allclose(homogeneous[:, :3], canonical)
+    # the canonical axes: up -> +Y, facing (made orthogonal) -> +Z, left = up x facing -> +X
+    assert np.allclose(frame.rotation @ rotation[:, 1], [0, 1, 0])
+    assert np.allclose(frame.rotation @ rotation[:, 2], [0, 0, 1])
+    assert np.allclose(np.linalg.det(frame.rotation), 1)
+
+
+def test_align_up():
+    for seed in range(5):
+        up = random_rotation(seed)[:, 0]
+        assert np.allclose(align_up(up) @ up, [0, 1, 0])
+    assert np.allclose(align_up([0, -1, 0]) @ [0, -1, 0], [0, 1, 0])
+
+
+def test_up_input_turns_with_the_cloud(body):
+    from scanrig import interior_cloud, load_scan
+
+    cloud = interior_cloud(load_scan(body))
+    x, axes = up_input(cloud.centers, cloud.radii, 256)
+    rotation = random_rotation(7)
+    x2, axes2 = up_input(cloud.centers @ rotation.T, cloud.radii, 256)
+    assert np.allclose(x, x2, atol=1e-6)          # the network sees the same input...
+    assert np.allclose(axes2, axes @ rotation.T)  # ...and its answer turns with the cloud
+
+
+def test_slices_turn_with_yaw(body):
+    from scanrig import interior_cloud, load_scan
+
+    cloud = interior_cloud(load_scan(body))
+    up = np.array([0.0, 1.0, 0.0])
+    images = slice_images(cloud.centers, cloud.radii, up, 8, 64)
+    assert images.shape == (8, 64, 64) and 0.01 < images.mean() < 0.3
+    # a quarter turn about up: (x, z) -> (z, -x), the image turns with it
+    turn = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]])
+    turned = slice_images(cloud.centers @ turn.T, cloud.radii, up, 8, 64)
+    overlap = (np.rot90(images, k=1, axes=(1, 2)) * turned).sum() / turned.sum()
+    assert overlap > 0.8 or (np.rot90(images, k=-1, axes=(1, 2)) * turned).sum() / turned.sum() > 0.8
+    assert np.allclose(yaw_of([0, 0, 1], up), [0, 1])
+
+
+def test_network_shapes():
+    torch = pytest.importorskip("torch")
+    config = OrientConfig()
+    up_net, facing_net = build_models(config)
+    assert up_net(torch.zeros(2, config.up_points, 4)).shape == (2, 3)
+    merged, per_slice = facing_net(torch.zeros(2, config.slices, config.image, config.image))
+    assert merged.shape == (2, 2) and per_slice.shape == (2, config.slices, 2)
