@@ -165,12 +165,12 @@ def yaw_of(direction, up) -> np.ndarray:
 @dataclasses.dataclass
 class OrientConfig:
     """Hyper-parameters, saved with the weights."""
-    up_points: int = 1024
+    up_points: int = 512
     slices: int = 8
     image: int = 64
     patch: int = 8
     dim: int = 64
-    depth: int = 3
+    depth: int = 2
     heads: int = 4
     mlp_dim: int = 128
 

@@ -42,7 +42,7 @@ def _perturb(up, rng, degrees):
     return up * np.cos(angle) + np.cross(axis, up) * np.sin(angle) + axis * (axis @ up) * (1 - np.cos(angle))
 
 
-def train_orient(data, out, *, epochs_up: int = 60, epochs_facing: int = 30, seed: int = 0,
+def train_orient(data, out, *, epochs_up: int = 100, epochs_facing: int = 60, seed: int = 0,
                  batch: int = 32, progress: bool = True) -> dict:
     """Train the up network and the facing ViT on a synthetic dataset; write `out`.
 
@@ -61,9 +61,9 @@ def train_orient(data, out, *, epochs_up: int = 60, epochs_facing: int = 30, see
     out = Path(out)
     checkpoint = out.with_suffix(".ckpt")
     optim_up = torch.optim.Adam(up_net.parameters(), lr=1e-3)
-    optim_facing = torch.optim.Adam(facing_net.parameters(), lr=1e-3)
-    sched_up = torch.optim.lr_scheduler.StepLR(optim_up, step_size=10, gamma=0.7)
-    sched_facing = torch.optim.lr_scheduler.StepLR(optim_facing, step_size=10, gamma=0.7)
+    optim_facing = torch.optim.Adam(facing_net.parameters(), lr=5e-4)
+    sched_up = torch.optim.lr_scheduler.StepLR(optim_up, step_size=20, gamma=0.6)
+    sched_facing = torch.optim.lr_scheduler.StepLR(optim_facing, step_size=15, gamma=0.6)
     state = {"epoch_up": 0, "epoch_facing": 0, "wall_s": 0.0}
     if checkpoint.exists():  # resume
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
@@ -119,7 +119,7 @@ def train_orient(data, out, *, epochs_up: int = 60, epochs_facing: int = 30, see
     while state["epoch_facing"] < epochs_facing:
         start = time.perf_counter()
         facing_net.train()
-        for chunk in np.array_split(rng.permutation(len(train)), max(1, len(train) // batch)):
+        for chunk in np.array_split(rng.permutation(len(train)), max(1, len(train) // (batch // 2))):
             angle = torch.from_numpy(rng.uniform(0, 2 * np.pi, len(chunk)).astype(np.float32))
             turned, target = _turn(torch.from_numpy(images[chunk]), torch.from_numpy(yaws[chunk]), angle)
             merged, per_slice = facing_net(turned)
@@ -139,9 +139,9 @@ def train_orient(data, out, *, epochs_up: int = 60, epochs_facing: int = 30, see
     metrics = evaluate_orient(up_net, facing_net, config, val, seed=seed)
     torch.save({"config": dataclasses.asdict(config), "up": up_net.state_dict(),
                 "facing": facing_net.state_dict(),
-                "meta": {"data": str(data), "train": len(train), "val": len(val), "seed": seed,
+                "meta": {"data": str(data), "train": len(train), "val_n": len(val), "seed": seed,
                          "epochs_up": epochs_up, "epochs_facing": epochs_facing,
-                         "wall_s": round(state["wall_s"], 1), "val": metrics}}, out)
+                         "wall_s": round(state["wall_s"], 1), "val_metrics": metrics}}, out)
     return metrics
 
 
