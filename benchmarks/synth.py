@@ -90,7 +90,7 @@ def main():
     wall = time.perf_counter() - start
     stamps = sorted(sample_path(out, i).stat().st_mtime for i in range(args.n) if sample_path(out, i).exists())
     steady = (len(stamps) - args.workers) / max(stamps[-1] - stamps[args.workers - 1], 1e-9)
-    print(f"\n| samples | made | failed | wall (s) | overall samples/s | steady samples/s |")
+    print("\n| samples | made | failed | wall (s) | overall samples/s | steady samples/s |")
     print("|---:|---:|---:|---:|---:|---:|")
     print(f"| {args.n} | {summary['made']} | {len(summary['failed'])} | {wall:.1f} | "
           f"{summary['made'] / wall:.2f} | {steady:.2f} |")

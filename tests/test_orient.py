@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
 
-from scanrig.orient import (CanonicalFrame, OrientConfig, align_up, build_models, principal_frame,
-                            slice_images, up_input, yaw_of)
+from scanrig.orient import (CanonicalFrame, OrientConfig, align_up, build_models, slice_images, up_input, yaw_of)
 
 from conftest import random_rotation
 

@@ -8,7 +8,7 @@ import trimesh
 
 pytest.importorskip("anny")
 
-from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, N_JOINTS, PARENTS, part_labels  # noqa: E402
+from scanrig.skeleton import JOINT_INDEX, N_JOINTS, PARENTS, part_labels  # noqa: E402
 from scanrig.synth import damage  # noqa: E402
 from scanrig.synth.body import rest_body, sample_phenotype  # noqa: E402
 from scanrig.synth.dataset import DatasetError, load_sample, sample_path, synthesize  # noqa: E402
