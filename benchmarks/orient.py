@@ -27,7 +27,8 @@ from scanrig import interior_cloud, load_scan  # noqa: E402
 from scanrig.metrics import angle_deg  # noqa: E402
 from scanrig.orient import WEIGHTS, OrientationModel, estimate_orientation  # noqa: E402
 from scanrig.skeleton import JOINT_NAMES  # noqa: E402
-from scanrig.train import _random_rotation, load_clouds  # noqa: E402
+from scanrig.geometry import random_rotation  # noqa: E402
+from scanrig.train import load_clouds  # noqa: E402
 
 REALVAL = ROOT.parent / "shared" / "data" / "realval"
 
@@ -47,7 +48,7 @@ def synthetic(model, data, rotations, seed):
     up_err, facing_err, seconds = [], [], []
     for centers, radii, up, facing in load_clouds(data, "test"):
         for _ in range(rotations):
-            rotation = _random_rotation(rng)
+            rotation = random_rotation(rng)
             cloud = type("Cloud", (), {"centers": centers @ rotation.T, "radii": radii})
             start = time.perf_counter()
             o = estimate_orientation(cloud, model=model)
@@ -68,7 +69,7 @@ def realval(model, rotations, seed):
         for r in range(rotations):
             rng = np.random.default_rng([seed, k, r])
             v, f, _, _ = damage_scan(np.asarray(mesh.vertices, float), np.asarray(mesh.faces), joints, rng)
-            rotation = _random_rotation(rng)
+            rotation = random_rotation(rng)
             scan = load_scan(((v @ rotation.T) * 1000.0, f))
             o = estimate_orientation(interior_cloud(scan), model=model)
             up_err.append(angle_deg(o.up, rotation[:, 1]))

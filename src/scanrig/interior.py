@@ -33,7 +33,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 from scipy.spatial import cKDTree
 
-from .io import Scan
+from .io import Scan, triangle_areas
 
 MAX_WINDING_FACES = 60_000   # larger meshes are grid-clustered for the inside test...
 WINDING_SPACING = 0.007       # ...on a 7 mm grid (about 60k faces for an adult)
@@ -259,10 +259,7 @@ def _face_samples(vertices, faces, spacing, return_faces=False, vertices_cover=F
         return (np.zeros((0, 3)), np.zeros(0, np.int64)) if return_faces else np.zeros((0, 3))
     v0, v1, v2 = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
     e1, e2 = v1 - v0, v2 - v0
-    doubled = np.sqrt((e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]) ** 2
-                      + (e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]) ** 2
-                      + (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) ** 2)
-    expected = 0.5 * doubled / spacing ** 2
+    expected = triangle_areas(e1, e2) / spacing ** 2
     longest = np.sqrt(np.maximum.reduce([(e1 ** 2).sum(1), (e2 ** 2).sum(1), ((v2 - v1) ** 2).sum(1)]))
     # slivers (hole caps are fans of them) get cut finer so their long side has no gaps
     level = np.maximum(np.rint(np.sqrt(expected)), np.rint(longest / (2 * spacing))).astype(np.int64)

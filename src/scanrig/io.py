@@ -275,7 +275,14 @@ def _weld(vertices, faces):
 def _face_areas(vertices, faces):
     """(m,) float: triangle areas."""
     v0 = vertices[faces[:, 0]]
-    e1, e2 = vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0
+    return triangle_areas(vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0)
+
+
+def triangle_areas(e1, e2):
+    """(m,) float: areas of the triangles spanned by edge vectors e1, e2 (m, 3).
+
+    The cross product written out: np.cross on (m, 3) arrays is several times slower.
+    """
     return 0.5 * np.sqrt((e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]) ** 2
                          + (e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]) ** 2
                          + (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) ** 2)

@@ -20,6 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .geometry import Y, rotation_between
+from .geometry import unit as _unit
+
 WEIGHTS = Path(__file__).parent / "weights" / "orient.pt"
 
 
@@ -72,8 +75,6 @@ class CanonicalFrame:
         return m
 
 
-def _unit(v):
-    return v / max(np.linalg.norm(v), 1e-12)
 
 
 # ---------------------------------------------------------------- inputs of the networks
@@ -113,15 +114,7 @@ def _choose(n, k, rng):
 
 def align_up(up) -> np.ndarray:
     """(3, 3): the smallest rotation taking `up` to +Y."""
-    up = _unit(np.asarray(up, float))
-    y = np.array([0.0, 1.0, 0.0])
-    axis = np.cross(up, y)
-    s, c = np.linalg.norm(axis), float(up @ y)
-    if s < 1e-9:
-        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-    k = axis / s
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + s * K + (1 - c) * K @ K
+    return rotation_between(up, Y)
 
 
 def slice_images(centers, radii, up, slices: int, size: int) -> np.ndarray:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .geometry import random_rotation, rotate
 from .orient import OrientConfig, build_models, slice_images, up_input, yaw_of
 from .synth.dataset import load_sample, split_of
 
@@ -23,23 +24,16 @@ def load_clouds(folder, split: str) -> list:
     for path in sorted((Path(folder) / "samples").glob("*.npz")):
         if split_of(int(path.stem)) != split:
             continue
-        s = load_sample(path)
+        s = load_sample(path, ("interior_centers_m", "interior_radii_m", "up", "facing"))
         out.append((s["interior_centers_m"].astype(np.float64), s["interior_radii_m"].astype(np.float64),
                     s["up"].astype(np.float64), s["facing"].astype(np.float64)))
     return out
 
 
-def _random_rotation(rng):
-    from scipy.spatial.transform import Rotation
-    return Rotation.random(random_state=int(rng.integers(2 ** 31))).as_matrix()
-
-
 def _perturb(up, rng, degrees):
     """up turned by a random angle of about `degrees` (the up network's error)."""
     axis = np.cross(up, rng.normal(size=3))
-    axis /= np.linalg.norm(axis)
-    angle = np.radians(abs(rng.normal(0, degrees)))
-    return up * np.cos(angle) + np.cross(axis, up) * np.sin(angle) + axis * (axis @ up) * (1 - np.cos(angle))
+    return rotate(up, axis, np.radians(abs(rng.normal(0, degrees))))
 
 
 def train_orient(data, out, *, epochs_up: int = 100, epochs_facing: int = 60, seed: int = 0,
@@ -83,58 +77,56 @@ def train_orient(data, out, *, epochs_up: int = 100, epochs_facing: int = 60, se
                     "sched_up": sched_up.state_dict(), "sched_facing": sched_facing.state_dict(),
                     "state": state}, checkpoint)
 
+    def run_stage(name, net, optimizer, scheduler, epochs, batch_size, batch_loss):
+        """Train one network for its epochs (from where a checkpoint left off); each
+        epoch goes through the training scans in random batches of `batch_size`."""
+        counter = f"epoch_{name}"
+        bar = tqdm(total=epochs, initial=state[counter], desc=name, disable=not progress)
+        while state[counter] < epochs:
+            start = time.perf_counter()
+            net.train()
+            for chunk in np.array_split(rng.permutation(len(train)), max(1, len(train) // batch_size)):
+                loss = batch_loss(chunk)
+                optimizer.zero_grad()
+                loss.backward()
+                optimizer.step()
+            scheduler.step()
+            state[counter] += 1
+            state["wall_s"] += time.perf_counter() - start
+            save_checkpoint()
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+        bar.close()
+
     # ---- up: every sample under a fresh random rotation, every epoch
-    bar = tqdm(total=epochs_up, initial=state["epoch_up"], desc="up", disable=not progress)
-    while state["epoch_up"] < epochs_up:
-        start = time.perf_counter()
-        up_net.train()
-        for chunk in np.array_split(rng.permutation(len(train)), max(1, len(train) // batch)):
-            xs, targets = [], []
-            for i in chunk:
-                centers, radii, up, _ = train[i]
-                rotation = _random_rotation(rng)
-                x, axes = up_input(centers @ rotation.T, radii, config.up_points, rng)
-                xs.append(x)
-                targets.append(axes @ (rotation @ up))
-            prediction = up_net(torch.from_numpy(np.stack(xs)))
-            target = torch.from_numpy(np.stack(targets).astype(np.float32))
-            loss = (1 - torch.nn.functional.cosine_similarity(prediction, target)).mean()
-            optim_up.zero_grad()
-            loss.backward()
-            optim_up.step()
-        sched_up.step()
-        state["epoch_up"] += 1
-        state["wall_s"] += time.perf_counter() - start
-        save_checkpoint()
-        bar.update(1)
-        bar.set_postfix(loss=f"{loss.item():.4f}")
-    bar.close()
+    def up_loss(chunk):
+        xs, targets = [], []
+        for i in chunk:
+            centers, radii, up, _ = train[i]
+            rotation = random_rotation(rng)
+            x, axes = up_input(centers @ rotation.T, radii, config.up_points, rng)
+            xs.append(x)
+            targets.append(axes @ (rotation @ up))
+        prediction = up_net(torch.from_numpy(np.stack(xs)))
+        target = torch.from_numpy(np.stack(targets).astype(np.float32))
+        return (1 - torch.nn.functional.cosine_similarity(prediction, target)).mean()
+
+    run_stage("up", up_net, optim_up, sched_up, epochs_up, batch, up_loss)
 
     # ---- facing: slice images from the true up (turned by a few degrees, as the up
     # network errs), precomputed once; every batch turns them by a random yaw
     images = np.stack([slice_images(c, r, _perturb(u, rng, 2.0), config.slices, config.image)
                        for c, r, u, _ in train])
     yaws = np.stack([yaw_of(f, u) for _, _, u, f in train]).astype(np.float32)
-    bar = tqdm(total=epochs_facing, initial=state["epoch_facing"], desc="facing", disable=not progress)
-    while state["epoch_facing"] < epochs_facing:
-        start = time.perf_counter()
-        facing_net.train()
-        for chunk in np.array_split(rng.permutation(len(train)), max(1, len(train) // (batch // 2))):
-            angle = torch.from_numpy(rng.uniform(0, 2 * np.pi, len(chunk)).astype(np.float32))
-            turned, target = _turn(torch.from_numpy(images[chunk]), torch.from_numpy(yaws[chunk]), angle)
-            merged, per_slice = facing_net(turned)
-            unit = merged / merged.norm(dim=1, keepdim=True).clamp_min(1e-6)
-            loss = ((unit - target) ** 2).sum(1).mean() + 0.2 * ((per_slice - target[:, None]) ** 2).sum(2).mean()
-            optim_facing.zero_grad()
-            loss.backward()
-            optim_facing.step()
-        sched_facing.step()
-        state["epoch_facing"] += 1
-        state["wall_s"] += time.perf_counter() - start
-        save_checkpoint()
-        bar.update(1)
-        bar.set_postfix(loss=f"{loss.item():.4f}")
-    bar.close()
+
+    def facing_loss(chunk):
+        angle = torch.from_numpy(rng.uniform(0, 2 * np.pi, len(chunk)).astype(np.float32))
+        turned, target = _turn(torch.from_numpy(images[chunk]), torch.from_numpy(yaws[chunk]), angle)
+        merged, per_slice = facing_net(turned)
+        unit = merged / merged.norm(dim=1, keepdim=True).clamp_min(1e-6)
+        return ((unit - target) ** 2).sum(1).mean() + 0.2 * ((per_slice - target[:, None]) ** 2).sum(2).mean()
+
+    run_stage("facing", facing_net, optim_facing, sched_facing, epochs_facing, batch // 2, facing_loss)
 
     metrics = evaluate_orient(up_net, facing_net, config, val, seed=seed)
     torch.save({"config": dataclasses.asdict(config), "up": up_net.state_dict(),
@@ -171,7 +163,7 @@ def evaluate_orient(up_net, facing_net, config, clouds, *, seed: int = 0, rotati
     up_errors, facing_errors = [], []
     for centers, radii, up, facing in clouds:
         for _ in range(rotations):
-            rotation = _random_rotation(rng)
+            rotation = random_rotation(rng)
             c = centers @ rotation.T
             predicted_up = model.predict_up(c, radii)
             predicted_facing, _ = model.predict_facing(c, radii, predicted_up)

@@ -139,10 +139,13 @@ def _progress(total, enabled):
     return tqdm(total=total, unit="sample", disable=not enabled, dynamic_ncols=True)
 
 
-def load_sample(path) -> dict:
-    """A sample's arrays (meta decoded to a dict)."""
+def load_sample(path, keys=None) -> dict:
+    """A sample's arrays (meta decoded to a dict); only `keys` if given, since each
+    array is decompressed when read."""
     with np.load(path, allow_pickle=False) as data:
-        sample = {k: data[k] for k in data.files}
-    sample["meta"] = json.loads(str(sample["meta"]))
-    sample["units"] = str(sample["units"])
+        sample = {k: data[k] for k in (data.files if keys is None else keys)}
+    if "meta" in sample:
+        sample["meta"] = json.loads(str(sample["meta"]))
+    if "units" in sample:
+        sample["units"] = str(sample["units"])
     return sample

@@ -14,6 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geometry import orthogonal as _orthogonal
+from ..geometry import rotate as _rotate
+from ..geometry import rotation_between as _align
+from ..geometry import unit as _unit
 from ..skeleton import JOINT_INDEX
 from .body import JOINT_BONES, RestBody
 
@@ -227,41 +231,7 @@ def limbs_collide(body: RestBody, joints: np.ndarray) -> bool:
     return shins < 0.35 * hip_width
 
 
-# ---------------------------------------------------------------- small vector helpers
-
-def _unit(v):
-    return v / max(np.linalg.norm(v), 1e-12)
-
-
-def _orthogonal(v, axis, fallback):
-    w = v - (v @ axis) * axis
-    if np.linalg.norm(w) < 1e-6:
-        w = fallback - (fallback @ axis) * axis
-    return _unit(w)
-
-
-def _rotate(v, axis, angle):
-    """v turned by `angle` (radians) about the unit `axis` (Rodrigues)."""
-    axis = _unit(axis)
-    return (v * np.cos(angle) + np.cross(axis, v) * np.sin(angle)
-            + axis * (axis @ v) * (1 - np.cos(angle)))
-
-
-def _align(a, b):
-    """(3, 3): the smallest rotation taking the direction of a to that of b."""
-    a, b = _unit(a), _unit(b)
-    axis = np.cross(a, b)
-    s, c = np.linalg.norm(axis), float(a @ b)
-    if s < 1e-9:
-        if c > 0:
-            return np.eye(3)
-        axis = _orthogonal(np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 1.0, 0]), a, Y)
-        return 2 * np.outer(axis, axis) - np.eye(3)  # half turn
-    k = axis / s
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    angle = np.arctan2(s, c)
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
-
+# ---------------------------------------------------------------- skeleton distances
 
 def _segment_distance(p, a, b):
     t = np.clip((p - a) @ (b - a) / max((b - a) @ (b - a), 1e-12), 0, 1)

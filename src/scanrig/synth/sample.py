@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from ..geometry import random_rotation
 from ..interior import interior_cloud
 from ..io import load_scan
 from ..skeleton import part_labels
@@ -117,7 +118,7 @@ def _placement_rotation(rng, yaw_only_share):
     if rng.random() < yaw_only_share:
         yaw = rng.uniform(0, 2 * np.pi)
         return Rotation.from_rotvec([0.0, yaw, 0.0]).as_matrix(), True
-    return Rotation.random(random_state=int(rng.integers(2 ** 31))).as_matrix(), False
+    return random_rotation(rng), False
 
 
 def _top_weights(weights, k):

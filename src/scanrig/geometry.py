@@ -1,0 +1,50 @@
+"""Small vector and rotation helpers shared by posing, orientation and training."""
+from __future__ import annotations
+
+import numpy as np
+
+Y = np.array([0.0, 1.0, 0.0])
+
+
+def unit(v) -> np.ndarray:
+    """v / |v| (a zero vector stays zero)."""
+    v = np.asarray(v, float)
+    return v / max(np.linalg.norm(v), 1e-12)
+
+
+def orthogonal(v, axis, fallback) -> np.ndarray:
+    """The unit part of v orthogonal to the unit `axis` (of `fallback` if v is parallel)."""
+    w = v - (v @ axis) * axis
+    if np.linalg.norm(w) < 1e-6:
+        w = fallback - (fallback @ axis) * axis
+    return unit(w)
+
+
+def rotate(v, axis, angle) -> np.ndarray:
+    """v turned by `angle` (radians) about `axis` (Rodrigues)."""
+    axis = unit(axis)
+    return (v * np.cos(angle) + np.cross(axis, v) * np.sin(angle)
+            + axis * (axis @ v) * (1 - np.cos(angle)))
+
+
+def rotation_between(a, b) -> np.ndarray:
+    """(3, 3): the smallest rotation taking the direction of a to that of b."""
+    a, b = unit(a), unit(b)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(a @ b)
+    if s < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        axis = orthogonal(np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 1.0, 0]), a, Y)
+        return 2 * np.outer(axis, axis) - np.eye(3)  # half turn
+    k = axis / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    angle = np.arctan2(s, c)
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """(3, 3): a uniform random rotation, drawn from a seeded generator."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.random(random_state=int(rng.integers(2 ** 31))).as_matrix()
