@@ -46,6 +46,73 @@ def _interior(args) -> int:
     return EXIT_USAGE if failed else EXIT_OK
 
 
+RIG_FORMATS = ("json",)
+
+
+def _rig(args) -> int:
+    from .pipeline import RigOptions, parse_up, rig
+
+    formats = [f.strip() for f in args.format.split(",") if f.strip()]
+    unknown = [f for f in formats if f not in RIG_FORMATS]
+    if unknown or not formats:
+        print(f"scanrig: error: --format {args.format}: choose from {', '.join(RIG_FORMATS)}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        parse_up(args.up)
+    except ScanError as error:
+        print(f"scanrig: error: --up {args.up}: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    options = RigOptions(units=args.units, up=args.up, orient=not args.no_orient)
+    failed = 0
+    for name in args.inputs:
+        path = Path(name)
+        try:
+            start = time.perf_counter()
+            result = rig(path, options)
+            out_dir = Path(args.out) if args.out else path.parent
+            out_dir.mkdir(parents=True, exist_ok=True)
+            written = [result.save(out_dir / f"{path.stem}.rig.{f}") for f in formats]
+            if args.preview:
+                written.append(result.save(out_dir / f"{path.stem}.rig.png"))
+            low = [n for n, c in zip(result.names, result.confidence) if c < 0.3]
+            print(f"{name}: 21 joints (units {result.units}"
+                  f"{', low confidence: ' + ' '.join(low) if low else ''}) -> "
+                  f"{', '.join(str(w) for w in written)} in {time.perf_counter() - start:.2f} s")
+        except ScanError as error:
+            print(f"scanrig: error: {name}: {error}", file=sys.stderr)
+            failed += 1
+        except OSError as error:
+            print(f"scanrig: error: {name}: cannot write output ({error.strerror})", file=sys.stderr)
+            failed += 1
+    return EXIT_USAGE if failed else EXIT_OK
+
+
+def _eval(args) -> int:
+    import json
+
+    from .eval import evaluate, load_cases, summarise, variants
+
+    if not Path(args.data).is_dir():
+        print(f"scanrig: error: {args.data}: no such dataset folder", file=sys.stderr)
+        return EXIT_USAGE
+    cases = load_cases(args.data, rotate_mode=args.rotate, damage=args.damage, repeats=args.repeats,
+                       seed=args.seed, limit=args.limit)
+    records = evaluate(cases, variants(args.ablations), progress=not args.quiet)
+    if not records["scanrig"]:
+        print(f"scanrig: error: {args.data}: no test cases found", file=sys.stderr)
+        return EXIT_USAGE
+    run = {"data": str(args.data), "rotate": args.rotate, "damage": args.damage,
+           "repeats": args.repeats, "seed": args.seed}
+    summaries = {name: summarise(r) for name, r in records.items()}
+    print(json.dumps({"run": run, **{name: {k: v for k, v in s.items() if not k.startswith("per_joint")}
+                                     for name, s in summaries.items()}}, indent=1))
+    if args.report:
+        from .report import write_report
+        write_report(args.report, records, summaries, run)
+        print(f"report -> {args.report}")
+    return EXIT_OK
+
+
 def _synth(args) -> int:
     import importlib.util
 
@@ -75,14 +142,18 @@ def _synth(args) -> int:
 
 
 def _train(args) -> int:
-    from .train import train_orient
+    from .train import train_orient, train_segment
 
     if not (Path(args.data) / "manifest.json").exists():
         print(f"scanrig: error: {args.data}: not a dataset from scanrig synth (no manifest.json)",
               file=sys.stderr)
         return EXIT_USAGE
-    metrics = train_orient(args.data, args.out, epochs_up=args.epochs_up,
-                           epochs_facing=args.epochs_facing, seed=args.seed, progress=not args.quiet)
+    if args.model == "orient":
+        metrics = train_orient(args.data, args.out, epochs_up=args.epochs_up,
+                               epochs_facing=args.epochs_facing, seed=args.seed, progress=not args.quiet)
+    else:
+        metrics = train_segment(args.data, args.out, epochs=args.epochs, seed=args.seed,
+                                progress=not args.quiet)
     print(f"{args.out}: validation {metrics}")
     return EXIT_OK
 
@@ -90,6 +161,30 @@ def _train(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="scanrig", description="Rig raw 3D human scans automatically.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    rig = sub.add_parser("rig", help="find the 21 joints of scans and write the rig")
+    rig.add_argument("inputs", nargs="+", metavar="INPUT", help="mesh or point cloud files")
+    rig.add_argument("--out", help="output folder (default: beside each input)")
+    rig.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
+    rig.add_argument("--up", default="auto", help="the up axis when known: auto, x, y, z, -x, -y, -z")
+    rig.add_argument("--no-orient", action="store_true",
+                     help="skip orientation: take the input's +Y as up and +Z as the front")
+    rig.add_argument("--format", default="json", help=f"outputs, comma-separated: {', '.join(RIG_FORMATS)}")
+    rig.add_argument("--preview", action="store_true", help="also write <stem>.rig.png (front and side)")
+    rig.set_defaults(run=_rig)
+
+    ev = sub.add_parser("eval", help="rig a dataset and score it (DESIGN.md section 5)")
+    ev.add_argument("--data", required=True, help="a scanrig synth folder or a realval-style folder")
+    ev.add_argument("--rotate", default="so3", choices=["none", "yaw", "so3"])
+    ev.add_argument("--damage", default="scan", choices=["none", "scan"])
+    ev.add_argument("--repeats", type=int, default=1, help="differently turned copies of each scan")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--limit", type=int, help="at most this many cases")
+    ev.add_argument("--report", help="write a Markdown report here (figures beside it)")
+    ev.add_argument("--ablations", action="store_true",
+                    help="also the paper's ablations and the template baseline, on the same clouds")
+    ev.add_argument("--quiet", action="store_true")
+    ev.set_defaults(run=_eval)
+
     interior = sub.add_parser("interior", help="write the interior point cloud of scans")
     interior.add_argument("inputs", nargs="+", metavar="INPUT", help="mesh or point cloud files")
     interior.add_argument("--out", help="output folder (default: beside each input)")
@@ -108,11 +203,12 @@ def build_parser() -> argparse.ArgumentParser:
     synth.set_defaults(run=_synth)
 
     train = sub.add_parser("train", help="train the models on a synthetic dataset")
-    train.add_argument("model", choices=["orient"])
+    train.add_argument("model", choices=["orient", "segment"])
     train.add_argument("--data", required=True, help="a dataset folder from scanrig synth")
     train.add_argument("--out", required=True, help="weights file (a checkpoint beside it resumes)")
-    train.add_argument("--epochs-up", type=int, default=100)
-    train.add_argument("--epochs-facing", type=int, default=60)
+    train.add_argument("--epochs-up", type=int, default=150)
+    train.add_argument("--epochs-facing", type=int, default=180)
+    train.add_argument("--epochs", type=int, default=30, help="segment: training epochs")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true")
     train.set_defaults(run=_train)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import random_rotation, rotate
-from .orient import OrientConfig, build_models, slice_images, up_input, yaw_of
+from .orient import OrientConfig, build_models, slice_images, turn_slices, up_input, yaw_of
 from .synth.dataset import load_sample, split_of
 
 
@@ -36,7 +36,7 @@ def _perturb(up, rng, degrees):
     return rotate(up, axis, np.radians(abs(rng.normal(0, degrees))))
 
 
-def train_orient(data, out, *, epochs_up: int = 100, epochs_facing: int = 60, seed: int = 0,
+def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, seed: int = 0,
                  batch: int = 32, progress: bool = True) -> dict:
     """Train the up network and the facing ViT on a synthetic dataset; write `out`.
 
@@ -56,8 +56,10 @@ def train_orient(data, out, *, epochs_up: int = 100, epochs_facing: int = 60, se
     checkpoint = out.with_suffix(".ckpt")
     optim_up = torch.optim.Adam(up_net.parameters(), lr=1e-3)
     optim_facing = torch.optim.Adam(facing_net.parameters(), lr=5e-4)
-    sched_up = torch.optim.lr_scheduler.StepLR(optim_up, step_size=20, gamma=0.6)
-    sched_facing = torch.optim.lr_scheduler.StepLR(optim_facing, step_size=15, gamma=0.6)
+    # cosine decay: the facing Transformer keeps improving long after a step schedule
+    # has frozen it (MODEL_CARD, run 2)
+    sched_up = torch.optim.lr_scheduler.CosineAnnealingLR(optim_up, T_max=epochs_up)
+    sched_facing = torch.optim.lr_scheduler.CosineAnnealingLR(optim_facing, T_max=epochs_facing)
     state = {"epoch_up": 0, "epoch_facing": 0, "wall_s": 0.0}
     if checkpoint.exists():  # resume
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
@@ -115,13 +117,13 @@ def train_orient(data, out, *, epochs_up: int = 100, epochs_facing: int = 60, se
 
     # ---- facing: slice images from the true up (turned by a few degrees, as the up
     # network errs), precomputed once; every batch turns them by a random yaw
-    images = np.stack([slice_images(c, r, _perturb(u, rng, 2.0), config.slices, config.image)
+    images = np.stack([slice_images(c, r, _perturb(u, rng, 4.0), config.slices, config.image)
                        for c, r, u, _ in train])
     yaws = np.stack([yaw_of(f, u) for _, _, u, f in train]).astype(np.float32)
 
     def facing_loss(chunk):
         angle = torch.from_numpy(rng.uniform(0, 2 * np.pi, len(chunk)).astype(np.float32))
-        turned, target = _turn(torch.from_numpy(images[chunk]), torch.from_numpy(yaws[chunk]), angle)
+        turned, target = turn_slices(torch.from_numpy(images[chunk]), torch.from_numpy(yaws[chunk]), angle)
         merged, per_slice = facing_net(turned)
         unit = merged / merged.norm(dim=1, keepdim=True).clamp_min(1e-6)
         return ((unit - target) ** 2).sum(1).mean() + 0.2 * ((per_slice - target[:, None]) ** 2).sum(2).mean()
@@ -135,21 +137,6 @@ def train_orient(data, out, *, epochs_up: int = 100, epochs_facing: int = 60, se
                          "epochs_up": epochs_up, "epochs_facing": epochs_facing,
                          "wall_s": round(state["wall_s"], 1), "val_metrics": metrics}}, out)
     return metrics
-
-
-def _turn(images, yaws, angle):
-    """Turn slice images (b, k, h, w) and their facing (b, 2) by `angle` (b,) about up."""
-    import torch
-
-    c, s = torch.cos(angle), torch.sin(angle)
-    # points turn by [[c, s], [-s, c]] on (x, z); the image samples at the inverse
-    theta = torch.zeros(len(angle), 2, 3)
-    theta[:, 0, 0], theta[:, 0, 1], theta[:, 1, 0], theta[:, 1, 1] = c, -s, s, c
-    b, k, h, w = images.shape
-    grid = torch.nn.functional.affine_grid(theta, (b, k, h, w), align_corners=False)
-    turned = (torch.nn.functional.grid_sample(images, grid, align_corners=False) > 0.5).float()
-    target = torch.stack([c * yaws[:, 0] + s * yaws[:, 1], -s * yaws[:, 0] + c * yaws[:, 1]], dim=1)
-    return turned, target
 
 
 def evaluate_orient(up_net, facing_net, config, clouds, *, seed: int = 0, rotations: int = 1) -> dict:
@@ -181,3 +168,184 @@ if __name__ == "__main__":
 
     print(json.dumps(train_orient(sys.argv[1], sys.argv[2], epochs_up=int(sys.argv[3]),
                                   epochs_facing=int(sys.argv[4])), indent=1))
+
+
+# ---------------------------------------------------------------- segmentation
+
+def load_segment_samples(folder, split: str, config, rng) -> list:
+    """Per sample of a split: a cloud cut or padded to `config.points` points, its
+    labels, attention targets, true up, facing and joints (metres), and its graph."""
+    from .segment import build_graph
+    from .units import UNIT_SCALE
+
+    keys = ("interior_centers_m", "interior_radii_m", "labels", "attention", "up", "facing",
+            "joints", "units")
+    out = []
+    for path in sorted((Path(folder) / "samples").glob("*.npz")):
+        if split_of(int(path.stem)) != split:
+            continue
+        s = load_sample(path, keys)
+        n = len(s["interior_radii_m"])
+        index = np.sort(rng.choice(n, config.points, replace=False)) if n >= config.points \
+            else np.concatenate([np.arange(n), rng.choice(n, config.points - n)])
+        centers = s["interior_centers_m"][index].astype(np.float64)
+        radii = s["interior_radii_m"][index].astype(np.float64)
+        out.append({"centers": centers, "radii": radii,
+                    "labels": s["labels"][index].astype(np.int64),
+                    "attention": s["attention"][index].astype(np.float32),
+                    "up": s["up"].astype(np.float64), "facing": s["facing"].astype(np.float64),
+                    "joints": s["joints"].astype(np.float64) * UNIT_SCALE[str(s["units"])],
+                    "graph": build_graph(centers, radii, config)})
+    return out
+
+
+def noisy_frame(sample, rng, *, yaw_deg=12.0, tilt_deg=4.0):
+    """The canonical frame of a sample from its true up and facing turned by errors like
+    the orientation stage's: a small tilt, a yaw error (now and then a large one)."""
+    from .orient import CanonicalFrame
+
+    up = _perturb(sample["up"], rng, tilt_deg)
+    yaw = rng.normal(0, yaw_deg) if rng.random() < 0.8 else rng.uniform(-45, 45)
+    facing = rotate(sample["facing"], up, np.radians(yaw))
+    weights = sample["radii"] ** 3
+    return CanonicalFrame.from_orientation(up, facing, weights @ sample["centers"] / weights.sum())
+
+
+def train_segment(data, out, *, epochs: int = 30, seed: int = 0, batch: int = 8,
+                  progress: bool = True) -> dict:
+    """Train the segmentation network on a synthetic dataset; write `out`.
+
+    Every batch puts each cloud in a canonical frame from its true orientation turned
+    by orientation-like errors, and mirrors half of them (left and right swapped, labels
+    too). Returns the validation metrics.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from .segment import SegmentConfig, build_model, graph_tensors, normalise, segment_loss
+    from .skeleton import MIRROR
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    config = SegmentConfig()
+    net = build_model(config)
+    train = load_segment_samples(data, "train", config, rng)
+    val = load_segment_samples(data, "val", config, rng)
+    if not train or not val:
+        raise ValueError(f"{data} has no train or val samples")
+    out = Path(out)
+    checkpoint = out.with_suffix(".ckpt")
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=epochs)
+    state = {"epoch": 0, "wall_s": 0.0, "history": []}
+    if checkpoint.exists():
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        net.load_state_dict(saved["net"])
+        optimizer.load_state_dict(saved["optimizer"])
+        scheduler.load_state_dict(saved["scheduler"])
+        state = saved["state"]
+        rng = np.random.default_rng([seed, state["epoch"]])
+        torch.manual_seed(seed + state["epoch"])
+    mirror = np.array(MIRROR)
+
+    def batch_tensors(chunk):
+        xs, labels, attention, offsets = [], [], [], []
+        for i in chunk:
+            s = train[i]
+            frame = noisy_frame(s, rng)
+            canonical, joints = frame.to_canonical(s["centers"]), frame.to_canonical(s["joints"])
+            label = s["labels"]
+            if rng.random() < 0.5:  # the mirror image of a body is a body
+                canonical[:, 0] *= -1
+                joints[:, 0] *= -1
+                joints, label = joints[mirror], mirror[label]
+            x, height = normalise(canonical, s["radii"], return_height=True)
+            xs.append(x)
+            labels.append(label)
+            attention.append(s["attention"])
+            offsets.append(((joints[label] - canonical) / height).T.astype(np.float32))
+        return (torch.from_numpy(np.stack(xs)), graph_tensors([train[i]["graph"] for i in chunk]),
+                torch.from_numpy(np.stack(labels)), torch.from_numpy(np.stack(attention)),
+                torch.from_numpy(np.stack(offsets)))
+
+    bar = tqdm(total=epochs, initial=state["epoch"], desc="segment", disable=not progress)
+    while state["epoch"] < epochs:
+        start = time.perf_counter()
+        net.train()
+        losses = []
+        for chunk in np.array_split(rng.permutation(len(train)), max(1, len(train) // batch)):
+            x, graph, labels, attention, offsets = batch_tensors(chunk)
+            logits, predicted, offset = net(x, graph)
+            loss = segment_loss(logits, predicted, offset, labels, attention, offsets)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+        scheduler.step()
+        state["epoch"] += 1
+        state["wall_s"] += time.perf_counter() - start
+        metrics = evaluate_segment(net, config, val)
+        state["history"].append({"epoch": state["epoch"], "loss": float(np.mean(losses)), **metrics})
+        torch.save({"net": net.state_dict(), "optimizer": optimizer.state_dict(),
+                    "scheduler": scheduler.state_dict(), "state": state}, checkpoint)
+        _save_segment(out, net, config, data, train, seed, state, metrics)
+        bar.update(1)
+        bar.set_postfix(loss=f"{np.mean(losses):.4f}", acc=f"{metrics['label_accuracy']:.3f}",
+                        pck=f"{metrics['pck5']:.3f}")
+    bar.close()
+    # (again: a finished run re-run writes the weights with what later versions add)
+    _save_segment(out, net, config, data, train, seed, state, state["history"][-1])
+    return state["history"][-1]
+
+
+def skeleton_template(samples) -> np.ndarray:
+    """(21, 3): the mean true skeleton in the canonical frame, each axis in units of the
+    cloud's extent along it (0 at the cloud's low end, 1 at its high end)."""
+    from .orient import CanonicalFrame
+
+    out = []
+    for s in samples:
+        frame = CanonicalFrame.from_orientation(s["up"], s["facing"], [0.0, 0.0, 0.0])
+        canonical = frame.to_canonical(s["centers"])
+        low, high = canonical.min(0), canonical.max(0)
+        out.append((frame.to_canonical(s["joints"]) - low) / (high - low))
+    return np.mean(out, axis=0)
+
+
+def _save_segment(out, net, config, data, train, seed, state, metrics):
+    import torch
+
+    torch.save({"config": dataclasses.asdict(config), "net": net.state_dict(),
+                "template": skeleton_template(train).tolist(),
+                "meta": {"data": str(data), "train": len(train), "seed": seed, "epochs": state["epoch"],
+                         "wall_s": round(state["wall_s"], 1), "val_metrics": metrics,
+                         "history": state["history"]}}, out)
+
+
+def evaluate_segment(net, config, samples) -> dict:
+    """Label accuracy, and joints (true orientation, no noise) within 5 cm: PCK and the
+    mean error in cm."""
+    import torch
+
+    from .joints import extract_joints
+    from .orient import CanonicalFrame
+    from .segment import graph_tensors, normalise
+
+    net.eval()
+    correct, total, errors = 0, 0, []
+    with torch.no_grad():
+        for s in samples:
+            weights = s["radii"] ** 3
+            frame = CanonicalFrame.from_orientation(s["up"], s["facing"], weights @ s["centers"] / weights.sum())
+            canonical = frame.to_canonical(s["centers"])
+            x, height = normalise(canonical, s["radii"], return_height=True)
+            logits, attention, offset = net(torch.from_numpy(x)[None], graph_tensors([s["graph"]]))
+            labels = logits[0].argmax(0).numpy()
+            correct += int((labels == s["labels"]).sum())
+            total += len(labels)
+            votes = canonical + offset[0].T.numpy() * height
+            joints, _ = extract_joints(canonical, s["radii"], labels, attention[0].numpy(), votes)
+            errors.append(np.linalg.norm(joints - frame.to_canonical(s["joints"]), axis=1))
+    errors = np.concatenate(errors)
+    return {"label_accuracy": correct / total, "pck5": float(np.mean(errors <= 0.05)),
+            "joint_error_cm": float(100 * errors.mean())}

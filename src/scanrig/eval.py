@@ -1,0 +1,219 @@
+"""Evaluation: rig every case of a dataset and score it with the metrics of DESIGN.md.
+
+A dataset is either a `scanrig synth` folder (its test split) or a folder in the
+format of ../shared/data/realval (one folder per subject, `<pose>.ply` and
+`<pose>_joints.json` with `joints21`). Rotation, rescaling and damage are applied here,
+seeded, so a run is reproducible from its arguments alone.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .geometry import random_rotation, rotate
+from .io import ScanError
+from .metrics import angle_deg, cd_j2j, hungarian_iou, joint_errors, precision_recall
+from .skeleton import JOINT_NAMES, MIRROR
+from .units import UNIT_SCALE
+
+ROTATIONS = ("none", "yaw", "so3")
+DAMAGES = ("none", "scan")
+
+
+@dataclasses.dataclass
+class Case:
+    """One scan to rig, with its truth. Positions in the case's own units."""
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    units: str
+    joints: np.ndarray      # (21, 3) true joints
+    up: np.ndarray          # (3,) true up, unit
+    facing: np.ndarray      # (3,) true facing, unit
+    height_m: float
+    rotation_deg: float     # how far the case is turned from upright, facing +Z
+
+
+def is_synthetic(folder) -> bool:
+    return (Path(folder) / "manifest.json").exists()
+
+
+def load_cases(folder, *, rotate_mode: str = "so3", damage: str = "scan", repeats: int = 1,
+               seed: int = 0, limit: int | None = None):
+    """Yield the cases of a dataset folder, each scan `repeats` times, differently turned.
+
+    Synthetic samples are already damaged and placed (units mixed); `so3` turns each
+    copy by a further uniform rotation (so the result is uniform), `yaw` about its true
+    up, `none` keeps the placement. Realval meshes get the data engine's scan damage
+    (`damage="scan"`), a rotation, a random translation and random units.
+    """
+    if rotate_mode not in ROTATIONS or damage not in DAMAGES:
+        raise ValueError(f"rotate must be one of {ROTATIONS}, damage one of {DAMAGES}")
+    load = _synthetic_cases if is_synthetic(folder) else _realval_cases
+    count = 0
+    for case in load(Path(folder), rotate_mode, damage, repeats, seed):
+        if limit is not None and count >= limit:
+            return
+        count += 1
+        yield case
+
+
+def _turn(rng, mode, up):
+    if mode == "so3":
+        return random_rotation(rng)
+    if mode == "yaw":
+        from scipy.spatial.transform import Rotation
+        return Rotation.from_rotvec(np.asarray(up, float) * rng.uniform(0, 2 * np.pi)).as_matrix()
+    return np.eye(3)
+
+
+def _synthetic_cases(folder, mode, damage, repeats, seed):
+    from .synth.dataset import load_sample, split_of
+
+    for path in sorted((folder / "samples").glob("*.npz")):
+        index = int(path.stem)
+        if split_of(index) != "test":
+            continue
+        s = load_sample(path, ("vertices", "faces", "units", "joints", "up", "facing", "height_m", "rotation"))
+        for r in range(repeats):
+            rng = np.random.default_rng([seed, index, r])
+            turn = _turn(rng, mode, s["up"])
+            placement = turn @ s["rotation"]
+            yield Case(f"{index:06d}/{r}", s["vertices"].astype(np.float64) @ turn.T, s["faces"],
+                       str(s["units"]), s["joints"].astype(np.float64) @ turn.T, turn @ s["up"],
+                       turn @ s["facing"], float(s["height_m"]), _angle_of(placement))
+
+
+def _angle_of(rotation) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1, 1))))
+
+
+def _realval_cases(folder, mode, damage, repeats, seed):
+    import trimesh
+
+    subjects = sorted(p for p in folder.iterdir() if p.is_dir())
+    for k, subject in enumerate(subjects):
+        for mesh_path in sorted(subject.glob("*.ply")):
+            truth = subject / f"{mesh_path.stem}_joints.json"
+            if not truth.exists():
+                continue
+            joints21 = json.loads(truth.read_text())["joints21"]
+            joints = np.array([joints21[n] for n in JOINT_NAMES], float)
+            mesh = trimesh.load(mesh_path, process=False)
+            vertices, faces = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
+            height = float(np.ptp(vertices[:, 1]))
+            for r in range(repeats):
+                rng = np.random.default_rng([seed, k, r])
+                v, f = vertices, faces
+                if damage == "scan":
+                    from .synth.damage import damage_scan
+                    v, f, _, _ = damage_scan(vertices, faces, joints, rng)
+                turn = _turn(rng, mode, [0.0, 1.0, 0.0])
+                units = ("m", "cm", "mm")[rng.integers(3)]
+                shift = rng.uniform(-1.0, 1.0, 3)
+                scale = UNIT_SCALE[units]
+                yield Case(f"{subject.name}/{mesh_path.stem}/{r}", (v @ turn.T + shift) / scale, f, units,
+                           (joints @ turn.T + shift) / scale, turn[:, 1], turn[:, 2], height,
+                           _angle_of(turn))
+
+
+def score(case: Case, rig) -> dict:
+    """The metrics of one rigged case (metres, degrees)."""
+    scale = UNIT_SCALE[case.units]
+    pred, true = rig.joints * scale, case.joints * scale
+    precision, recall = precision_recall(pred, true)
+    errors = joint_errors(pred, true)
+    # a left/right swap: the mirrored assignment of the limbs fits better than the direct one
+    limbs = [i for i, n in enumerate(JOINT_NAMES) if n[:2] in ("l_", "r_")]
+    swapped = joint_errors(pred[list(MIRROR)], true)[limbs].mean() < errors[limbs].mean()
+    return {"name": case.name, "cd_j2j": cd_j2j(pred, true, case.height_m), "precision": precision,
+            "recall": recall, "iou": hungarian_iou(pred, true), "pck": float(np.mean(errors <= 0.05)),
+            "joint_errors_m": errors.tolist(), "lr_swap": bool(swapped),
+            "up_deg": angle_deg(rig.up, case.up), "facing_deg": angle_deg(rig.facing, case.facing),
+            "rotation_deg": case.rotation_deg, "timings_s": rig.timings, "units": case.units}
+
+
+def variants(ablations: bool) -> dict:
+    """The pipelines to compare: ours, and with `ablations` the paper's switches
+    (Tables II, III), the paper's own extractor and the template baseline (Table I)."""
+    from .joints import JointOptions
+    from .pipeline import RigOptions
+
+    out = {"scanrig": RigOptions(skin=False)}
+    if ablations:
+        out.update({
+            "paper extractor (centroid of points)": RigOptions(joints=JointOptions(use_votes=False), skin=False),
+            "no attention score": RigOptions(joints=JointOptions(use_attention=False), skin=False),
+            "no SDF weight": RigOptions(joints=JointOptions(use_sdf=False), skin=False),
+            "no score, no SDF": RigOptions(joints=JointOptions(use_attention=False, use_sdf=False), skin=False),
+            "no DBSCAN": RigOptions(joints=JointOptions(use_dbscan=False), skin=False),
+            "no facing refinement": RigOptions(refine_facing=False, skin=False),
+            "no orientation": RigOptions(orient=False, skin=False),
+            "template baseline": RigOptions(method="template", skin=False),
+        })
+    return out
+
+
+def evaluate(cases, pipelines=None, *, progress: bool = False, total: int | None = None) -> dict:
+    """Rig every case with every pipeline (name -> RigOptions); the scan is loaded and
+    its interior cloud built once per case. Returns name -> one record per case
+    (`error` set when the case could not be rigged)."""
+    from tqdm import tqdm
+
+    from .interior import interior_cloud
+    from .io import load_scan
+    from .pipeline import rig_cloud
+
+    pipelines = pipelines or variants(False)
+    records = {name: [] for name in pipelines}
+    for case in tqdm(cases, total=total, disable=not progress, desc="eval"):
+        start = time.perf_counter()
+        try:
+            scan = load_scan((case.vertices, case.faces), units=case.units)
+            load_s = time.perf_counter() - start
+            cloud = interior_cloud(scan)
+            shared = {"load": load_s, "interior": time.perf_counter() - start - load_s}
+        except ScanError as error:
+            for name in pipelines:
+                records[name].append({"name": case.name, "error": str(error)})
+            continue
+        for name, options in pipelines.items():
+            begin = time.perf_counter()
+            try:
+                record = score(case, rig_cloud(scan, cloud, options, shared))
+            except ScanError as error:
+                record = {"name": case.name, "error": str(error)}
+            record["wall_s"] = shared["load"] + shared["interior"] + time.perf_counter() - begin
+            records[name].append(record)
+    return records
+
+
+def summarise(records) -> dict:
+    """Means and shares over the rigged records, per-joint errors and PCK."""
+    good = [r for r in records if "error" not in r]
+    if not good:
+        return {"n": len(records), "failed": len(records)}
+    errors = np.array([r["joint_errors_m"] for r in good])
+    facing = np.array([r["facing_deg"] for r in good])
+    up = np.array([r["up_deg"] for r in good])
+    return {
+        "n": len(records), "failed": len(records) - len(good),
+        "cd_j2j_pct": float(np.mean([r["cd_j2j"] for r in good])),
+        "precision_pct": 100 * float(np.mean([r["precision"] for r in good])),
+        "recall_pct": 100 * float(np.mean([r["recall"] for r in good])),
+        "iou_pct": 100 * float(np.mean([r["iou"] for r in good])),
+        "pck5_pct": 100 * float(np.mean(errors <= 0.05)),
+        "mean_error_cm": 100 * float(np.mean(errors)),
+        "lr_swaps": int(sum(r["lr_swap"] for r in good)),
+        "up_median_deg": float(np.median(up)), "up_p99_deg": float(np.percentile(up, 99)),
+        "facing_median_deg": float(np.median(facing)),
+        "facing_within_15_pct": 100 * float(np.mean(facing <= 15)),
+        "facing_within_20_pct": 100 * float(np.mean(facing <= 20)),
+        "per_joint_error_cm": {n: 100 * float(e) for n, e in zip(JOINT_NAMES, errors.mean(0))},
+        "per_joint_pck_pct": {n: 100 * float(p) for n, p in zip(JOINT_NAMES, (errors <= 0.05).mean(0))},
+        "wall_s_median": float(np.median([r["wall_s"] for r in good])),
+    }

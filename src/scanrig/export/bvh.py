@@ -1,0 +1,62 @@
+"""`<stem>.rig.bvh`: the skeleton in rest pose as a BVH file.
+
+Upright axes (+Y up, facing +Z, the character's left +X), in the input's units, the
+hips at their height above the feet; one frame of zero rotations. Leaf joints (head,
+hands, toes) end in an End Site a short way past them.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..io import atomic_write
+from ..skeleton import JOINT_NAMES, PARENTS, bone_segments
+
+
+def bvh_text(joints_upright, leaf_ends) -> str:
+    """BVH of a skeleton: joints (21, 3) in upright axes, leaf_ends {joint: (3,) end}."""
+    children = {k: [c for c, p in enumerate(PARENTS) if p == k] for k in range(len(JOINT_NAMES))}
+    lines = ["HIERARCHY"]
+    channel_count = 0
+
+    def emit(k, depth):
+        nonlocal channel_count
+        pad = "  " * depth
+        parent = PARENTS[k]
+        offset = joints_upright[k] - (joints_upright[parent] if parent >= 0 else np.zeros(3))
+        if parent < 0:
+            lines.append(f"ROOT {JOINT_NAMES[k]}")
+            channels = "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
+            channel_count += 6
+        else:
+            lines.append(f"{pad}JOINT {JOINT_NAMES[k]}")
+            channels = "CHANNELS 3 Zrotation Xrotation Yrotation"
+            channel_count += 3
+        lines.append(f"{pad}{{")
+        lines.append(f"{pad}  OFFSET {offset[0]:.6f} {offset[1]:.6f} {offset[2]:.6f}")
+        lines.append(f"{pad}  {channels}")
+        for c in children[k]:
+            emit(c, depth + 1)
+        if not children[k]:
+            end = leaf_ends[k] - joints_upright[k]
+            lines += [f"{pad}  End Site", f"{pad}  {{", f"{pad}    OFFSET {end[0]:.6f} {end[1]:.6f} {end[2]:.6f}",
+                      f"{pad}  }}"]
+        lines.append(f"{pad}}}")
+
+    emit(0, 0)
+    root = joints_upright[0]
+    lines += ["MOTION", "Frames: 1", "Frame Time: 0.033333",
+              " ".join(f"{x:.6f}" for x in [*root, *([0.0] * (channel_count - 3))])]
+    return "\n".join(lines) + "\n"
+
+
+def write_bvh(rig, path) -> None:
+    """The rig's skeleton as BVH, atomically (see the module docstring for the frame)."""
+    from .glb import root_matrix
+
+    matrix = root_matrix(rig)
+    # the glTF root takes input units to metres; the BVH keeps input units
+    upright = (rig.joints @ matrix[:3, :3].T + matrix[:3, 3]) / rig.scan.scale
+    ends, first, last = bone_segments(upright)
+    leaf_ends = {int(f): e[1] for e, f, l in zip(ends, first, last) if l < 0}
+    with atomic_write(path, "w") as f:
+        f.write(bvh_text(upright, leaf_ends))

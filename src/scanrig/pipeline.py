@@ -1,0 +1,211 @@
+"""`rig()`: the whole chain, scan -> interior cloud -> canonical frame -> labels and
+attention -> joints, with the paper's ablation switches on it (not copies of it).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .geometry import unit
+from .interior import interior_cloud
+from .io import Scan, ScanError, atomic_write, load_scan
+from .joints import JointOptions, extract_joints
+from .orient import CanonicalFrame, Orientation, estimate_orientation
+from .segment import segment
+from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, part_labels
+from .skin import skin_weights
+
+AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1),
+        "-x": (-1, 0, 0), "-y": (0, -1, 0), "-z": (0, 0, -1)}
+# below this mean joint confidence the cloud is not taken for a human body
+MIN_CONFIDENCE = 0.05
+
+
+@dataclasses.dataclass
+class RigOptions:
+    """How to rig: the user's options and the ablation switches."""
+    units: str = "auto"
+    up: str | np.ndarray | None = None   # 'auto'/None, an axis name ('y', '-z', ...) or a vector
+    orient: bool = True                  # False: the input frame is taken as canonical
+    refine_facing: bool = True           # re-run segmentation facing the joints' own front
+    method: str = "network"              # or "template": the baseline of eval
+    skin: bool = True                    # compute skinning weights (eval skips them)
+    joints: JointOptions = dataclasses.field(default_factory=JointOptions)
+
+
+@dataclasses.dataclass
+class Rig:
+    """A rigged scan. Positions are in the input's own frame and units."""
+    joints: np.ndarray          # (21, 3)
+    confidence: np.ndarray      # (21,)
+    up: np.ndarray              # (3,) unit, input frame
+    facing: np.ndarray          # (3,) unit, input frame
+    units: str
+    scan: Scan
+    frame: CanonicalFrame       # input frame (input units) <-> canonical metres
+    timings: dict
+    weights: np.ndarray | None = None   # (V, 21) skin weights of scan.vertices
+    source: str = "<array>"
+    names: tuple = JOINT_NAMES
+    parents: tuple = PARENTS
+
+    def to_json(self) -> dict:
+        return {
+            "format": "scanrig.rig/1",
+            "input": Path(self.source).name if self.source != "<array>" else self.source,
+            "units": self.units,
+            "up": _rounded(self.up, 6),
+            "facing": _rounded(self.facing, 6),
+            "joints": {n: _rounded(p, 6) for n, p in zip(self.names, self.joints)},
+            "parents": {n: (None if p < 0 else self.names[p]) for n, p in zip(self.names, self.parents)},
+            "confidence": {n: round(float(c), 3) for n, c in zip(self.names, self.confidence)},
+            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+        }
+
+    def save(self, path) -> Path:
+        """Write the rig: `.json` (the skeleton), `.glb` (the skinned scan), `.bvh` (the
+        skeleton in rest pose) or `.png` (the preview)."""
+        path = Path(path)
+        if path.suffix == ".json":
+            with atomic_write(path, "w") as f:
+                json.dump(self.to_json(), f, indent=1)
+        elif path.suffix == ".png":
+            from .export.preview import write_preview
+            write_preview(self, path)
+        elif path.suffix == ".glb":
+            from .export.glb import write_glb
+            write_glb(self, path)
+        elif path.suffix == ".bvh":
+            from .export.bvh import write_bvh
+            write_bvh(self, path)
+        else:
+            raise ValueError(f"cannot save a rig as {path.suffix!r}; use .json, .glb, .bvh or .png")
+        return path
+
+
+def _rounded(vector, digits):
+    return [round(float(x), digits) for x in vector]
+
+
+def parse_up(up) -> np.ndarray | None:
+    """None for 'auto'/None, else a unit vector from an axis name or a 3-vector."""
+    if up is None or (isinstance(up, str) and up == "auto"):
+        return None
+    if isinstance(up, str):
+        if up.lower() not in AXES:
+            raise ScanError(f"unknown up axis {up!r}; use auto, x, y, z, -x, -y or -z")
+        return np.array(AXES[up.lower()], float)
+    vector = np.asarray(up, float).reshape(3)
+    if not np.isfinite(vector).all() or np.linalg.norm(vector) == 0:
+        raise ScanError("the up vector must be finite and non-zero")
+    return unit(vector)
+
+
+class _Clock:
+    """Seconds per stage, summed when a stage runs twice."""
+
+    def __init__(self, timings=None):
+        self.timings = dict(timings or {})
+        self.last = time.perf_counter()
+
+    def lap(self, stage):
+        now = time.perf_counter()
+        self.timings[stage] = self.timings.get(stage, 0.0) + now - self.last
+        self.last = now
+
+
+def rig(source, options: RigOptions | None = None, **overrides) -> Rig:
+    """Rig a scan: a path, a trimesh geometry, (V, F) arrays or an (n, 3|6) point array.
+
+    Options come as a RigOptions or as keyword overrides of its fields
+    (`rig("scan.ply", units="mm", up="z")`). Raises ScanError for scans that cannot be
+    rigged.
+    """
+    options = dataclasses.replace(options or RigOptions(), **overrides)
+    parse_up(options.up)  # a bad option fails before any work
+    clock = _Clock()
+    scan = load_scan(source, units=options.units)
+    clock.lap("load")
+    cloud = interior_cloud(scan)
+    if len(cloud) < 50:
+        raise ScanError(f"only {len(cloud)} interior points: the scan has no usable volume")
+    clock.lap("interior")
+    return rig_cloud(scan, cloud, options, clock.timings)
+
+
+def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None) -> Rig:
+    """The stages after the interior cloud: orientation, segmentation, joints. (Eval
+    calls it once per ablation on the same cloud.)"""
+    clock = _Clock(timings)
+    up = parse_up(options.up)
+    if options.orient:
+        orientation = estimate_orientation(cloud, up=up)
+    else:  # the paper's ablation: the input axes are the body's (up +Y unless given)
+        up = np.array(AXES["y"], float) if up is None else up
+        facing = np.array(AXES["z"], float) if abs(up[2]) < 0.9 else np.array(AXES["x"], float)
+        orientation = Orientation(up=up, facing=unit(facing - (facing @ up) * up), confidence=0.0)
+    clock.lap("orient")
+    weights = cloud.radii ** 3
+    origin = weights @ cloud.centers / weights.sum()
+    frame = CanonicalFrame.from_orientation(orientation.up, orientation.facing, origin)
+    if options.method == "template":
+        joints, confidence = template_joints(frame.to_canonical(cloud.centers), cloud.radii)
+        labels = part_labels(frame.to_canonical(cloud.centers), joints)
+        clock.lap("joints")
+    else:
+        frame, joints, confidence, labels = _segment_and_extract(cloud, frame, options, clock)
+        if float(np.mean(confidence)) < MIN_CONFIDENCE:
+            raise ScanError(f"does not look like a human body (joint confidence {np.mean(confidence):.2f})")
+    weights = None
+    if options.skin:
+        weights = skin_weights(frame.to_canonical(scan.vertices * scan.scale), scan.faces,
+                               frame.to_canonical(cloud.centers), labels, joints)
+        clock.lap("skin")
+    # so far the frame took metres in the scan's axes; the rig's frame takes input units
+    input_frame = CanonicalFrame(frame.rotation, frame.origin, scan.scale)
+    return Rig(joints=input_frame.to_input(joints), confidence=confidence, up=frame.rotation[1],
+               facing=frame.rotation[2], units=scan.units, scan=scan, frame=input_frame,
+               timings=clock.timings, weights=weights, source=scan.source)
+
+
+def _segment_and_extract(cloud, frame, options, clock):
+    canonical = frame.to_canonical(cloud.centers)
+    parts = segment(canonical, cloud.radii)
+    clock.lap("segment")
+    joints, confidence = extract_joints(canonical, cloud.radii, parts.labels, parts.attention, parts.votes,
+                                        options.joints)
+    clock.lap("joints")
+    if options.orient and options.refine_facing:
+        turn = _facing_correction(joints)
+        if turn is not None:
+            frame = CanonicalFrame.from_orientation(frame.rotation[1], frame.rotation.T @ turn, frame.origin)
+            return _segment_and_extract(cloud, frame, dataclasses.replace(options, refine_facing=False), clock)
+    return frame, joints, confidence, parts.labels
+
+
+def template_joints(canonical, radii):
+    """The template baseline: the mean training skeleton (stored with the segmentation
+    weights, in units of the cloud's extent along each canonical axis) scaled to this
+    cloud's extents. Confidence 0.5 everywhere."""
+    from .segment import template
+
+    low, high = canonical.min(0), canonical.max(0)
+    return low + template() * (high - low), np.full(len(JOINT_NAMES), 0.5)
+
+
+def _facing_correction(joints, min_turn_deg: float = 5.0):
+    """The body's front from its own joints (canonical frame): perpendicular to the
+    hip and shoulder lines, on the side the toes point to. Returns it as a canonical
+    direction when it differs from +Z by more than `min_turn_deg`, else None."""
+    j = JOINT_INDEX
+    left = (joints[j["l_hip"]] - joints[j["r_hip"]]) + (joints[j["l_shoulder"]] - joints[j["r_shoulder"]])
+    left[1] = 0.0
+    if np.linalg.norm(left) < 1e-6:
+        return None
+    front = np.cross(unit(left), [0.0, 1.0, 0.0])
+    angle = np.degrees(np.arctan2(front[0], front[2]))
+    return front if abs(angle) > min_turn_deg else None

@@ -1,0 +1,331 @@
+"""Segmentation: the paper's PointMLP network on the canonical interior cloud.
+
+Each point gets one of the 21 body-part labels and an attention score (how close it
+lies to its joint). The grouping is SDF-aware: a sampled point's k = 12 neighbours are
+chosen only among points whose spheres overlap it, so an arm resting on the torso
+never shares a group with it.
+
+The sampling and grouping indices (`Graph`) depend only on distances and radii, so they
+are computed once per cloud, in numpy, before the network runs: training precomputes
+them for every sample, and rotating or mirroring a cloud leaves them valid.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .skeleton import N_JOINTS
+
+WEIGHTS = Path(__file__).parent / "weights" / "segment.pt"
+# Our packing keeps sphere centres at least 0.85 x (r_i + r_j) apart, so strict overlap
+# (the paper's rule) leaves most points with no neighbour at all; spheres grown by 2x
+# give a median of 6 of the 12 (the rest repeat the centre) and still never reach
+# across a skin-to-skin contact wider than about the two radii.
+OVERLAP = 2.0
+
+
+@dataclasses.dataclass
+class SegmentConfig:
+    """Hyper-parameters, saved with the weights."""
+    points: int = 2048          # training clouds are cut or padded to this many points
+    stage_points: tuple = (512, 128)
+    k: int = 12
+    embed: int = 32
+    widths: tuple = (64, 128)
+    blocks: int = 3             # residual blocks before and after each aggregation
+    head: int = 64
+    dropout: float = 0.3
+
+
+# ---------------------------------------------------------------- the graph (numpy)
+
+@dataclasses.dataclass
+class Graph:
+    """Sampling, grouping and interpolation indices of one cloud.
+
+    sample : per stage, (s,) int, indices into the previous level's points
+    neighbours : per stage, (s, k) int, indices into the previous level's points
+    up_index, up_weight : per stage, (n_prev, 3) int / float32: the 3 nearest points
+        of this stage for each point of the previous level, inverse-distance weighted
+    """
+    sample: list
+    neighbours: list
+    up_index: list
+    up_weight: list
+
+    def arrays(self) -> dict:
+        out = {}
+        for s in range(len(self.sample)):
+            out[f"sample{s}"], out[f"neighbours{s}"] = self.sample[s], self.neighbours[s]
+            out[f"up_index{s}"], out[f"up_weight{s}"] = self.up_index[s], self.up_weight[s]
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, stages: int) -> "Graph":
+        return cls(*[[arrays[f"{name}{s}"] for s in range(stages)]
+                     for name in ("sample", "neighbours", "up_index", "up_weight")])
+
+
+def farthest_points(points, count: int) -> np.ndarray:
+    """(count,) int: farthest-point sampling, from the point farthest from the mean."""
+    count = min(count, len(points))
+    chosen = np.empty(count, np.int64)
+    chosen[0] = np.argmax(((points - points.mean(0)) ** 2).sum(1))
+    distance = ((points - points[chosen[0]]) ** 2).sum(1)
+    for i in range(1, count):
+        chosen[i] = np.argmax(distance)
+        np.minimum(distance, ((points - points[chosen[i]]) ** 2).sum(1), out=distance)
+    return chosen
+
+
+def overlap_neighbours(points, radii, centres, centre_radii, k: int, slack: float = 0.0) -> np.ndarray:
+    """(s, k) int: for each centre, its k nearest points whose dilated spheres overlap
+    the centre's (distance < OVERLAP x (r_i + r_j) + slack), nearest first; a centre
+    with fewer such points repeats its nearest (itself, when it is one of the points)."""
+    tree = cKDTree(points)
+    distance, index = tree.query(centres, k=min(4 * k, len(points)), workers=1)
+    overlap = distance < OVERLAP * (centre_radii[:, None] + radii[index]) + slack
+    overlap[:, 0] = True  # the nearest point always counts (the centre itself)
+    # stable sort keeps the distance order among the overlapping ones
+    order = np.argsort(~overlap, axis=1, kind="stable")[:, :k]
+    kept = np.take_along_axis(index, order, axis=1)
+    valid = np.take_along_axis(overlap, order, axis=1)
+    return np.where(valid, kept, kept[:, :1])
+
+
+def interpolation(coarse, fine):
+    """(n_fine, 3) int and (n_fine, 3) float32: the 3 nearest coarse points of each fine
+    point and their normalised inverse-distance weights."""
+    distance, index = cKDTree(coarse).query(fine, k=3, workers=1)
+    weight = 1.0 / np.maximum(distance, 1e-8)
+    return index.astype(np.int64), (weight / weight.sum(1, keepdims=True)).astype(np.float32)
+
+
+def build_graph(points, radii, config: SegmentConfig) -> Graph:
+    """The graph of a cloud: points (n, 3) in any frame (metres), radii (n,)."""
+    graph = Graph([], [], [], [])
+    level_points, level_radii = points, radii
+    for stage, count in enumerate(config.stage_points):
+        sample = farthest_points(level_points, count)
+        centres, centre_radii = level_points[sample], level_radii[sample]
+        # past the first stage the sampled points lie farther apart than their spheres
+        # reach; dilate them by the level's spacing so that a limb still forms groups
+        slack = 0.0 if stage == 0 else float(np.median(
+            cKDTree(level_points).query(level_points, k=2, workers=1)[0][:, 1]))
+        graph.sample.append(sample)
+        graph.neighbours.append(overlap_neighbours(level_points, level_radii, centres, centre_radii,
+                                                   config.k, slack))
+        index, weight = interpolation(centres, level_points)
+        graph.up_index.append(index)
+        graph.up_weight.append(weight)
+        level_points, level_radii = centres, centre_radii
+    return graph
+
+
+def normalise(canonical, radii, return_height: bool = False):
+    """(n, 4) float32 network input: canonical points (metres) centred on their volume
+    centroid and divided by the body's height along up, with the radii likewise (and
+    that height, metres, when asked)."""
+    weights = radii ** 3
+    centre = weights @ canonical / weights.sum()
+    height = float(np.ptp(canonical[:, 1]) + 2 * np.median(radii))
+    x = np.column_stack([(canonical - centre) / height, radii / height]).astype(np.float32)
+    return (x, height) if return_height else x
+
+
+# ---------------------------------------------------------------- the network (torch)
+
+def build_model(config: SegmentConfig):
+    import torch
+    from torch import nn
+
+    def conv(a, b, act=True):
+        layers = [nn.Conv1d(a, b, 1, bias=False), nn.BatchNorm1d(b)]
+        return nn.Sequential(*layers, nn.ReLU()) if act else nn.Sequential(*layers)
+
+    class Residual(nn.Module):
+        """PointMLP's residual point block: two 1x1 convolutions and a skip."""
+
+        def __init__(self, width):
+            super().__init__()
+            self.body = nn.Sequential(conv(width, width), conv(width, width, act=False))
+
+        def forward(self, x):
+            return torch.relu(x + self.body(x))
+
+    def gather(features, index):
+        """features (b, c, n), index (b, s, ...) -> (b, c, s, ...)."""
+        b, c, _ = features.shape
+        flat = index.reshape(b, 1, -1).expand(-1, c, -1)
+        return features.gather(2, flat).reshape(b, c, *index.shape[1:])
+
+    class Stage(nn.Module):
+        """Group (overlap-restricted kNN), geometric affine, residual blocks, max pool,
+        residual blocks."""
+
+        def __init__(self, width_in, width):
+            super().__init__()
+            self.alpha = nn.Parameter(torch.ones(1, width_in, 1, 1))
+            self.beta = nn.Parameter(torch.zeros(1, width_in, 1, 1))
+            self.transfer = conv(2 * width_in, width)
+            self.pre = nn.Sequential(*[Residual(width) for _ in range(config.blocks)])
+            self.post = nn.Sequential(*[Residual(width) for _ in range(config.blocks)])
+
+        def forward(self, features, sample, neighbours):
+            b, c, _ = features.shape
+            centre = gather(features, sample)                       # (b, c, s)
+            grouped = gather(features, neighbours)                  # (b, c, s, k)
+            offset = grouped - centre[..., None]
+            # geometric affine module: offsets normalised by their spread per cloud
+            std = offset.reshape(b, -1).std(dim=1).reshape(b, 1, 1, 1)
+            offset = self.alpha * offset / (std + 1e-5) + self.beta
+            x = torch.cat([offset, centre[..., None].expand_as(offset)], dim=1)
+            s, k = neighbours.shape[1:]
+            x = self.pre(self.transfer(x.reshape(b, 2 * c, s * k)))
+            x = x.reshape(b, -1, s, k).max(dim=3).values
+            return self.post(x)
+
+    class Propagate(nn.Module):
+        """Feature propagation: inverse-distance interpolation from the coarse points,
+        concatenation with the fine level's features, FC + BN + ReLU, a residual block."""
+
+        def __init__(self, coarse, fine, width):
+            super().__init__()
+            self.fuse = conv(coarse + fine, width)
+            self.refine = Residual(width)
+
+        def forward(self, coarse, fine, index, weight):
+            interpolated = (gather(coarse, index) * weight[:, None]).sum(dim=3)
+            return self.refine(self.fuse(torch.cat([interpolated, fine], dim=1)))
+
+    class PointMLPSegmenter(nn.Module):
+        def __init__(self):
+            super().__init__()
+            c = config
+            self.embed = conv(4, c.embed)
+            widths = (c.embed, *c.widths)
+            self.stages = nn.ModuleList(Stage(a, b) for a, b in zip(widths[:-1], widths[1:]))
+            # propagate from the coarsest stage back to the input points
+            self.propagate = nn.ModuleList()
+            coarse = widths[-1]
+            for s in reversed(range(len(c.widths))):
+                out = c.head if s == 0 else widths[s]
+                self.propagate.append(Propagate(coarse, widths[s], out))
+                coarse = out
+            self.head = nn.Sequential(conv(c.head, c.head), nn.Dropout(c.dropout),
+                                      conv(c.head, c.head), nn.Dropout(c.dropout))
+            self.labels = nn.Conv1d(c.head, N_JOINTS, 1)
+            self.attention = nn.Conv1d(c.head, 1, 1)
+            self.offset = nn.Conv1d(c.head, 3, 1)
+
+        def forward(self, x, graph):
+            """x (b, n, 4); graph: dict of index tensors -> logits (b, 21, n), attention
+            (b, n), offset (b, 3, n): from each point to its part's joint, input units."""
+            levels = [self.embed(x.transpose(1, 2))]
+            for s, stage in enumerate(self.stages):
+                levels.append(stage(levels[-1], graph[f"sample{s}"], graph[f"neighbours{s}"]))
+            features = levels[-1]
+            for step, s in enumerate(reversed(range(len(self.stages)))):
+                features = self.propagate[step](features, levels[s], graph[f"up_index{s}"],
+                                                graph[f"up_weight{s}"])
+            features = self.head(features)
+            return (self.labels(features), torch.sigmoid(self.attention(features))[:, 0],
+                    self.offset(features))
+
+    return PointMLPSegmenter()
+
+
+def segment_loss(logits, attention, offset, labels, attention_target, offset_target,
+                 attention_weight: float = 1.0, offset_weight: float = 1.0):
+    """The paper's loss, multi-margin on the labels + w x MSE on the attention, plus
+    ours: L1 on the offsets to the joints, weighted by the attention target (the points
+    near a joint are the ones that vote for it).
+
+    The attention target is 1 / (1 + d / 5 cm), d the distance to the nearest true
+    joint: 1 at a joint, 0.5 at 5 cm, in [0, 1] like the sigmoid it fits. The paper's
+    target is the raw inverse distance, some 8x larger, so its 0.015 weighs its MSE
+    about as w = 1 weighs ours (0.015 x 8^2); with w = 0.015 on our scale the attention
+    head barely learns (after 3 epochs no point passes 0.6).
+    Offsets are in the network's input units (the body's height is 1).
+    """
+    import torch
+
+    margin = torch.nn.functional.multi_margin_loss(
+        logits.transpose(1, 2).reshape(-1, logits.shape[1]), labels.reshape(-1))
+    mse = torch.nn.functional.mse_loss(attention, attention_target)
+    l1 = ((offset - offset_target).abs().sum(dim=1) * attention_target).sum() / attention_target.sum()
+    return margin + attention_weight * mse + offset_weight * l1
+
+
+def graph_tensors(graphs: list) -> dict:
+    """Stack the graphs of clouds of equal size into batched index tensors."""
+    import torch
+
+    keys = graphs[0].arrays().keys()
+    return {key: torch.from_numpy(np.stack([g.arrays()[key] for g in graphs])) for key in keys}
+
+
+# ---------------------------------------------------------------- inference
+
+@dataclasses.dataclass
+class Segmentation:
+    """labels (n,) int, probabilities (n, 21) float, attention (n,) float in [0, 1],
+    votes (n, 3) float: each point plus its predicted offset to its joint (metres)."""
+    labels: np.ndarray
+    probabilities: np.ndarray
+    attention: np.ndarray
+    votes: np.ndarray
+
+
+class SegmentModel:
+    """The trained network, loaded once."""
+
+    def __init__(self, path=WEIGHTS):
+        import torch
+
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        config = state["config"]
+        self.config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
+        self.net = build_model(self.config)
+        self.net.load_state_dict(state["net"])
+        self.net.eval()
+        self.template = np.array(state["template"]) if "template" in state else None
+
+    def predict(self, canonical, radii) -> Segmentation:
+        """Labels and attention for a canonical cloud (n, 3) metres, radii (n,)."""
+        import torch
+
+        graph = build_graph(canonical, radii, self.config)
+        x, height = normalise(canonical, radii, return_height=True)
+        with torch.no_grad():
+            logits, attention, offset = self.net(torch.from_numpy(x)[None], graph_tensors([graph]))
+        probabilities = torch.softmax(logits[0], dim=0).T.numpy()
+        offset = offset[0].T.numpy().astype(np.float64)
+        # no part reaches further than a quarter of the body from its joint
+        length = np.linalg.norm(offset, axis=1, keepdims=True)
+        votes = canonical + offset * np.minimum(1.0, 0.25 / np.maximum(length, 1e-9)) * height
+        return Segmentation(probabilities.argmax(1), probabilities, attention[0].numpy(), votes)
+
+
+_MODEL = None
+
+
+def _shipped() -> SegmentModel:
+    global _MODEL
+    if _MODEL is None:
+        _MODEL = SegmentModel()
+    return _MODEL
+
+
+def segment(canonical, radii, model: SegmentModel | None = None) -> Segmentation:
+    """Labels and attention of a canonical cloud with the shipped weights (loaded once)."""
+    return (model or _shipped()).predict(canonical, radii)
+
+
+def template() -> np.ndarray:
+    """(21, 3): the mean training skeleton stored with the shipped weights, in units of
+    the canonical cloud's extent along each axis (the template baseline's)."""
+    return _shipped().template

@@ -1,0 +1,116 @@
+"""`scanrig rig` and `scanrig.rig()` with the shipped weights: the contract of DESIGN.md
+sections 2 to 4, and an accuracy floor on fixed scans."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+import scanrig
+from scanrig.cli import main
+from scanrig.skeleton import JOINT_NAMES, PARENTS
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "scan.ply"
+
+
+@pytest.fixture(scope="module")
+def example_rig():
+    return scanrig.rig(EXAMPLE)
+
+
+def test_rig_json_schema(tmp_path, capsys):
+    assert main(["rig", str(EXAMPLE), "--out", str(tmp_path), "--preview"]) == 0
+    out = json.loads((tmp_path / "scan.rig.json").read_text())
+    assert out["format"] == "scanrig.rig/1" and out["input"] == "scan.ply" and out["units"] == "mm"
+    assert list(out["joints"]) == list(JOINT_NAMES)
+    assert all(len(p) == 3 and all(np.isfinite(p)) for p in out["joints"].values())
+    assert out["parents"] == {n: (None if p < 0 else JOINT_NAMES[p]) for n, p in zip(JOINT_NAMES, PARENTS)}
+    assert all(0 <= c <= 1 for c in out["confidence"].values()) and list(out["confidence"]) == list(JOINT_NAMES)
+    for key in ("up", "facing"):
+        assert np.isclose(np.linalg.norm(out[key]), 1, atol=1e-5)
+    assert abs(np.dot(out["up"], out["facing"])) < 1e-5
+    assert {"load", "interior", "orient", "segment", "joints"} <= set(out["timings_s"])
+    assert (tmp_path / "scan.rig.png").stat().st_size > 10_000
+    assert "scan.rig.json" in capsys.readouterr().out
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_joints_are_in_the_input_frame_and_units(example_rig):
+    scan = trimesh.load(EXAMPLE, process=False)
+    # millimetres, inside the scan's bounding box, and spread over a body's height
+    low, high = scan.bounds
+    assert ((example_rig.joints > low - 50) & (example_rig.joints < high + 50)).all()
+    along_up = example_rig.joints @ example_rig.up
+    assert 1200 < np.ptp(along_up) < 2000  # head to toe of a ~1.7 m body, in mm
+
+
+def test_rotated_copy_gives_rotated_joints(example_rig):
+    from scipy.spatial.transform import Rotation
+
+    rotation = Rotation.from_euler("xyz", [40, -70, 15], degrees=True).as_matrix()
+    scan = trimesh.load(EXAMPLE, process=False)
+    turned = scanrig.rig((np.asarray(scan.vertices) @ rotation.T / 10.0, np.asarray(scan.faces)), units="cm")
+    expected = example_rig.joints @ rotation.T / 10.0
+    assert np.median(np.linalg.norm(turned.joints - expected, axis=1)) < 3.0  # cm
+
+
+def test_errors_exit_2_one_line_and_no_output(tmp_path, capsys):
+    bad = tmp_path / "bad.obj"
+    bad.write_text("this is not a mesh\n")
+    code = main(["rig", str(tmp_path / "missing.ply"), str(bad), str(EXAMPLE), "--out", str(tmp_path)])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(e.startswith("scanrig: error: ") for e in err)
+    assert "missing.ply" in err[0] and "bad.obj" in err[1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.obj", "scan.rig.json"]
+
+
+@pytest.mark.parametrize("shape", ["box", "ball"])
+def test_non_human_objects_are_refused(tmp_path, capsys, shape):
+    mesh = (trimesh.creation.box(extents=(0.5, 1.7, 0.3)) if shape == "box"
+            else trimesh.creation.icosphere(subdivisions=4, radius=0.6))
+    path = tmp_path / f"{shape}.ply"
+    mesh.export(path)
+    assert main(["rig", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "human" in err
+    assert not (tmp_path / f"{shape}.rig.json").exists()
+
+
+def test_bad_options_exit_2():
+    for args in (["--up", "sideways"], ["--format", "fbx"], ["--units", "km"]):
+        result = subprocess.run([sys.executable, "-m", "scanrig", "rig", str(EXAMPLE), *args],
+                                capture_output=True, text=True)
+        assert result.returncode == 2 and result.stderr.count("\n") == 1, args
+        assert "Traceback" not in result.stderr
+
+
+def test_known_up_and_no_orient(tmp_path):
+    from scanrig.metrics import angle_deg
+
+    scan = trimesh.load(Path(__file__).parent / "data" / "anny_body.ply", process=False)
+    given = scanrig.rig(scan, up="y")
+    assert np.allclose(given.up, [0, 1, 0])
+    upright = scanrig.rig(scan, orient=False)  # the input axes are the body's
+    assert np.allclose(upright.up, [0, 1, 0]) and np.allclose(upright.facing, [0, 0, 1])
+    assert angle_deg(given.facing, [0, 0, 1]) < 20
+
+
+def test_accuracy_floor_on_fixed_synthetic_scans():
+    """A regression guard on three fixed synthetic scans (seed 7777, never trained on)."""
+    from scanrig.eval import Case, score
+    from scanrig.synth.sample import make_sample
+
+    pcks = []
+    for index in range(3):
+        s = make_sample(7777, index)
+        rig = scanrig.rig((s["vertices"], s["faces"]), units=str(s["units"]))
+        case = Case(str(index), s["vertices"], s["faces"], str(s["units"]), s["joints"], s["up"],
+                    s["facing"], float(s["height_m"]), 0.0)
+        result = score(case, rig)
+        assert not result["lr_swap"]
+        pcks.append(result["pck"])
+    assert np.mean(pcks) >= 0.7, pcks
