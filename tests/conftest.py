@@ -33,3 +33,10 @@ def punch_holes(mesh, centres, radius):
     """The mesh without the faces within `radius` of any centre."""
     near = np.min(np.linalg.norm(mesh.triangles_center[:, None] - np.asarray(centres)[None], axis=2), axis=1)
     return trimesh.Trimesh(mesh.vertices, mesh.faces[near > radius], process=False)
+
+
+@pytest.fixture(scope="session")
+def fixed_scans():
+    """Three fixed synthetic scans with their truth (seed 7777: no dataset uses it)."""
+    from scanrig.synth.sample import make_sample
+    return [make_sample(7777, index) for index in range(3)]

@@ -57,7 +57,30 @@ def test_slices_turn_with_yaw(body):
 def test_network_shapes():
     torch = pytest.importorskip("torch")
     config = OrientConfig()
-    up_net, facing_net = build_models(config)
+    up_net, facing_net, refine_net = build_models(config)
     assert up_net(torch.zeros(2, config.up_points, 4)).shape == (2, 3)
     merged, per_slice = facing_net(torch.zeros(2, config.slices, config.image, config.image))
     assert merged.shape == (2, 2) and per_slice.shape == (2, config.slices, 2)
+
+
+def test_shipped_weights_on_fixed_scans(body, fixed_scans):
+    """A regression guard, not the benchmark: the shipped weights on the test body under
+    six fixed rotations, and on three fixed synthetic scans (seed 7777, never trained on)."""
+    from scanrig import interior_cloud, load_scan
+    from scanrig.metrics import angle_deg
+    from scanrig.orient import estimate_orientation
+    up_errors, facing_errors = [], []
+    cloud = interior_cloud(load_scan(body))
+    for seed in range(6):
+        rotation = random_rotation(100 + seed)
+        turned = type("Cloud", (), {"centers": cloud.centers @ rotation.T, "radii": cloud.radii})
+        o = estimate_orientation(turned)
+        up_errors.append(angle_deg(o.up, rotation[:, 1]))
+        facing_errors.append(angle_deg(o.facing, rotation[:, 2]))
+    for s in fixed_scans:
+        scan = load_scan((s["vertices"], s["faces"]), units=str(s["units"]))
+        o = estimate_orientation(interior_cloud(scan))
+        up_errors.append(angle_deg(o.up, s["up"]))
+        facing_errors.append(angle_deg(o.facing, s["facing"]))
+    assert np.median(up_errors) < 10 and np.median(facing_errors) < 25, (up_errors, facing_errors)
+    assert np.max(facing_errors) < 120  # no scan turned fully around

@@ -65,12 +65,12 @@ def test_errors_exit_2_one_line_and_no_output(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(e.startswith("scanrig: error: ") for e in err)
     assert "missing.ply" in err[0] and "bad.obj" in err[1]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.obj", "scan.rig.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.obj", "scan.rig.glb", "scan.rig.json"]
 
 
-@pytest.mark.parametrize("shape", ["box", "ball"])
+@pytest.mark.parametrize("shape", ["cylinder", "ball"])
 def test_non_human_objects_are_refused(tmp_path, capsys, shape):
-    mesh = (trimesh.creation.box(extents=(0.5, 1.7, 0.3)) if shape == "box"
+    mesh = (trimesh.creation.cylinder(radius=0.25, height=1.7, sections=64) if shape == "cylinder"
             else trimesh.creation.icosphere(subdivisions=4, radius=0.6))
     path = tmp_path / f"{shape}.ply"
     mesh.export(path)
@@ -99,14 +99,12 @@ def test_known_up_and_no_orient(tmp_path):
     assert angle_deg(given.facing, [0, 0, 1]) < 20
 
 
-def test_accuracy_floor_on_fixed_synthetic_scans():
+def test_accuracy_floor_on_fixed_synthetic_scans(fixed_scans):
     """A regression guard on three fixed synthetic scans (seed 7777, never trained on)."""
     from scanrig.eval import Case, score
-    from scanrig.synth.sample import make_sample
 
     pcks = []
-    for index in range(3):
-        s = make_sample(7777, index)
+    for index, s in enumerate(fixed_scans):
         rig = scanrig.rig((s["vertices"], s["faces"]), units=str(s["units"]))
         case = Case(str(index), s["vertices"], s["faces"], str(s["units"]), s["joints"], s["up"],
                     s["facing"], float(s["height_m"]), 0.0)

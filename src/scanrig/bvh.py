@@ -28,6 +28,15 @@ _LEFT_MAPS = {
                 "l_clavicle": "lCollar", "l_shoulder": "lShldr", "l_elbow": "lForeArm",
                 "l_hand": "lHand", "l_hip": "lThigh", "l_knee": "lShin", "l_ankle": "lFoot",
                 "l_toe": "lFoot/end"},
+    "mixamo": {"hips": "mixamorig:Hips", "spine": "mixamorig:Spine", "chest": "mixamorig:Spine2",
+               "neck": "mixamorig:Neck", "head": "mixamorig:Head", "l_clavicle": "mixamorig:LeftShoulder",
+               "l_shoulder": "mixamorig:LeftArm", "l_elbow": "mixamorig:LeftForeArm",
+               "l_hand": "mixamorig:LeftHand", "l_hip": "mixamorig:LeftUpLeg", "l_knee": "mixamorig:LeftLeg",
+               "l_ankle": "mixamorig:LeftFoot", "l_toe": "mixamorig:LeftToeBase"},
+    "unreal": {"hips": "pelvis", "spine": "spine_01", "chest": "spine_03", "neck": "neck_01", "head": "head",
+               "l_clavicle": "clavicle_l", "l_shoulder": "upperarm_l", "l_elbow": "lowerarm_l",
+               "l_hand": "hand_l", "l_hip": "thigh_l", "l_knee": "calf_l", "l_ankle": "foot_l",
+               "l_toe": "ball_l"},
 }
 
 
@@ -35,6 +44,8 @@ def _right(name: str) -> str:
     for a, b in ((".L", ".R"), ("Left", "Right")):
         if a in name:
             return name.replace(a, b)
+    if name.endswith("_l"):
+        return name[:-2] + "_r"
     if name.startswith("l") and name[1:2].isupper():
         return "r" + name[1:]
     return name

@@ -46,7 +46,7 @@ def _interior(args) -> int:
     return EXIT_USAGE if failed else EXIT_OK
 
 
-RIG_FORMATS = ("json",)
+RIG_FORMATS = ("glb", "json", "bvh")
 
 
 def _rig(args) -> int:
@@ -108,8 +108,28 @@ def _eval(args) -> int:
                                      for name, s in summaries.items()}}, indent=1))
     if args.report:
         from .report import write_report
-        write_report(args.report, records, summaries, run)
+        again = load_cases(args.data, rotate_mode=args.rotate, damage=args.damage, repeats=args.repeats,
+                           seed=args.seed, limit=args.limit)
+        write_report(args.report, records, summaries, run, cases=again)
         print(f"report -> {args.report}")
+    return EXIT_OK
+
+
+def _animate(args) -> int:
+    from .animate import animate, write_preview_strip
+
+    for path in (args.rig, args.motion):
+        if not Path(path).is_file():
+            print(f"scanrig: error: {path}: file not found", file=sys.stderr)
+            return EXIT_USAGE
+    try:
+        frames, seconds = animate(args.rig, args.motion, args.out)
+        if args.preview:
+            write_preview_strip(args.out, Path(args.out).with_suffix(".png"))
+    except (ValueError, OSError) as error:
+        print(f"scanrig: error: {args.rig}: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    print(f"{args.out}: {frames} frames, {seconds:.1f} s of {Path(args.motion).name}")
     return EXIT_OK
 
 
@@ -149,8 +169,8 @@ def _train(args) -> int:
               file=sys.stderr)
         return EXIT_USAGE
     if args.model == "orient":
-        metrics = train_orient(args.data, args.out, epochs_up=args.epochs_up,
-                               epochs_facing=args.epochs_facing, seed=args.seed, progress=not args.quiet)
+        metrics = train_orient(args.data, args.out, epochs_up=args.epochs_up, epochs_facing=args.epochs_facing,
+                               epochs_refine=args.epochs_refine, seed=args.seed, progress=not args.quiet)
     else:
         metrics = train_segment(args.data, args.out, epochs=args.epochs, seed=args.seed,
                                 progress=not args.quiet)
@@ -168,9 +188,17 @@ def build_parser() -> argparse.ArgumentParser:
     rig.add_argument("--up", default="auto", help="the up axis when known: auto, x, y, z, -x, -y, -z")
     rig.add_argument("--no-orient", action="store_true",
                      help="skip orientation: take the input's +Y as up and +Z as the front")
-    rig.add_argument("--format", default="json", help=f"outputs, comma-separated: {', '.join(RIG_FORMATS)}")
+    rig.add_argument("--format", default="glb,json", help=f"outputs, comma-separated: {', '.join(RIG_FORMATS)}")
     rig.add_argument("--preview", action="store_true", help="also write <stem>.rig.png (front and side)")
     rig.set_defaults(run=_rig)
+
+    anim = sub.add_parser("animate", help="retarget a BVH motion onto a rigged GLB")
+    anim.add_argument("rig", metavar="RIG.glb", help="a GLB from scanrig rig")
+    anim.add_argument("motion", metavar="MOTION.bvh",
+                      help="a BVH clip (CMU, MakeHuman, Mixamo or Unreal bone names)")
+    anim.add_argument("-o", "--out", required=True, help="the animated GLB to write")
+    anim.add_argument("--preview", action="store_true", help="also write OUT.png, a strip of poses")
+    anim.set_defaults(run=_animate)
 
     ev = sub.add_parser("eval", help="rig a dataset and score it (DESIGN.md section 5)")
     ev.add_argument("--data", required=True, help="a scanrig synth folder or a realval-style folder")
@@ -208,7 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", required=True, help="weights file (a checkpoint beside it resumes)")
     train.add_argument("--epochs-up", type=int, default=150)
     train.add_argument("--epochs-facing", type=int, default=180)
-    train.add_argument("--epochs", type=int, default=30, help="segment: training epochs")
+    train.add_argument("--epochs-refine", type=int, default=100, help="orient: up refinement epochs")
+    train.add_argument("--epochs", type=int, default=20, help="segment: training epochs")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true")
     train.set_defaults(run=_train)

@@ -31,7 +31,7 @@ import point_cloud_utils as pcu
 import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.csgraph
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, cKDTree
 
 from .io import Scan, triangle_areas
 
@@ -159,6 +159,7 @@ class _PointSurface:
 
     K = 8
     NORMAL_SPACING = 0.006  # normals are estimated and voted on a 6 mm grid
+    FAR = 0.12
 
     def __init__(self, points, normals):
         self.origin, self.rotation = _principal_frame(points)
@@ -182,7 +183,16 @@ class _PointSurface:
         _, index = self.vote_tree.query(queries, k=self.K, workers=-1)
         offset = queries[:, None, :] - self.points[index]
         offset /= np.maximum(np.linalg.norm(offset, axis=2, keepdims=True), 1e-12)
-        return np.einsum("qkd,qkd->q", offset, self.normals[index]) < 0
+        inside = np.einsum("qkd,qkd->q", offset, self.normals[index]) < 0
+        # far from every point, the local vote can be fooled by one mis-oriented patch
+        # and call a cell in the open inside; no human has an empty ball of 12 cm
+        # radius, or any point outside its own convex hull, so test those against it
+        far = inside & (self.tree.query(queries, workers=-1)[0] > self.FAR)
+        if far.any():
+            hull = ConvexHull(self.points)
+            outside = (queries[far] @ hull.equations[:, :3].T + hull.equations[:, 3]).max(axis=1) > 0
+            inside[np.flatnonzero(far)[outside]] = False
+        return inside
 
 
 def _hole_caps(vertices, faces):

@@ -40,12 +40,15 @@ class Scan:
     normals : (n, 3) float64 unit vectors, or None (point clouds only)
     units : 'm', 'cm' or 'mm'
     source : where it came from (a path), for messages
+    original : the mesh as given, before cleaning, kept when it has UVs or colours
+      (the rigged GLB carries it, with its look); None otherwise
     """
     vertices: np.ndarray
     faces: np.ndarray | None
     units: str
     normals: np.ndarray | None = None
     source: str = "<array>"
+    original: trimesh.Trimesh | None = None
 
     @property
     def scale(self) -> float:
@@ -80,7 +83,8 @@ def load_scan(source, units: str = "auto", *, max_faces: int = MAX_FACES,
     if units != "auto" and units not in UNIT_SCALE:
         raise ScanError(f"unknown units {units!r}; use auto, m, cm or mm")
     name = str(source) if isinstance(source, (str, os.PathLike)) else "<array>"
-    vertices, faces, normals = _read(source, max_faces)
+    vertices, faces, normals, read = _read(source, max_faces)
+    original = _with_look(read)
     if faces is not None and len(faces) > max_faces:
         raise ScanError(f"{len(faces):,} faces is over the limit of {max_faces:,}")
     _check_shape(vertices[np.isfinite(vertices).all(axis=1)])
@@ -93,21 +97,34 @@ def load_scan(source, units: str = "auto", *, max_faces: int = MAX_FACES,
     if len(vertices) < min_points:
         raise ScanError(f"only {len(vertices)} points; a scan needs at least {min_points}")
     units = _resolve_units(vertices, units)
-    return Scan(vertices=vertices, faces=faces, units=units, normals=normals, source=name)
+    return Scan(vertices=vertices, faces=faces, units=units, normals=normals, source=name, original=original)
+
+
+def _with_look(source) -> trimesh.Trimesh | None:
+    """The mesh as read when it carries UVs with a texture, or colours; else None."""
+    if not isinstance(source, trimesh.Trimesh) or len(source.faces) == 0:
+        return None
+    visual = source.visual
+    if visual.kind == "texture" and getattr(visual, "uv", None) is not None and len(visual.uv) == len(source.vertices):
+        return source
+    if visual.kind in ("vertex", "face"):
+        return source
+    return None
 
 
 # ---------------------------------------------------------------- reading
 
 def _read(source, max_faces):
-    """(vertices (n,3) float64, faces (m,3) int64 or None, normals (n,3) or None)."""
+    """(vertices (n,3) float64, faces (m,3) int64 or None, normals (n,3) or None, the
+    trimesh object read or None)."""
     if isinstance(source, trimesh.Trimesh):
-        return _from_trimesh(source)
+        return (*_from_trimesh(source), source)
     if isinstance(source, trimesh.PointCloud):
-        return np.asarray(source.vertices, np.float64), None, None
+        return np.asarray(source.vertices, np.float64), None, None, None
     if isinstance(source, tuple) and len(source) == 2:
-        return _as_vertices(source[0]), _as_faces(source[1]), None
+        return _as_vertices(source[0]), _as_faces(source[1]), None, None
     if isinstance(source, np.ndarray):
-        return _from_point_array(source)
+        return (*_from_point_array(source), None)
     if not isinstance(source, (str, os.PathLike)):
         raise ScanError(f"cannot read a scan from a {type(source).__name__}")
     path = Path(source)
@@ -126,9 +143,9 @@ def _read(source, max_faces):
             array = np.load(path, allow_pickle=False)
         except Exception:
             raise ScanError("not a readable .npy array") from None
-        return _from_point_array(array)
+        return (*_from_point_array(array), None)
     if suffix == ".xyz":
-        return _from_point_array(_read_xyz(path))
+        return (*_from_point_array(_read_xyz(path)), None)
     if suffix == ".ply":
         _check_ply_header(path, max_faces)
     try:
@@ -148,10 +165,10 @@ def _read(source, max_faces):
             raise ScanError("the file holds no mesh or point cloud")
     if isinstance(loaded, trimesh.Trimesh):
         if len(loaded.faces) == 0:
-            return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded)
-        return _from_trimesh(loaded)
+            return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded), None
+        return (*_from_trimesh(loaded), loaded)
     if isinstance(loaded, trimesh.PointCloud):
-        return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded)
+        return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded), None
     raise ScanError("the file holds no mesh or point cloud")
 
 

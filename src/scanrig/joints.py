@@ -24,10 +24,12 @@ from .skeleton import JOINT_NAMES, MIRROR, N_JOINTS, PARENTS
 @dataclasses.dataclass
 class JointOptions:
     """The extractor's settings and the paper's ablation switches (Tables II, III)."""
-    attention_threshold: float = 0.6
-    min_points: int = 3            # fewer above the threshold: take the label's best points
+    # the paper keeps attention >= 0.6; our network's scores run lower (its target is
+    # 1 / (1 + d / 5 cm)), and on the validation split 0.3 gives PCK 76 % against 40 %
+    attention_threshold: float = 0.3
+    min_points: int = 8            # fewer above the threshold: take the label's best points
     eps_m: float = 0.06            # DBSCAN radius on points, metres (the paper: 0.25 of its unit scale)
-    vote_eps_m: float = 0.03       # DBSCAN radius on votes, which gather tighter
+    vote_eps_m: float = 0.05       # DBSCAN radius on votes
     use_votes: bool = True         # centroid of the votes (ours) or of the points (the paper)
     use_attention: bool = True     # weight by the attention score
     use_sdf: bool = True           # weight by |SDF|
@@ -62,7 +64,7 @@ def extract_joints(points, radii, labels, attention, votes=None, options: JointO
         weight = _weights(radii[keep], attention[keep], options)
         joints[k] = weight @ where[keep] / weight.sum()
         # confident: enough points, and the network put them near the joint
-        confidence[k] = float(np.clip(np.mean(attention[keep]) / options.attention_threshold, 0, 1)
+        confidence[k] = float(np.clip(np.mean(attention[keep]) / 0.5, 0, 1)
                               * min(1.0, len(keep) / options.min_points))
     missing = np.isnan(joints[:, 0])
     if missing.all():
@@ -104,3 +106,30 @@ def _fill_missing(joints, missing):
             elif kids:
                 joints[k] = joints[kids[0]]
     joints[np.isnan(joints[:, 0])] = np.nanmean(joints, axis=0)
+
+
+def implausibility(joints) -> str | None:
+    """Why a canonical skeleton (21, 3, metres) cannot be a human's, or None.
+
+    Loose bounds, far outside every body in the synthetic and real data (any pose), so
+    that a badly rigged person is still rigged and only a skeleton no person has is
+    refused: legs 10-80 % and arms 8-70 % of the skeleton's length from head to ankles,
+    left and right limbs within a factor 3, the head above the hips.
+    """
+    j = {n: joints[i] for i, n in enumerate(JOINT_NAMES)}
+
+    def chain(*names):
+        return sum(np.linalg.norm(j[a] - j[b]) for a, b in zip(names[:-1], names[1:]))
+
+    legs = [chain(f"{s}_hip", f"{s}_knee", f"{s}_ankle") for s in "lr"]
+    arms = [chain(f"{s}_shoulder", f"{s}_elbow", f"{s}_hand") for s in "lr"]
+    size = chain("head", "neck", "chest", "spine", "hips") + max(legs)
+    if size < 0.3:
+        return f"its skeleton is {size:.2f} m long"
+    if j["head"][1] <= j["hips"][1]:
+        return "its head is not above its hips"
+    for name, pair, low, high in (("legs", legs, 0.1, 0.8), ("arms", arms, 0.08, 0.7)):
+        share = np.array(pair) / size
+        if share.min() < low or share.max() > high or max(pair) > 3 * min(pair):
+            return f"its {name} are {share[0]:.0%} and {share[1]:.0%} of its length"
+    return None

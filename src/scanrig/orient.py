@@ -4,7 +4,10 @@ the canonical frame they define.
 Up: the cloud is put in its principal-axis frame (which removes most of the rotation)
 and a small point network (shared MLP, max pooling) regresses the up vector in that
 frame; training turns the clouds at random first, so it learns every case the axes
-leave open (T-poses, crouches, raised arms).
+leave open (T-poses, crouches, raised arms). A second network of the same shape then
+refines it twice: it sees the cloud turned upright by the current estimate and
+regresses the remaining tilt, an easier problem than the first (errors of a few
+degrees, not any rotation).
 
 Facing, as the paper: the up-aligned cloud is cut into K horizontal slices, each
 becomes a 64x64 binary image, a Vision Transformer predicts one facing vector per
@@ -106,6 +109,18 @@ def up_input(centers, radii, n_points: int, rng=None):
     return np.column_stack([local, radii[index] / size]).astype(np.float32), axes
 
 
+def refine_input(centers, radii, up, n_points: int, rng=None):
+    """The refinement network's input: the cloud turned so that `up` is +Y, centred,
+    divided by its RMS size, as (n_points, 4) float32 (x, y, z, r), and that turn."""
+    turn = align_up(up)
+    weights = radii ** 3
+    centred = centers - (weights @ centers) / weights.sum()
+    size = np.sqrt((weights @ (centred ** 2).sum(1)) / weights.sum())
+    index = _choose(len(centers), n_points, rng)
+    local = centred[index] @ turn.T / size
+    return np.column_stack([local, radii[index] / size]).astype(np.float32), turn
+
+
 def _choose(n, k, rng):
     if rng is None:  # inference: a fixed, even subset
         return np.linspace(0, n - 1, k).astype(np.int64) if n >= k else np.arange(k) % n
@@ -190,7 +205,7 @@ def _torch():
 
 
 def build_models(config: OrientConfig):
-    """(UpNet, FacingViT) for a config."""
+    """(UpNet, FacingViT, UpNet for the refinement) for a config."""
     torch = _torch()
     nn = torch.nn
 
@@ -243,7 +258,7 @@ def build_models(config: OrientConfig):
             merged = self.merge(torch.cat([per_slice, encoded], dim=2).reshape(b, -1))
             return merged, per_slice
 
-    return UpNet(), FacingViT()
+    return UpNet(), FacingViT(), UpNet()
 
 
 # ---------------------------------------------------------------- inference
@@ -255,8 +270,13 @@ class OrientationModel:
         torch = _torch()
         state = torch.load(path, map_location="cpu", weights_only=False)
         self.config = OrientConfig(**state["config"])
-        self.up_net, self.facing_net = build_models(self.config)
+        self.up_net, self.facing_net, self.refine_net = build_models(self.config)
         self.up_net.load_state_dict(state["up"])
+        if "refine" in state:
+            self.refine_net.load_state_dict(state["refine"])
+            self.refine_net.eval()
+        else:
+            self.refine_net = None
         self.facing_net.load_state_dict(state["facing"])
         self.up_net.eval()
         self.facing_net.eval()
@@ -266,7 +286,20 @@ class OrientationModel:
         x, axes = up_input(centers, radii, self.config.up_points)
         with torch.no_grad():
             local = self.up_net(torch.from_numpy(x)[None])[0].numpy()
-        return _unit(local @ axes)
+        up = _unit(local @ axes)
+        if self.refine_net is not None:
+            for _ in range(2):
+                up = self.refine_up(centers, radii, up)
+        return up
+
+    def refine_up(self, centers, radii, up) -> np.ndarray:
+        """One refinement step: the cloud turned upright by `up`, the residual tilt
+        regressed there."""
+        torch = _torch()
+        x, turn = refine_input(centers, radii, up, self.config.up_points)
+        with torch.no_grad():
+            local = self.refine_net(torch.from_numpy(x)[None])[0].numpy()
+        return _unit(local @ turn)
 
     def predict_facing(self, centers, radii, up):
         """(facing (3,) unit, orthogonal to up; confidence in [0, 1]).

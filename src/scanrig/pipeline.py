@@ -13,7 +13,7 @@ import numpy as np
 from .geometry import unit
 from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
-from .joints import JointOptions, extract_joints
+from .joints import JointOptions, extract_joints, implausibility
 from .orient import CanonicalFrame, Orientation, estimate_orientation
 from .segment import segment
 from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, part_labels
@@ -21,8 +21,12 @@ from .skin import skin_weights
 
 AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1),
         "-x": (-1, 0, 0), "-y": (0, -1, 0), "-z": (0, 0, -1)}
-# below this mean joint confidence the cloud is not taken for a human body
-MIN_CONFIDENCE = 0.05
+# below this mean joint confidence the cloud is not taken for a human body (bodies in
+# the synthetic and real validation data: 0.59 and more)
+MIN_CONFIDENCE = 0.3
+# the spheres' volume over their convex hull's: at most 0.27 for every synthetic and
+# real body (limbs leave the hull mostly empty); 0.40 for a cylinder, 0.74 for a ball
+MAX_SOLIDITY = 0.35
 
 
 @dataclasses.dataclass
@@ -32,6 +36,7 @@ class RigOptions:
     up: str | np.ndarray | None = None   # 'auto'/None, an axis name ('y', '-z', ...) or a vector
     orient: bool = True                  # False: the input frame is taken as canonical
     refine_facing: bool = True           # re-run segmentation facing the joints' own front
+    check_facing: bool = True            # also try the facing turned round; keep the surer
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
@@ -49,6 +54,7 @@ class Rig:
     frame: CanonicalFrame       # input frame (input units) <-> canonical metres
     timings: dict
     weights: np.ndarray | None = None   # (V, 21) skin weights of scan.vertices
+    original_weights: np.ndarray | None = None  # of scan.original's vertices, when kept
     source: str = "<array>"
     names: tuple = JOINT_NAMES
     parents: tuple = PARENTS
@@ -133,8 +139,23 @@ def rig(source, options: RigOptions | None = None, **overrides) -> Rig:
     cloud = interior_cloud(scan)
     if len(cloud) < 50:
         raise ScanError(f"only {len(cloud)} interior points: the scan has no usable volume")
+    solid = solidity(cloud)
+    if solid > MAX_SOLIDITY:
+        raise ScanError(f"does not look like a human body (a solid blob: it fills {solid:.0%} of its hull "
+                        "with no room for limbs)")
     clock.lap("interior")
     return rig_cloud(scan, cloud, options, clock.timings)
+
+
+def solidity(cloud) -> float:
+    """The interior spheres' total volume over the volume of their centres' hull."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        hull = ConvexHull(cloud.centers).volume
+    except QhullError:
+        return 1.0  # flat: no body
+    return float((4 / 3 * np.pi * cloud.radii ** 3).sum() / max(hull, 1e-12))
 
 
 def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None) -> Rig:
@@ -158,23 +179,40 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None) -> Rig:
         clock.lap("joints")
     else:
         frame, joints, confidence, labels = _segment_and_extract(cloud, frame, options, clock)
-        if float(np.mean(confidence)) < MIN_CONFIDENCE:
-            raise ScanError(f"does not look like a human body (joint confidence {np.mean(confidence):.2f})")
-    weights = None
+        reason = implausibility(joints)
+        if reason is None and float(np.mean(confidence)) < MIN_CONFIDENCE:
+            reason = f"joint confidence {np.mean(confidence):.2f}"
+        if reason is not None:
+            raise ScanError(f"does not look like a human body ({reason})")
+    weights = original_weights = None
     if options.skin:
-        weights = skin_weights(frame.to_canonical(scan.vertices * scan.scale), scan.faces,
-                               frame.to_canonical(cloud.centers), labels, joints)
+        centers = frame.to_canonical(cloud.centers)
+        weights = skin_weights(frame.to_canonical(scan.vertices * scan.scale), scan.faces, centers, labels, joints)
+        if scan.original is not None:  # the mesh as given, with its UVs or colours
+            original = scan.original
+            original_weights = skin_weights(frame.to_canonical(np.asarray(original.vertices) * scan.scale),
+                                            np.asarray(original.faces), centers, labels, joints)
         clock.lap("skin")
     # so far the frame took metres in the scan's axes; the rig's frame takes input units
     input_frame = CanonicalFrame(frame.rotation, frame.origin, scan.scale)
     return Rig(joints=input_frame.to_input(joints), confidence=confidence, up=frame.rotation[1],
                facing=frame.rotation[2], units=scan.units, scan=scan, frame=input_frame,
-               timings=clock.timings, weights=weights, source=scan.source)
+               timings=clock.timings, weights=weights, original_weights=original_weights,
+               source=scan.source)
 
 
 def _segment_and_extract(cloud, frame, options, clock):
+    """Segment in the frame (and, checking the facing, in the frame turned about up by
+    a half turn, keeping the one the network is surer of), extract the joints, and
+    once more facing the joints' own front when that differs."""
     canonical = frame.to_canonical(cloud.centers)
     parts = segment(canonical, cloud.radii)
+    if options.orient and options.check_facing:
+        behind = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
+        other = segment(behind.to_canonical(cloud.centers), cloud.radii)
+        if _certainty(other) > _certainty(parts):
+            frame, parts = behind, other
+            canonical = frame.to_canonical(cloud.centers)
     clock.lap("segment")
     joints, confidence = extract_joints(canonical, cloud.radii, parts.labels, parts.attention, parts.votes,
                                         options.joints)
@@ -183,8 +221,14 @@ def _segment_and_extract(cloud, frame, options, clock):
         turn = _facing_correction(joints)
         if turn is not None:
             frame = CanonicalFrame.from_orientation(frame.rotation[1], frame.rotation.T @ turn, frame.origin)
-            return _segment_and_extract(cloud, frame, dataclasses.replace(options, refine_facing=False), clock)
+            again = dataclasses.replace(options, refine_facing=False, check_facing=False)
+            return _segment_and_extract(cloud, frame, again, clock)
     return frame, joints, confidence, parts.labels
+
+
+def _certainty(parts) -> float:
+    """How sure the segmentation is: the mean probability of the chosen labels."""
+    return float(parts.probabilities.max(axis=1).mean())
 
 
 def template_joints(canonical, radii):

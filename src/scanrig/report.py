@@ -76,18 +76,62 @@ def figures(records, folder: Path, stem: str) -> list:
     return names
 
 
+def worst_gallery(records, cases, path: Path, count: int = 12) -> str | None:
+    """A grid of the `count` worst-rigged cases (largest mean joint error): the scan
+    from the front in the rig's upright frame, the predicted skeleton in colour and the
+    true one dashed black. `cases` regenerates the cases (seeded, like the records)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .export.preview import draw_skeleton
+    from .pipeline import RigOptions, rig
+
+    good = [r for r in records if "error" not in r]
+    worst = sorted(good, key=lambda r: -np.mean(r["joint_errors_m"]))[:count]
+    wanted = {r["name"]: r for r in worst}
+    found = {c.name: c for c in cases if c.name in wanted}
+    if not found:
+        return None
+    columns = min(6, len(found))
+    rows = int(np.ceil(len(found) / columns))
+    fig, axes = plt.subplots(rows, columns, figsize=(2.4 * columns, 3.6 * rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, r in zip(axes.ravel(), [w for w in worst if w["name"] in found]):
+        case = found[r["name"]]
+        result = rig((case.vertices, case.faces), RigOptions(skin=False, units=case.units))
+        points = result.frame.to_canonical(result.scan.vertices)
+        points = points[:: max(1, len(points) // 8000)]
+        ax.scatter(points[:, 0], points[:, 1], s=0.2, c="#aaaaaa", linewidths=0)
+        draw_skeleton(ax, result.frame.to_canonical(result.joints)[:, :2], result.confidence)
+        draw_skeleton(ax, result.frame.to_canonical(case.joints)[:, :2], colour="black", style="--")
+        ax.set_aspect("equal")
+        ax.set_title(f"{r['name']}\n{100 * np.mean(r['joint_errors_m']):.1f} cm", fontsize=7)
+    fig.tight_layout()
+    name = _save(fig, path)
+    plt.close(fig)
+    return name
+
+
 def _save(fig, path: Path) -> str:
     with atomic_write(path, "wb") as f:
         fig.savefig(f, format="png", dpi=90)
     return path.name
 
 
-def write_report(path, records: dict, summaries: dict, run: dict, title: str = "scanrig evaluation") -> None:
-    """records and summaries: pipeline name -> records / summary; "scanrig" is ours."""
+def write_report(path, records: dict, summaries: dict, run: dict, title: str = "scanrig evaluation",
+                 cases=None) -> None:
+    """records and summaries: pipeline name -> records / summary; "scanrig" is ours.
+    cases: the cases again (an iterable), for the gallery of the worst."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     ours = records["scanrig"]
     images = figures(ours, path.parent, path.stem)
+    if cases is not None:
+        gallery = worst_gallery(ours, cases, path.parent / f"{path.stem}_worst.png")
+        images += [gallery] if gallery else []
     failures = [r for r in ours if "error" in r]
     text = [f"# {title}", "",
             f"Data `{run.get('data')}`, rotation `{run.get('rotate')}`, damage `{run.get('damage')}`, "

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import random_rotation, rotate
-from .orient import OrientConfig, build_models, slice_images, turn_slices, up_input, yaw_of
+from .orient import OrientConfig, build_models, refine_input, slice_images, turn_slices, up_input, yaw_of
 from .synth.dataset import load_sample, split_of
 
 
@@ -36,9 +36,10 @@ def _perturb(up, rng, degrees):
     return rotate(up, axis, np.radians(abs(rng.normal(0, degrees))))
 
 
-def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, seed: int = 0,
-                 batch: int = 32, progress: bool = True) -> dict:
-    """Train the up network and the facing ViT on a synthetic dataset; write `out`.
+def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, epochs_refine: int = 100,
+                 seed: int = 0, batch: int = 32, progress: bool = True) -> dict:
+    """Train the up network, the facing ViT and the up refinement on a synthetic
+    dataset; write `out`.
 
     Returns the validation metrics (median and p95 angle errors, degrees).
     """
@@ -48,7 +49,7 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, s
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     config = OrientConfig()
-    up_net, facing_net = build_models(config)
+    up_net, facing_net, refine_net = build_models(config)
     train, val = load_clouds(data, "train"), load_clouds(data, "val")
     if not train or not val:
         raise ValueError(f"{data} has no train or val samples")
@@ -60,7 +61,9 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, s
     # has frozen it (MODEL_CARD, run 2)
     sched_up = torch.optim.lr_scheduler.CosineAnnealingLR(optim_up, T_max=epochs_up)
     sched_facing = torch.optim.lr_scheduler.CosineAnnealingLR(optim_facing, T_max=epochs_facing)
-    state = {"epoch_up": 0, "epoch_facing": 0, "wall_s": 0.0}
+    optim_refine = torch.optim.Adam(refine_net.parameters(), lr=1e-3)
+    sched_refine = torch.optim.lr_scheduler.CosineAnnealingLR(optim_refine, T_max=epochs_refine)
+    state = {"epoch_up": 0, "epoch_facing": 0, "epoch_refine": 0, "wall_s": 0.0}
     if checkpoint.exists():  # resume
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
         up_net.load_state_dict(saved["up"])
@@ -69,15 +72,21 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, s
         optim_facing.load_state_dict(saved["optim_facing"])
         sched_up.load_state_dict(saved["sched_up"])
         sched_facing.load_state_dict(saved["sched_facing"])
-        state = saved["state"]
-        rng = np.random.default_rng([seed, state["epoch_up"], state["epoch_facing"]])
-        torch.manual_seed(seed + state["epoch_up"] * 1000 + state["epoch_facing"])
+        if "refine" in saved:  # (checkpoints from before the refinement stage lack it)
+            refine_net.load_state_dict(saved["refine"])
+            optim_refine.load_state_dict(saved["optim_refine"])
+            sched_refine.load_state_dict(saved["sched_refine"])
+        state = {"epoch_refine": 0, **saved["state"]}
+        rng = np.random.default_rng([seed, state["epoch_up"], state["epoch_facing"], state["epoch_refine"]])
+        torch.manual_seed(seed + state["epoch_up"] * 1000 + state["epoch_facing"] + 7 * state["epoch_refine"])
 
     def save_checkpoint():
         torch.save({"up": up_net.state_dict(), "facing": facing_net.state_dict(),
+                    "refine": refine_net.state_dict(),
                     "optim_up": optim_up.state_dict(), "optim_facing": optim_facing.state_dict(),
+                    "optim_refine": optim_refine.state_dict(),
                     "sched_up": sched_up.state_dict(), "sched_facing": sched_facing.state_dict(),
-                    "state": state}, checkpoint)
+                    "sched_refine": sched_refine.state_dict(), "state": state}, checkpoint)
 
     def run_stage(name, net, optimizer, scheduler, epochs, batch_size, batch_loss):
         """Train one network for its epochs (from where a checkpoint left off); each
@@ -130,22 +139,43 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, s
 
     run_stage("facing", facing_net, optim_facing, sched_facing, epochs_facing, batch // 2, facing_loss)
 
-    metrics = evaluate_orient(up_net, facing_net, config, val, seed=seed)
+    # ---- up refinement: the cloud turned upright by the true up tilted by the first
+    # network's kind of error (a few degrees, now and then tens), the rest regressed
+    def refine_loss(chunk):
+        xs, targets = [], []
+        for i in chunk:
+            centers, radii, up, _ = train[i]
+            rotation = random_rotation(rng)
+            up = rotation @ up
+            tilt = 8.0 if rng.random() < 0.85 else 30.0
+            coarse = _perturb(up, rng, tilt)
+            x, turn = refine_input(centers @ rotation.T, radii, coarse, config.up_points, rng)
+            xs.append(x)
+            targets.append(turn @ up)
+        prediction = refine_net(torch.from_numpy(np.stack(xs)))
+        target = torch.from_numpy(np.stack(targets).astype(np.float32))
+        return (1 - torch.nn.functional.cosine_similarity(prediction, target)).mean()
+
+    run_stage("refine", refine_net, optim_refine, sched_refine, epochs_refine, batch, refine_loss)
+
+    metrics = evaluate_orient(up_net, facing_net, config, val, seed=seed, refine_net=refine_net)
     torch.save({"config": dataclasses.asdict(config), "up": up_net.state_dict(),
-                "facing": facing_net.state_dict(),
+                "facing": facing_net.state_dict(), "refine": refine_net.state_dict(),
                 "meta": {"data": str(data), "train": len(train), "val_n": len(val), "seed": seed,
-                         "epochs_up": epochs_up, "epochs_facing": epochs_facing,
+                         "epochs_up": epochs_up, "epochs_facing": epochs_facing, "epochs_refine": epochs_refine,
                          "wall_s": round(state["wall_s"], 1), "val_metrics": metrics}}, out)
     return metrics
 
 
-def evaluate_orient(up_net, facing_net, config, clouds, *, seed: int = 0, rotations: int = 1) -> dict:
+def evaluate_orient(up_net, facing_net, config, clouds, *, seed: int = 0, rotations: int = 1,
+                    refine_net=None) -> dict:
     """Up and facing angle errors (degrees) on clouds, each under random SO(3) rotations."""
     from .metrics import angle_deg
     from .orient import OrientationModel
 
     model = OrientationModel.__new__(OrientationModel)
     model.config, model.up_net, model.facing_net = config, up_net.eval(), facing_net.eval()
+    model.refine_net = refine_net.eval() if refine_net is not None else None
     rng = np.random.default_rng(seed + 1)
     up_errors, facing_errors = [], []
     for centers, radii, up, facing in clouds:
@@ -211,7 +241,7 @@ def noisy_frame(sample, rng, *, yaw_deg=12.0, tilt_deg=4.0):
     return CanonicalFrame.from_orientation(up, facing, weights @ sample["centers"] / weights.sum())
 
 
-def train_segment(data, out, *, epochs: int = 30, seed: int = 0, batch: int = 8,
+def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
                   progress: bool = True) -> dict:
     """Train the segmentation network on a synthetic dataset; write `out`.
 
@@ -236,13 +266,11 @@ def train_segment(data, out, *, epochs: int = 30, seed: int = 0, batch: int = 8,
     out = Path(out)
     checkpoint = out.with_suffix(".ckpt")
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=epochs)
     state = {"epoch": 0, "wall_s": 0.0, "history": []}
     if checkpoint.exists():
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
         net.load_state_dict(saved["net"])
         optimizer.load_state_dict(saved["optimizer"])
-        scheduler.load_state_dict(saved["scheduler"])
         state = saved["state"]
         rng = np.random.default_rng([seed, state["epoch"]])
         torch.manual_seed(seed + state["epoch"])
@@ -271,6 +299,9 @@ def train_segment(data, out, *, epochs: int = 30, seed: int = 0, batch: int = 8,
     bar = tqdm(total=epochs, initial=state["epoch"], desc="segment", disable=not progress)
     while state["epoch"] < epochs:
         start = time.perf_counter()
+        # cosine decay from 1e-3, computed from the epoch (a resumed run may change `epochs`)
+        for group in optimizer.param_groups:
+            group["lr"] = 1e-3 * 0.5 * (1 + np.cos(np.pi * state["epoch"] / epochs))
         net.train()
         losses = []
         for chunk in np.array_split(rng.permutation(len(train)), max(1, len(train) // batch)):
@@ -281,13 +312,11 @@ def train_segment(data, out, *, epochs: int = 30, seed: int = 0, batch: int = 8,
             loss.backward()
             optimizer.step()
             losses.append(loss.item())
-        scheduler.step()
         state["epoch"] += 1
         state["wall_s"] += time.perf_counter() - start
         metrics = evaluate_segment(net, config, val)
         state["history"].append({"epoch": state["epoch"], "loss": float(np.mean(losses)), **metrics})
-        torch.save({"net": net.state_dict(), "optimizer": optimizer.state_dict(),
-                    "scheduler": scheduler.state_dict(), "state": state}, checkpoint)
+        torch.save({"net": net.state_dict(), "optimizer": optimizer.state_dict(), "state": state}, checkpoint)
         _save_segment(out, net, config, data, train, seed, state, metrics)
         bar.update(1)
         bar.set_postfix(loss=f"{np.mean(losses):.4f}", acc=f"{metrics['label_accuracy']:.3f}",

@@ -38,8 +38,8 @@ def bvh_text(joints_upright, leaf_ends) -> str:
             emit(c, depth + 1)
         if not children[k]:
             end = leaf_ends[k] - joints_upright[k]
-            lines += [f"{pad}  End Site", f"{pad}  {{", f"{pad}    OFFSET {end[0]:.6f} {end[1]:.6f} {end[2]:.6f}",
-                      f"{pad}  }}"]
+            lines.extend([f"{pad}  End Site", f"{pad}  {{",
+                          f"{pad}    OFFSET {end[0]:.6f} {end[1]:.6f} {end[2]:.6f}", f"{pad}  }}"])
         lines.append(f"{pad}}}")
 
     emit(0, 0)

@@ -2,10 +2,9 @@
 
 The mesh keeps the input's own frame and units; a root node carries the transform to
 glTF's convention (metres, +Y up, facing +Z, feet on y = 0), so every viewer shows the
-body upright while the vertex data stay what the user gave. Under the root: the mesh
-node (with its skin) and the 21 joints, named as DESIGN.md, in rest pose (identity
-rotations, translations from their parents), with inverse bind matrices that make the
-rest pose the bind pose.
+body upright while the vertex data stay what the user gave. Under the root: the 21
+joints, named as DESIGN.md, in rest pose (identity rotations, translations from their
+parents), with inverse bind matrices that make the rest pose the bind pose.
 """
 from __future__ import annotations
 
@@ -29,32 +28,41 @@ def root_matrix(rig) -> np.ndarray:
 
 
 def inverse_bind_matrices(joints) -> np.ndarray:
-    """(21, 4, 4): the inverse of each joint's rest transform relative to the mesh
-    node's space (a translation to the joint)."""
+    """(21, 4, 4): each joint's rest transform below the root, inverted (a translation
+    by minus the joint), so that joint x bind = root: the rest pose is the bind pose."""
     out = np.tile(np.eye(4), (len(joints), 1, 1))
     out[:, :3, 3] = -np.asarray(joints, float)
     return out
 
 
-def gltf_document(rig, animation=None):
-    """A pygltflib.GLTF2 with its binary blob set. `animation`: optional (name, times (t,),
-    rotations (t, 21, 4) xyzw quaternions, hips translations (t, 3) input units)."""
+def gltf_document(rig):
+    """A pygltflib.GLTF2 with its binary blob set. The mesh is the one given, with its
+    UVs, texture or colours, when the input had them; else the cleaned scan."""
     import pygltflib as g
 
-    vertices = np.asarray(rig.scan.vertices, np.float32)
-    weights = np.asarray(rig.weights, np.float32)
+    original = rig.scan.original if rig.original_weights is not None else None
+    if original is not None:
+        vertices, faces, normals = original.vertices, original.faces, original.vertex_normals
+        weights = rig.original_weights
+    else:
+        vertices, faces, normals = rig.scan.vertices, rig.scan.faces, rig.scan.normals
+        weights = rig.weights
+        if normals is None and faces is not None:
+            import trimesh
+            normals = trimesh.Trimesh(vertices, faces, process=False).vertex_normals
+    vertices = np.asarray(vertices, np.float32)
+    weights = np.asarray(weights, np.float32)
     order = np.argsort(-weights, axis=1)[:, :4]
     joints0 = order.astype(np.uint8)
     weights0 = np.take_along_axis(weights, order, axis=1)
     weights0 /= weights0.sum(axis=1, keepdims=True)
+    joints0[weights0 == 0] = 0  # unused influences point at joint 0, as the spec asks
     blob = bytearray()
     views, accessors = [], []
 
     def add(array, component, kind, target=None, minmax=False):
         array = np.ascontiguousarray(array)
-        while len(blob) % 4:
-            blob.append(0)
-        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=array.nbytes, target=target))
+        views.append(g.BufferView(buffer=0, byteOffset=_pad(blob), byteLength=array.nbytes, target=target))
         blob.extend(array.tobytes())
         count = len(array)
         accessor = g.Accessor(bufferView=len(views) - 1, componentType=component, count=count, type=kind)
@@ -67,24 +75,45 @@ def gltf_document(rig, animation=None):
     attributes = g.Attributes(POSITION=add(vertices, FLOAT, "VEC3", ARRAY_BUFFER, minmax=True),
                               JOINTS_0=add(joints0, UNSIGNED_BYTE, "VEC4", ARRAY_BUFFER),
                               WEIGHTS_0=add(weights0, FLOAT, "VEC4", ARRAY_BUFFER))
-    normals = rig.scan.normals
-    if normals is None and rig.scan.faces is not None:
-        import trimesh
-        normals = trimesh.Trimesh(rig.scan.vertices, rig.scan.faces, process=False).vertex_normals
     if normals is not None:
         attributes.NORMAL = add(np.asarray(normals, np.float32), FLOAT, "VEC3", ARRAY_BUFFER)
-    if rig.scan.faces is not None:
-        indices = add(np.asarray(rig.scan.faces, np.uint32).reshape(-1), UNSIGNED_INT, "SCALAR",
-                      ELEMENT_ARRAY_BUFFER)
-        primitive = g.Primitive(attributes=attributes, indices=indices, mode=TRIANGLES)
+    materials, textures, images, samplers = [], [], [], []
+    if original is not None:
+        visual = original.visual
+        if visual.kind == "texture":
+            uv = np.asarray(visual.uv, np.float32).copy()
+            uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down the image
+            attributes.TEXCOORD_0 = add(uv, FLOAT, "VEC2", ARRAY_BUFFER)
+            image = _texture_png(visual)
+            material = g.Material(name="scan", pbrMetallicRoughness=g.PbrMetallicRoughness(
+                metallicFactor=0.0, roughnessFactor=1.0))
+            if image is not None:
+                views.append(g.BufferView(buffer=0, byteOffset=_pad(blob), byteLength=len(image)))
+                blob.extend(image)
+                images.append(g.Image(bufferView=len(views) - 1, mimeType="image/png"))
+                samplers.append(g.Sampler())
+                textures.append(g.Texture(source=0, sampler=0))
+                material.pbrMetallicRoughness.baseColorTexture = g.TextureInfo(index=0)
+            materials.append(material)
+        else:
+            colours = np.asarray(visual.vertex_colors, np.uint8)
+            attributes.COLOR_0 = len(accessors)
+            add(colours, UNSIGNED_BYTE, "VEC4", ARRAY_BUFFER)
+            accessors[-1].normalized = True
+    if faces is not None:
+        indices = add(np.asarray(faces, np.uint32).reshape(-1), UNSIGNED_INT, "SCALAR", ELEMENT_ARRAY_BUFFER)
+        primitive = g.Primitive(attributes=attributes, indices=indices, mode=TRIANGLES,
+                                material=0 if materials else None)
     else:
         primitive = g.Primitive(attributes=attributes, mode=POINTS)
     ibm = add(inverse_bind_matrices(rig.joints).transpose(0, 2, 1).astype(np.float32), FLOAT, "MAT4")
 
-    # nodes: 0 root, 1 mesh, 2.. the joints in skeleton order
+    # nodes: 0 the skinned mesh (a scene root: glTF ignores a skinned mesh's parents),
+    # 1 the root that turns the skeleton upright, 2.. the joints in skeleton order; the
+    # skin then places the mesh by the root's transform too
     joint_node = {k: 2 + k for k in range(len(JOINT_NAMES))}
-    nodes = [g.Node(name="scanrig_root", matrix=root_matrix(rig).T.reshape(-1).tolist(), children=[1, 2]),
-             g.Node(name="scan", mesh=0, skin=0)]
+    nodes = [g.Node(name="scan", mesh=0, skin=0),
+             g.Node(name="scanrig_root", matrix=root_matrix(rig).T.reshape(-1).tolist(), children=[2])]
     for k, name in enumerate(JOINT_NAMES):
         parent = PARENTS[k]
         offset = rig.joints[k] - (rig.joints[parent] if parent >= 0 else 0.0)
@@ -92,13 +121,12 @@ def gltf_document(rig, animation=None):
         nodes.append(g.Node(name=name, translation=[float(x) for x in offset], children=children or None))
     document = g.GLTF2(
         asset=g.Asset(version="2.0", generator="scanrig"),
-        scene=0, scenes=[g.Scene(nodes=[0])], nodes=nodes,
+        scene=0, scenes=[g.Scene(nodes=[0, 1])], nodes=nodes,
         meshes=[g.Mesh(name="scan", primitives=[primitive])],
         skins=[g.Skin(name="scanrig", joints=[joint_node[k] for k in range(len(JOINT_NAMES))],
                       inverseBindMatrices=ibm, skeleton=joint_node[0])],
-        accessors=accessors, bufferViews=views)
-    if animation is not None:
-        _add_animation(document, animation, add, joint_node)
+        accessors=accessors, bufferViews=views, materials=materials, textures=textures, images=images,
+        samplers=samplers)
     while len(blob) % 4:
         blob.append(0)
     document.buffers = [g.Buffer(byteLength=len(blob))]
@@ -106,26 +134,28 @@ def gltf_document(rig, animation=None):
     return document
 
 
-def _add_animation(document, animation, add, joint_node):
-    import pygltflib as g
-
-    name, times, rotations, hips = animation
-    time_accessor = add(np.asarray(times, np.float32), FLOAT, "SCALAR", minmax=True)
-    samplers, channels = [], []
-    for k in range(rotations.shape[1]):
-        samplers.append(g.AnimationSampler(input=time_accessor, interpolation="LINEAR",
-                                           output=add(np.asarray(rotations[:, k], np.float32), FLOAT, "VEC4")))
-        channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
-                                           target=g.AnimationChannelTarget(node=joint_node[k], path="rotation")))
-    samplers.append(g.AnimationSampler(input=time_accessor, interpolation="LINEAR",
-                                       output=add(np.asarray(hips, np.float32), FLOAT, "VEC3")))
-    channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
-                                       target=g.AnimationChannelTarget(node=joint_node[0], path="translation")))
-    document.animations = [g.Animation(name=name, samplers=samplers, channels=channels)]
+def _pad(blob: bytearray) -> int:
+    """Pad the blob to a 4-byte boundary; returns its length."""
+    while len(blob) % 4:
+        blob.append(0)
+    return len(blob)
 
 
-def write_glb(rig, path, animation=None) -> None:
+def _texture_png(visual) -> bytes | None:
+    """The texture image of trimesh TextureVisuals as PNG bytes, or None."""
+    import io
+
+    material = visual.material
+    image = getattr(material, "baseColorTexture", None) or getattr(material, "image", None)
+    if image is None:
+        return None
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def write_glb(rig, path) -> None:
     """Write the rig as a skinned GLB, atomically."""
-    document = gltf_document(rig, animation)
+    document = gltf_document(rig)
     with atomic_write(path, "wb") as f:
         f.write(b"".join(document.save_to_bytes()))

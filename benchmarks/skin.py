@@ -1,0 +1,96 @@
+"""Skinning weights against the ground truth of a synthetic dataset, and the posing test.
+
+    python benchmarks/skin.py --data DIR [--rotations 2] [--seed 0]
+
+Scans: the test and val splits, each under --rotations uniform SO(3) rotations. The
+true weights (anny's, carried to the damaged scan by nearest skin point) are compared
+on the scan's vertices: mean per-vertex L1 between weight vectors, and precision and
+recall of the influencing joints (weight >= 0.05). Posing: every joint in turn rotated
+45 degrees with its descendants; no vertex farther than 15 cm from that part's bones
+may move by more than 1 cm (weights leaking onto another limb), and none may be NaN.
+"""
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+import scanrig  # noqa: E402
+from scanrig.geometry import random_rotation  # noqa: E402
+from scanrig.skeleton import PARENTS, bone_segments  # noqa: E402
+from scanrig.synth.dataset import load_sample, split_of  # noqa: E402
+from scanrig.synth.sample import dense_weights  # noqa: E402
+
+
+def subtree(k):
+    out, frontier = {k}, [k]
+    while frontier:
+        j = frontier.pop()
+        for c, p in enumerate(PARENTS):
+            if p == j and c not in out:
+                out.add(c)
+                frontier.append(c)
+    return sorted(out)
+
+
+def posing_violations(vertices, weights, joints, scale) -> int:
+    """Turn each joint 45 degrees with everything below it (LBS); count the vertices
+    that move more than 1 cm although they lie over 15 cm from every bone of that
+    part of the skeleton (weights leaking onto another limb), or become NaN."""
+    bad = 0
+    ends, first, last = bone_segments(joints)
+    for k in range(1, len(joints)):
+        below = subtree(k)
+        turn = Rotation.from_rotvec([0, 0, np.pi / 4]).as_matrix()
+        moved = (vertices - joints[k]) @ turn.T + joints[k]
+        share = weights[:, below].sum(1, keepdims=True)
+        step = np.linalg.norm(share * (moved - vertices), axis=1) * scale
+        near = np.full(len(vertices), np.inf)
+        for (a, b), f, e in zip(ends, first, last):
+            if f in below or e in below:  # its bones and the one into it
+                ab = b - a
+                t = np.clip((vertices - a) @ ab / max(ab @ ab, 1e-12), 0, 1)
+                near = np.minimum(near, np.linalg.norm(vertices - (a + t[:, None] * ab), axis=1) * scale)
+        bad += int(np.sum(~np.isfinite(step) | ((step > 0.01) & (near > 0.15))))
+    return bad
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--data", required=True)
+    parser.add_argument("--rotations", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    rng = np.random.default_rng(args.seed)
+    l1, tp, fp, fn, seconds, violations, n = [], 0, 0, 0, [], 0, 0
+    for path in sorted((Path(args.data) / "samples").glob("*.npz")):
+        if split_of(int(path.stem)) not in ("test", "val"):
+            continue
+        s = load_sample(path)
+        truth = dense_weights(s)
+        for _ in range(args.rotations):
+            turn = random_rotation(rng)
+            vertices = s["vertices"].astype(np.float64) @ turn.T
+            rig = scanrig.rig((vertices, s["faces"]), units=str(s["units"]))
+            seconds.append(rig.timings["skin"])
+            # the cleaned scan's vertices: compare at each one's nearest input vertex
+            _, nearest = cKDTree(vertices).query(rig.scan.vertices)
+            t, p = truth[nearest], rig.weights
+            l1.append(np.abs(t - p).sum(1).mean())
+            tp += int(((t >= 0.05) & (p >= 0.05)).sum())
+            fp += int(((t < 0.05) & (p >= 0.05)).sum())
+            fn += int(((t >= 0.05) & (p < 0.05)).sum())
+            violations += posing_violations(rig.scan.vertices, rig.weights, rig.joints, rig.scan.scale)
+            n += 1
+    print(f"{n} scans: mean per-vertex L1 {np.mean(l1):.3f} (median over scans {np.median(l1):.3f}); "
+          f"influence precision {100 * tp / (tp + fp):.1f} %, recall {100 * tp / (tp + fn):.1f} %; "
+          f"skin stage median {np.median(seconds) * 1000:.0f} ms; posing violations {violations}")
+
+
+if __name__ == "__main__":
+    main()

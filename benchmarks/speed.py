@@ -1,0 +1,63 @@
+"""Speed of the whole chain: `scanrig.rig()` on the test body subdivided to ~107k faces
+(every stage, in process, models loaded), and the `scanrig rig` command's wall time
+including start-up (Python, torch, the weights).
+
+    python benchmarks/speed.py [--repeats 5]
+"""
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import scanrig  # noqa: E402
+from bodies import body  # noqa: E402
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    import torch
+
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch threads {torch.get_num_threads()}")
+    mesh = body(subdivisions=1)
+    rotation = Rotation.from_euler("xyz", [70, -20, 130], degrees=True).as_matrix()
+    vertices = np.asarray(mesh.vertices) @ rotation.T * 1000.0  # a raw scan: turned, in mm
+    faces = np.asarray(mesh.faces)
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "scan100k.ply"
+        trimesh.Trimesh(vertices, faces, process=False).export(path)
+        scanrig.rig(path)  # load the models once, as a server or batch worker would
+        walls, stages = [], []
+        for _ in range(args.repeats):
+            start = time.perf_counter()
+            result = scanrig.rig(path)
+            walls.append(time.perf_counter() - start)
+            stages.append(result.timings)
+        print(f"{len(faces):,} faces: rig() median {np.median(walls):.3f} s (min {min(walls):.3f}) over "
+              f"{args.repeats} runs")
+        print("| stage | median s |\n|---|---:|")
+        for stage in stages[0]:
+            print(f"| {stage} | {np.median([s.get(stage, 0) for s in stages]):.3f} |")
+        commands = []
+        for _ in range(3):
+            start = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "scanrig", "rig", str(path), "--out", folder],
+                           check=True, capture_output=True)
+            commands.append(time.perf_counter() - start)
+        print(f"`scanrig rig` (json + glb), wall including start-up: median {np.median(commands):.2f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,241 @@
+"""`scanrig animate RIG.glb MOTION.bvh -o OUT.glb`: retarget a BVH clip onto a rig.
+
+Retargeting by bone directions: in every frame each joint turns so that its bones
+point where the clip's bones point (a joint with one child: the smallest turn from
+its parent's; with several, as the hips and chest: the best fit of all of them), so
+bone lengths stay the rig's own. The clip is taken +Y up (the BVH convention) and
+turned to face +Z from its first frame; the hips path is scaled by the ratio of hip
+heights.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .bvh import read_bvh, read_bvh_joints
+from .geometry import rotation_between, unit
+from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS
+
+CHILDREN = {k: [c for c, p in enumerate(PARENTS) if p == k] for k in range(len(JOINT_NAMES))}
+
+
+@dataclasses.dataclass
+class RigFile:
+    """What animate needs from a rigged GLB: its document, the joints' rest positions
+    below the root (input units), the root's matrix (input -> upright metres) and
+    the joint node indices."""
+    document: object
+    joints: np.ndarray
+    root: np.ndarray
+    joint_nodes: list
+
+
+def load_rig_glb(path) -> RigFile:
+    import pygltflib
+
+    document = pygltflib.GLTF2().load(str(path))
+    if not document.skins:
+        raise ValueError("not a skinned glTF (no skin)")
+    nodes = document.nodes
+    joint_nodes = list(document.skins[0].joints)
+    names = [nodes[i].name for i in joint_nodes]
+    if names != list(JOINT_NAMES):
+        raise ValueError("not a scanrig rig (its skin's joints are not the 21 scanrig joints)")
+    local = np.array([nodes[i].translation or [0.0, 0.0, 0.0] for i in joint_nodes], float)
+    joints = np.zeros_like(local)
+    for k, parent in enumerate(PARENTS):
+        joints[k] = local[k] + (joints[parent] if parent >= 0 else 0.0)
+    root = next(n for n in nodes if n.name == "scanrig_root")
+    matrix = np.array(root.matrix, float).reshape(4, 4).T
+    return RigFile(document, joints, matrix, joint_nodes)
+
+
+def _facing_yaw(positions) -> np.ndarray:
+    """(3, 3): the turn about +Y that makes a clip's first frame face +Z."""
+    j = JOINT_INDEX
+    first = positions[0]
+    left = first[j["l_hip"]] - first[j["r_hip"]] + first[j["l_shoulder"]] - first[j["r_shoulder"]]
+    left[1] = 0.0
+    return rotation_between(unit(left), [1.0, 0.0, 0.0])
+
+
+def _fit_rotation(rest, target) -> np.ndarray:
+    """(3, 3): the rotation that best takes the rest directions (m, 3) to the target ones."""
+    if len(rest) == 1:
+        return rotation_between(rest[0], target[0])
+    u, _, vt = np.linalg.svd(np.asarray(target).T @ np.asarray(rest))
+    d = np.sign(np.linalg.det(u @ vt))
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+def retarget(rest_upright, clip_upright):
+    """Per-frame global rotations (f, 21, 3, 3) of the rig's joints, upright frame, so
+    that its bones follow the clip's (both (.., 21, 3), the clip scaled already)."""
+    frames = len(clip_upright)
+    out = np.tile(np.eye(3), (frames, len(JOINT_NAMES), 1, 1))
+    for f in range(frames):
+        for k in range(len(JOINT_NAMES)):  # parents come before their children
+            parent = PARENTS[k]
+            inherited = out[f, parent] if parent >= 0 else np.eye(3)
+            kids = CHILDREN[k]
+            if not kids:
+                out[f, k] = inherited
+                continue
+            rest = np.array([unit(rest_upright[c] - rest_upright[k]) for c in kids])
+            want = np.array([unit(clip_upright[f, c] - clip_upright[f, k]) for c in kids])
+            if len(kids) == 1:  # the smallest turn from where the parent put the bone
+                out[f, k] = rotation_between(inherited @ rest[0], want[0]) @ inherited
+            else:
+                out[f, k] = _fit_rotation(rest, want)
+    return out
+
+
+def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
+    """Bake a BVH clip onto a rigged GLB (long clips keep every n-th frame, at most
+    `max_frames`); returns (frames, seconds)."""
+    from .io import atomic_write
+
+    rig = load_rig_glb(rig_path)
+    clip = read_bvh_joints(motion_path)
+    frame_time = read_bvh(motion_path).frame_time
+    step = max(1, int(np.ceil(len(clip) / max_frames)))
+    clip = clip[::step]
+    # the clip upright and facing +Z, its hips scaled to the rig's
+    clip = clip @ _facing_yaw(clip).T
+    rotation = rig.root[:3, :3] / np.cbrt(np.linalg.det(rig.root[:3, :3]))  # input -> upright, no scale
+    rest = rig.joints @ rotation.T                                            # upright, input units
+    feet = min(rest[JOINT_INDEX["l_toe"], 1], rest[JOINT_INDEX["r_toe"], 1])
+    clip_floor = clip[:, [JOINT_INDEX["l_toe"], JOINT_INDEX["r_toe"]], 1].min()
+    ratio = (rest[0, 1] - feet) / max(clip[0, 0, 1] - clip_floor, 1e-9)
+    clip = (clip - [0.0, clip_floor, 0.0]) * ratio + [rest[0, 0] - clip[0, 0, 0] * ratio, feet,
+                                                      rest[0, 2] - clip[0, 0, 2] * ratio]
+    world = retarget(rest, clip)
+    # back to the input frame (the root turns it upright), then local to each parent
+    world_input = np.einsum("ij,fkjl,lm->fkim", rotation.T, world, rotation)
+    local = world_input.copy()
+    for k, parent in enumerate(PARENTS):
+        if parent >= 0:
+            local[:, k] = np.swapaxes(world_input[:, parent], 1, 2) @ world_input[:, k]
+    quaternions = Rotation.from_matrix(local.reshape(-1, 3, 3)).as_quat().reshape(len(clip), -1, 4)
+    hips = clip[:, 0] @ rotation  # upright -> input frame, input units
+    times = np.arange(len(clip)) * frame_time * step
+    _append_animation(rig, Path(motion_path).stem, times, quaternions, hips)
+    with atomic_write(out_path, "wb") as f:
+        f.write(b"".join(rig.document.save_to_bytes()))
+    return len(clip), float(times[-1])
+
+
+def _append_animation(rig, name, times, quaternions, hips):
+    import pygltflib as g
+
+    from .export.glb import FLOAT
+
+    document = rig.document
+    blob = bytearray(document.binary_blob() or b"")
+
+    def add(array, kind, minmax=False):
+        array = np.ascontiguousarray(array, np.float32)
+        while len(blob) % 4:
+            blob.append(0)
+        document.bufferViews.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=array.nbytes))
+        blob.extend(array.tobytes())
+        accessor = g.Accessor(bufferView=len(document.bufferViews) - 1, componentType=FLOAT,
+                              count=len(array), type=kind)
+        if minmax:
+            accessor.min, accessor.max = [float(array.min())], [float(array.max())]
+        document.accessors.append(accessor)
+        return len(document.accessors) - 1
+
+    time_accessor = add(times, "SCALAR", minmax=True)
+    samplers, channels = [], []
+    for k, node in enumerate(rig.joint_nodes):
+        samplers.append(g.AnimationSampler(input=time_accessor, interpolation="LINEAR",
+                                           output=add(quaternions[:, k], "VEC4")))
+        channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
+                                           target=g.AnimationChannelTarget(node=node, path="rotation")))
+    samplers.append(g.AnimationSampler(input=time_accessor, interpolation="LINEAR", output=add(hips, "VEC3")))
+    channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
+                                       target=g.AnimationChannelTarget(node=rig.joint_nodes[0],
+                                                                       path="translation")))
+    document.animations = (document.animations or []) + [g.Animation(name=name, samplers=samplers,
+                                                                     channels=channels)]
+    while len(blob) % 4:
+        blob.append(0)
+    document.buffers[0].byteLength = len(blob)
+    document.set_binary_blob(bytes(blob))
+
+
+_DTYPES = {5126: np.float32, 5125: np.uint32, 5123: np.uint16, 5121: np.uint8}
+_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+
+
+def accessor_array(document, index) -> np.ndarray:
+    """The data of a glTF accessor as a numpy array (tightly packed views only)."""
+    accessor = document.accessors[index]
+    view = document.bufferViews[accessor.bufferView]
+    blob = document.binary_blob()
+    start = (view.byteOffset or 0) + (accessor.byteOffset or 0)
+    dtype = _DTYPES[accessor.componentType]
+    width = _WIDTH[accessor.type]
+    data = np.frombuffer(blob, dtype=dtype, count=accessor.count * width, offset=start)
+    return data.reshape(accessor.count, width) if width > 1 else data
+
+
+def posed_vertices(rig: RigFile, frame: int) -> np.ndarray:
+    """(v, 3) the skinned mesh in one frame of its first animation, upright metres
+    (linear blend skinning, as a glTF viewer does)."""
+    document = rig.document
+    primitive = document.meshes[0].primitives[0]
+    vertices = accessor_array(document, primitive.attributes.POSITION).astype(np.float64)
+    joints = accessor_array(document, primitive.attributes.JOINTS_0).astype(np.int64)
+    weights = accessor_array(document, primitive.attributes.WEIGHTS_0).astype(np.float64)
+    local_r = np.tile(np.eye(3), (len(JOINT_NAMES), 1, 1))
+    local_t = np.array([document.nodes[n].translation for n in rig.joint_nodes], float)
+    for channel in document.animations[0].channels:
+        k = rig.joint_nodes.index(channel.target.node)
+        value = accessor_array(document, document.animations[0].samplers[channel.sampler].output)[frame]
+        if channel.target.path == "rotation":
+            local_r[k] = Rotation.from_quat(value).as_matrix()
+        else:
+            local_t[k] = value
+    global_r, global_t = np.zeros_like(local_r), np.zeros_like(local_t)
+    for k, parent in enumerate(PARENTS):
+        if parent < 0:
+            global_r[k], global_t[k] = local_r[k], local_t[k]
+        else:
+            global_r[k] = global_r[parent] @ local_r[k]
+            global_t[k] = global_t[parent] + global_r[parent] @ local_t[k]
+    # joint matrix x inverse bind (a translation by minus the rest joint)
+    moved = np.einsum("kij,vj->vki", global_r, vertices) - np.einsum("kij,kj->ki", global_r, rig.joints)[None] \
+        + global_t[None]
+    skinned = np.einsum("vk,vki->vi", weights, moved[np.arange(len(vertices))[:, None], joints])
+    return skinned @ rig.root[:3, :3].T + rig.root[:3, 3]
+
+
+def write_preview_strip(glb_path, png_path, frames: int = 6) -> None:
+    """A PNG strip of `frames` evenly spaced poses of the animated mesh, seen from the front."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .io import atomic_write
+
+    rig = load_rig_glb(glb_path)
+    count = rig.document.accessors[rig.document.animations[0].samplers[0].input].count
+    picks = np.linspace(0, count - 1, frames).astype(int)
+    fig, axes = plt.subplots(1, frames, figsize=(2.2 * frames, 4))
+    for ax, frame in zip(np.atleast_1d(axes), picks):
+        points = posed_vertices(rig, frame)
+        points = points[:: max(1, len(points) // 15000)]
+        ax.scatter(points[:, 0], points[:, 1], s=0.3, c=points[:, 2], cmap="viridis", linewidths=0)
+        ax.set_aspect("equal")
+        ax.set_title(f"frame {frame}")
+        ax.axis("off")
+    fig.tight_layout()
+    with atomic_write(png_path, "wb") as f:
+        fig.savefig(f, format="png", dpi=80)
+    plt.close(fig)

@@ -1,0 +1,64 @@
+"""Evaluation end to end on a two-subject folder in the realval format, the report, and
+the left/right swap check."""
+import json
+
+import numpy as np
+import trimesh
+
+from scanrig.cli import main
+from scanrig.eval import Case, load_cases, score
+from scanrig.skeleton import JOINT_NAMES, MIRROR
+from scanrig.units import UNIT_SCALE
+
+
+def _realval_folder(root, fixed_scans):
+    """Two subjects, upright metres, from the fixed synthetic scans."""
+    for k, s in enumerate(fixed_scans[:2]):
+        scale = UNIT_SCALE[str(s["units"])]
+        rotation, shift = s["rotation"].astype(float), s["translation_m"].astype(float)
+        upright = (s["vertices"] * scale - shift) @ rotation
+        joints = (s["joints"] * scale - shift) @ rotation
+        folder = root / f"subject{k}"
+        folder.mkdir(parents=True)
+        trimesh.Trimesh(upright, s["faces"], process=False).export(folder / "rest.ply")
+        (folder / "rest_joints.json").write_text(json.dumps({"joints21": dict(zip(JOINT_NAMES, joints.tolist()))}))
+    return root
+
+
+def test_cases_are_seeded_and_turned(tmp_path, fixed_scans):
+    folder = _realval_folder(tmp_path / "data", fixed_scans)
+    a = list(load_cases(folder, repeats=2, seed=3))
+    b = list(load_cases(folder, repeats=2, seed=3))
+    assert len(a) == 4 and [c.name for c in a] == [c.name for c in b]
+    assert all(np.allclose(x.vertices, y.vertices) for x, y in zip(a, b))
+    assert not np.allclose(a[0].up, a[1].up)  # each repeat its own rotation
+    for case in a:  # the truth turns with the scan
+        assert np.isclose(np.linalg.norm(case.up), 1) and abs(case.up @ case.facing) < 1e-6
+
+
+def test_eval_command_and_report(tmp_path, fixed_scans, capsys):
+    folder = _realval_folder(tmp_path / "data", fixed_scans)
+    report = tmp_path / "report" / "eval.md"
+    assert main(["eval", "--data", str(folder), "--repeats", "1", "--seed", "0", "--report", str(report),
+                 "--quiet"]) == 0
+    out = capsys.readouterr().out
+    summary = json.loads(out[:out.rindex("}") + 1])
+    ours = summary["scanrig"]
+    assert ours["n"] == 2 and ours["failed"] == 0 and summary["run"]["seed"] == 0
+    assert 0 <= ours["pck5_pct"] <= 100 and ours["cd_j2j_pct"] > 0
+    text = report.read_text()
+    assert "| scanrig | 2 |" in text and "## Per joint" in text and "| l_knee |" in text
+    for image in ("eval_per_joint.png", "eval_vs_rotation.png", "eval_worst.png"):
+        assert (report.parent / image).stat().st_size > 5000
+
+
+def test_score_flags_a_left_right_swap(fixed_scans):
+    s = fixed_scans[0]
+    case = Case("x", s["vertices"], s["faces"], str(s["units"]), s["joints"].astype(float), s["up"], s["facing"],
+                float(s["height_m"]), 0.0)
+    rig = type("Rig", (), {"joints": case.joints, "up": case.up, "facing": case.facing, "timings": {}})
+    perfect = score(case, rig)
+    assert perfect["pck"] == 1 and perfect["cd_j2j"] == 0 and not perfect["lr_swap"]
+    rig.joints = case.joints[list(MIRROR)]
+    swapped = score(case, rig)
+    assert swapped["lr_swap"] and swapped["pck"] < 0.5 and swapped["precision"] == 1

@@ -1,0 +1,147 @@
+"""Skinning weights, the skinned GLB (checked by the Khronos glTF Validator), BVH, and
+animation that moves the right vertices."""
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+import scanrig
+from scanrig.animate import animate, load_rig_glb, posed_vertices
+from scanrig.bvh import read_bvh
+from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS
+from scanrig.skin import NEIGHBOURHOOD
+
+ROOT = Path(__file__).resolve().parents[1]
+TOOLS = ROOT / "tools" / "gltf"
+MOTIONS = ROOT.parent / "shared" / "data" / "motions"
+EXAMPLE = ROOT / "examples" / "scan.ply"
+
+
+@pytest.fixture(scope="session")
+def validator():
+    """The Khronos glTF Validator (npm gltf-validator), installed on first use."""
+    if shutil.which("node") is None or shutil.which("npm") is None:
+        pytest.fail("node and npm are needed to validate glTF (apt install nodejs npm)")
+    if not (TOOLS / "node_modules" / "gltf-validator").exists():
+        subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=TOOLS, check=True, capture_output=True)
+
+    def validate(path):
+        out = subprocess.run(["node", str(TOOLS / "validate.mjs"), str(path)], capture_output=True,
+                             text=True, check=True)
+        return json.loads(out.stdout)["issues"]
+    return validate
+
+
+@pytest.fixture(scope="module")
+def example():
+    return scanrig.rig(EXAMPLE)
+
+
+def test_weight_invariants(example):
+    w = example.weights
+    assert w.shape == (len(example.scan.vertices), 21)
+    assert (w >= 0).all() and np.allclose(w.sum(1), 1, atol=1e-5)
+    assert ((w > 0).sum(1) <= 4).all()
+    # every vertex's joints lie within one skeleton hop of one joint: never two limbs
+    used = w > 0
+    fits = np.stack([~(used & ~NEIGHBOURHOOD[j]).any(1) for j in range(21)], axis=1)
+    assert fits.any(1).all()
+
+
+def test_glb_is_valid_and_skinned(tmp_path, example, validator):
+    path = example.save(tmp_path / "scan.rig.glb")
+    issues = validator(path)
+    assert issues["numErrors"] == 0, issues["messages"][:5]
+    rig = load_rig_glb(path)
+    assert np.allclose(rig.joints, example.joints, atol=1e-3)  # mm, in the input frame
+    # the root turns the body upright: head above hips above ankles, in metres
+    upright = rig.joints @ rig.root[:3, :3].T + rig.root[:3, 3]
+    j = JOINT_INDEX
+    assert upright[j["head"], 1] > upright[j["hips"], 1] > upright[j["l_ankle"], 1]
+    assert 1.2 < upright[j["head"], 1] - upright[j["l_ankle"], 1] < 2.0
+
+
+def test_point_cloud_glb_is_valid(tmp_path, validator, body):
+    points = trimesh.sample.sample_surface(body, 20000, seed=0)[0] * 100.0  # cm, no normals
+    rig = scanrig.rig(points, units="cm")
+    assert rig.weights.shape == (len(rig.scan.vertices), 21)
+    path = rig.save(tmp_path / "cloud.rig.glb")
+    assert validator(path)["numErrors"] == 0
+
+
+def test_bvh_round_trip(tmp_path, example):
+    path = example.save(tmp_path / "scan.rig.bvh")
+    motion = read_bvh(path)
+    names = [n for n in motion.names if not n.endswith("/end")]
+    assert sorted(names) == sorted(JOINT_NAMES) and names[0] == "hips"
+    for name, parent in zip(motion.names, motion.parents):  # the hierarchy is ours
+        if not name.endswith("/end") and name != "hips":
+            assert motion.names[parent] == JOINT_NAMES[PARENTS[JOINT_NAMES.index(name)]]
+    # offsets: parent to child lengths are the rig's bone lengths (input units)
+    index = {n: i for i, n in enumerate(motion.names)}
+    for k, parent in enumerate(PARENTS):
+        if parent >= 0:
+            length = np.linalg.norm(motion.offsets[index[JOINT_NAMES[k]]])
+            assert np.isclose(length, np.linalg.norm(example.joints[k] - example.joints[parent]), rtol=1e-4)
+    rest = motion.world_positions()[0][[index[n] for n in JOINT_NAMES]]
+    assert rest[JOINT_INDEX["head"], 1] > rest[JOINT_INDEX["l_knee"], 1]  # upright, +Y up
+
+
+def test_animation_moves_the_posed_limbs_only(tmp_path, example, validator):
+    rig_path = example.save(tmp_path / "scan.rig.glb")
+    out = tmp_path / "walk.glb"
+    frames, seconds = animate(rig_path, MOTIONS / "cmu_mb_02_01_walk.bvh", out)
+    assert frames > 10 and seconds > 1
+    assert validator(out)["numErrors"] == 0
+    rig = load_rig_glb(out)
+    weights = example.weights
+    first, later = posed_vertices(rig, 0), posed_vertices(rig, frames // 2)
+    assert np.isfinite(later).all()
+    # the body stays in one piece: no vertex leaves the body's reach
+    assert np.linalg.norm(later - later.mean(0), axis=1).max() < 1.5
+    # feet swing in a walk more than the head moves relative to the hips
+    j = JOINT_INDEX
+    feet = weights[:, [j["l_ankle"], j["r_ankle"]]].sum(1) > 0.9
+    head = weights[:, j["head"]] > 0.9
+    hips_shift = (later - first)[weights[:, j["hips"]] > 0.9].mean(0)
+    foot_move = np.linalg.norm((later - first)[feet] - hips_shift, axis=1).mean()
+    head_move = np.linalg.norm((later - first)[head] - hips_shift, axis=1).mean()
+    assert foot_move > head_move
+
+
+def test_animate_command_refuses_a_non_rig(tmp_path, capsys):
+    from scanrig.cli import main
+
+    plain = tmp_path / "box.glb"
+    trimesh.creation.box().export(plain)
+    assert main(["animate", str(plain), str(MOTIONS / "cmu_mb_02_01_walk.bvh"), "-o", str(tmp_path / "o.glb")]) == 2
+    assert "not a skinned glTF" in capsys.readouterr().err
+    assert not (tmp_path / "o.glb").exists()
+
+
+def test_glb_keeps_texture_and_colours(tmp_path, body, validator):
+    from PIL import Image
+
+    import pygltflib
+
+    v = np.asarray(body.vertices)
+    uv = (v[:, :2] - v[:, :2].min(0)) / np.ptp(v[:, :2], axis=0)
+    image = Image.fromarray((np.random.default_rng(0).uniform(0, 255, (32, 32, 3))).astype(np.uint8))
+    textured = trimesh.Trimesh(v, body.faces, visual=trimesh.visual.TextureVisuals(uv=uv, image=image),
+                               process=False)
+    coloured = trimesh.Trimesh(v, body.faces, vertex_colors=np.tile([200, 120, 90, 255], (len(v), 1)),
+                               process=False)
+    for name, mesh, attribute in (("textured", textured, "TEXCOORD_0"), ("coloured", coloured, "COLOR_0")):
+        rig = scanrig.rig(mesh)
+        assert rig.original_weights.shape == (len(v), 21)
+        path = rig.save(tmp_path / f"{name}.rig.glb")
+        issues = validator(path)
+        assert issues["numErrors"] == 0, issues["messages"][:5]
+        document = pygltflib.GLTF2().load(str(path))
+        assert getattr(document.meshes[0].primitives[0].attributes, attribute) is not None
+        if name == "textured":
+            assert document.images and document.materials[0].pbrMetallicRoughness.baseColorTexture is not None
