@@ -203,20 +203,23 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None) -> Rig:
 
 def _segment_and_extract(cloud, frame, options, clock):
     """Segment in the frame (and, checking the facing, in the frame turned about up by
-    a half turn, keeping the one the network is surer of), extract the joints, and
-    once more facing the joints' own front when that differs."""
-    canonical = frame.to_canonical(cloud.centers)
-    parts = segment(canonical, cloud.radii)
+    a half turn: the answer whose toes point forward wins, the surer one if both or
+    neither), extract the joints, and once more facing the joints' own front when that
+    differs."""
+    tries = [frame]
     if options.orient and options.check_facing:
-        behind = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
-        other = segment(behind.to_canonical(cloud.centers), cloud.radii)
-        if _certainty(other) > _certainty(parts):
-            frame, parts = behind, other
-            canonical = frame.to_canonical(cloud.centers)
-    clock.lap("segment")
-    joints, confidence = extract_joints(canonical, cloud.radii, parts.labels, parts.attention, parts.votes,
-                                        options.joints)
-    clock.lap("joints")
+        tries.append(CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin))
+    results = []
+    for candidate in tries:
+        canonical = candidate.to_canonical(cloud.centers)
+        parts = segment(canonical, cloud.radii)
+        clock.lap("segment")
+        joints, confidence = extract_joints(canonical, cloud.radii, parts.labels, parts.attention, parts.votes,
+                                            options.joints)
+        clock.lap("joints")
+        results.append((_toes_forward(joints), _certainty(parts), candidate, joints, confidence, parts))
+    best = max(results, key=lambda r: (r[0], r[1]))
+    _, _, frame, joints, confidence, parts = best
     if options.orient and options.refine_facing:
         turn = _facing_correction(joints)
         if turn is not None:
@@ -224,6 +227,12 @@ def _segment_and_extract(cloud, frame, options, clock):
             again = dataclasses.replace(options, refine_facing=False, check_facing=False)
             return _segment_and_extract(cloud, frame, again, clock)
     return frame, joints, confidence, parts.labels
+
+
+def _toes_forward(joints) -> bool:
+    """Whether both feet point to the front (+Z) of a canonical skeleton."""
+    j = JOINT_INDEX
+    return bool(joints[j["l_toe"], 2] > joints[j["l_ankle"], 2] and joints[j["r_toe"], 2] > joints[j["r_ankle"], 2])
 
 
 def _certainty(parts) -> float:
@@ -244,12 +253,19 @@ def template_joints(canonical, radii):
 def _facing_correction(joints, min_turn_deg: float = 5.0):
     """The body's front from its own joints (canonical frame): perpendicular to the
     hip and shoulder lines, on the side the toes point to. Returns it as a canonical
-    direction when it differs from +Z by more than `min_turn_deg`, else None."""
+    direction when it differs from +Z by more than `min_turn_deg`, else None.
+
+    The toes settle front and back: a body seen from behind and taken for one seen
+    from the front has its left and right labels swapped, so its hip line points the
+    wrong way, but its toes still point to its real front."""
     j = JOINT_INDEX
     left = (joints[j["l_hip"]] - joints[j["r_hip"]]) + (joints[j["l_shoulder"]] - joints[j["r_shoulder"]])
     left[1] = 0.0
     if np.linalg.norm(left) < 1e-6:
         return None
     front = np.cross(unit(left), [0.0, 1.0, 0.0])
+    toes = (joints[j["l_toe"]] - joints[j["l_ankle"]]) + (joints[j["r_toe"]] - joints[j["r_ankle"]])
+    if toes[[0, 2]] @ front[[0, 2]] < 0:
+        front = -front
     angle = np.degrees(np.arctan2(front[0], front[2]))
     return front if abs(angle) > min_turn_deg else None
