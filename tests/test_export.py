@@ -17,7 +17,7 @@ from scanrig.skin import NEIGHBOURHOOD
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOLS = ROOT / "tools" / "gltf"
-MOTIONS = ROOT.parent / "shared" / "data" / "motions"
+from scanrig.animate import MOTIONS  # noqa: E402  (the bundled clips)
 EXAMPLE = ROOT / "examples" / "scan.ply"
 
 
@@ -111,6 +111,16 @@ def test_animation_moves_the_posed_limbs_only(tmp_path, example, validator):
     foot_move = np.linalg.norm((later - first)[feet] - hips_shift, axis=1).mean()
     head_move = np.linalg.norm((later - first)[head] - hips_shift, axis=1).mean()
     assert foot_move > head_move
+
+
+def test_a_z_up_pose_is_stood_upright(tmp_path, example):
+    rig_path = example.save(tmp_path / "scan.rig.glb")
+    out = tmp_path / "fight.glb"
+    assert animate(rig_path, MOTIONS / "mh_pose_fight01.bvh", out)[0] == 1
+    posed = posed_vertices(load_rig_glb(out), 0)
+    rest = example.frame.to_canonical(example.scan.vertices)
+    # still standing: about as tall as at rest (metres, +Y up), not lying on its side
+    assert np.ptp(posed[:, 1]) > 0.8 * np.ptp(rest[:, 1])
 
 
 def test_animate_command_refuses_a_non_rig(tmp_path, capsys):

@@ -3,9 +3,9 @@
 Retargeting by bone directions: in every frame each joint turns so that its bones
 point where the clip's bones point (a joint with one child: the smallest turn from
 its parent's; with several, as the hips and chest: the best fit of all of them), so
-bone lengths stay the rig's own. The clip is taken +Y up (the BVH convention) and
-turned to face +Z from its first frame; the hips path is scaled by the ratio of hip
-heights.
+bone lengths stay the rig's own. The clip is turned upright (its up axis found from
+its first frame: BVH is mostly Y-up, MakeHuman's Z-up) and to face +Z; the hips path
+is scaled by the ratio of hip heights. Clips ship in `scanrig/motions/`.
 """
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ from .bvh import read_bvh, read_bvh_joints
 from .geometry import rotation_between, unit
 from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS
 
+MOTIONS = Path(__file__).parent / "motions"
 CHILDREN = {k: [c for c, p in enumerate(PARENTS) if p == k] for k in range(len(JOINT_NAMES))}
 
 
@@ -51,6 +52,19 @@ def load_rig_glb(path) -> RigFile:
     root = next(n for n in nodes if n.name == "scanrig_root")
     matrix = np.array(root.matrix, float).reshape(4, 4).T
     return RigFile(document, joints, matrix, joint_nodes)
+
+
+def _upright(positions) -> np.ndarray:
+    """(3, 3): the turn that takes a clip's up axis to +Y. BVH is mostly Y-up, but
+    MakeHuman's are Z-up: up is the axis along which the head stands farthest from
+    the ankles in the first frame."""
+    j = JOINT_INDEX
+    first = positions[0]
+    rise = first[j["head"]] - (first[j["l_ankle"]] + first[j["r_ankle"]]) / 2
+    axis = np.zeros(3)
+    k = int(np.argmax(np.abs(rise)))
+    axis[k] = np.sign(rise[k])
+    return rotation_between(axis, [0.0, 1.0, 0.0])
 
 
 def _facing_yaw(positions) -> np.ndarray:
@@ -104,6 +118,7 @@ def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
     step = max(1, int(np.ceil(len(clip) / max_frames)))
     clip = clip[::step]
     # the clip upright and facing +Z, its hips scaled to the rig's
+    clip = clip @ _upright(clip).T
     clip = clip @ _facing_yaw(clip).T
     rotation = rig.root[:3, :3] / np.cbrt(np.linalg.det(rig.root[:3, :3]))  # input -> upright, no scale
     rest = rig.joints @ rotation.T                                            # upright, input units
