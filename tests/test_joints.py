@@ -79,3 +79,15 @@ def test_missing_labels_are_filled_with_low_confidence():
     keep = labels != elbow
     joints, _ = extract_joints(points[keep], radii[keep], labels[keep], attention[keep])
     assert np.linalg.norm(joints[elbow] - (truth[shoulder] + truth[hand]) / 2) < 0.02
+
+
+def test_dbscan_matches_scikit_learn_with_one_sample():
+    pytest = __import__("pytest")
+    cluster = pytest.importorskip("sklearn.cluster")
+    from scanrig.joints import dbscan
+
+    points = np.random.default_rng(1).uniform(0, 1, (300, 3))
+    ours = dbscan(points, 0.08)
+    theirs = cluster.DBSCAN(eps=0.08, min_samples=1).fit_predict(points)
+    # the same partition, up to the cluster numbering
+    assert len(set(zip(ours, theirs))) == len(set(ours)) == len(set(theirs))

@@ -15,7 +15,9 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from sklearn.cluster import DBSCAN
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from .io import ScanError
 from .skeleton import JOINT_NAMES, MIRROR, N_JOINTS, PARENTS
@@ -57,7 +59,7 @@ def extract_joints(points, radii, labels, attention, votes=None, options: JointO
         if len(keep) < options.min_points:  # too few confident points: the best few
             keep = mine[np.argsort(-attention[mine])[:options.min_points]]
         if options.use_dbscan and len(keep) >= 3:
-            cluster = DBSCAN(eps=eps, min_samples=1).fit_predict(where[keep])
+            cluster = dbscan(where[keep], eps)
             # the main cluster is the one that carries most of the weight
             weight = _weights(radii[keep], attention[keep], options)
             keep = keep[cluster == np.bincount(cluster, weights=weight).argmax()]
@@ -72,6 +74,15 @@ def extract_joints(points, radii, labels, attention, votes=None, options: JointO
     _fill_missing(joints, missing)
     confidence[missing] = 0.05
     return joints, confidence
+
+
+def dbscan(points, eps: float) -> np.ndarray:
+    """(n,) int cluster of each point: DBSCAN with min_samples = 1, where every point
+    is a core point, so the clusters are the connected components of the graph of
+    pairs closer than eps (scipy does it without loading scikit-learn, ~1 s of start-up)."""
+    pairs = cKDTree(points).query_pairs(eps, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points),) * 2)
+    return connected_components(graph, directed=False)[1]
 
 
 def _weights(radii, attention, options):
