@@ -59,7 +59,7 @@ def test_network_shapes_and_loss():
     x = torch.from_numpy(np.stack([normalise(points, radii)] * 2))
     logits, attention, offset = net(x, graph_tensors([graph, graph]))
     assert logits.shape == (2, 21, 700) and attention.shape == (2, 700) and offset.shape == (2, 3, 700)
-    assert float(attention.min()) >= 0 and float(attention.max()) <= 1
+    assert float(attention.detach().min()) >= 0 and float(attention.detach().max()) <= 1
     labels = torch.randint(0, 21, (2, 700))
     loss = segment_loss(logits, attention, offset, labels, torch.rand(2, 700), torch.zeros(2, 3, 700))
     loss.backward()
