@@ -155,3 +155,23 @@ def test_glb_keeps_texture_and_colours(tmp_path, body, validator):
         assert getattr(document.meshes[0].primitives[0].attributes, attribute) is not None
         if name == "textured":
             assert document.images and document.materials[0].pbrMetallicRoughness.baseColorTexture is not None
+
+
+def test_posing_one_bone_moves_only_its_vertices(tmp_path, example):
+    from scipy.spatial.transform import Rotation
+
+    from scanrig.animate import _append_animation
+
+    rig = load_rig_glb(example.save(tmp_path / "scan.rig.glb"))
+    k = JOINT_INDEX["l_elbow"]
+    quaternions = np.tile([0.0, 0.0, 0.0, 1.0], (1, 21, 1))
+    quaternions[0, k] = Rotation.from_euler("z", 45, degrees=True).as_quat()
+    hips = rig.joints[None, 0]
+    _append_animation(rig, "elbow", np.zeros(1), quaternions, hips)
+    rest = example.frame.to_canonical(example.scan.vertices)  # upright metres, as posed_vertices
+    lowest = rest[:, 1].min()
+    posed = posed_vertices(rig, 0)
+    moved = np.linalg.norm(posed - (rest - [0.0, lowest, 0.0]), axis=1)
+    below = example.weights[:, [k, JOINT_INDEX["l_hand"]]].sum(1)
+    assert (moved[below == 0] < 1e-5).all()        # nothing else moves
+    assert np.median(moved[below > 0.9]) > 0.05    # the forearm and hand swing (metres)
