@@ -67,7 +67,7 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
-    l1, tp, fp, fn, seconds, violations, n = [], 0, 0, 0, [], 0, 0
+    l1, tp, fp, fn, seconds, violations, n, failed = [], 0, 0, 0, [], 0, 0, 0
     for path in sorted((Path(args.data) / "samples").glob("*.npz")):
         if split_of(int(path.stem)) not in ("test", "val"):
             continue
@@ -76,7 +76,12 @@ def main():
         for _ in range(args.rotations):
             turn = random_rotation(rng)
             vertices = s["vertices"].astype(np.float64) @ turn.T
-            rig = scanrig.rig((vertices, s["faces"]), units=str(s["units"]))
+            try:
+                rig = scanrig.rig((vertices, s["faces"]), units=str(s["units"]))
+            except scanrig.ScanError as error:
+                print(f"{path.stem}: {error}")
+                failed += 1
+                continue
             seconds.append(rig.timings["skin"])
             # the cleaned scan's vertices: compare at each one's nearest input vertex
             _, nearest = cKDTree(vertices).query(rig.scan.vertices)
@@ -89,7 +94,8 @@ def main():
             n += 1
     print(f"{n} scans: mean per-vertex L1 {np.mean(l1):.3f} (median over scans {np.median(l1):.3f}); "
           f"influence precision {100 * tp / (tp + fp):.1f} %, recall {100 * tp / (tp + fn):.1f} %; "
-          f"skin stage median {np.median(seconds) * 1000:.0f} ms; posing violations {violations}")
+          f"skin stage median {np.median(seconds) * 1000:.0f} ms; posing violations {violations}; "
+          f"{failed} scans not rigged")
 
 
 if __name__ == "__main__":

@@ -24,9 +24,10 @@ AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1),
 # below this mean joint confidence the cloud is not taken for a human body (bodies in
 # the synthetic and real validation data: 0.59 and more)
 MIN_CONFIDENCE = 0.3
-# the spheres' volume over their convex hull's: at most 0.27 for every synthetic and
-# real body (limbs leave the hull mostly empty); 0.40 for a cylinder, 0.74 for a ball
-MAX_SOLIDITY = 0.35
+# the spheres' volume over their convex hull's: up to 0.36 for synthetic bodies and
+# 0.27 for the real ones (limbs leave the hull mostly empty), 0.74 for a ball; a
+# cylinder (0.40) or a capsule (0.49) passes this test, a limitation
+MAX_SOLIDITY = 0.55
 
 
 @dataclasses.dataclass
