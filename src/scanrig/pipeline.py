@@ -37,7 +37,7 @@ class RigOptions:
     up: str | np.ndarray | None = None   # 'auto'/None, an axis name ('y', '-z', ...) or a vector
     orient: bool = True                  # False: the input frame is taken as canonical
     refine_facing: bool = True           # re-run segmentation facing the joints' own front
-    check_facing: bool = True            # also try the facing turned round; keep the surer
+    check_facing: bool = True            # also try the facing turned round; toes forward wins
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
