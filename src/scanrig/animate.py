@@ -144,43 +144,27 @@ def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
 
 
 def _append_animation(rig, name, times, quaternions, hips):
+    """Add a glTF animation: per joint rotations (t, 21, 4) xyzw, the hips' translation
+    (t, 3), at `times` (t,) seconds."""
     import pygltflib as g
 
-    from .export.glb import FLOAT
+    from .export.glb import FLOAT, BufferWriter
 
     document = rig.document
-    blob = bytearray(document.binary_blob() or b"")
-
-    def add(array, kind, minmax=False):
-        array = np.ascontiguousarray(array, np.float32)
-        while len(blob) % 4:
-            blob.append(0)
-        document.bufferViews.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=array.nbytes))
-        blob.extend(array.tobytes())
-        accessor = g.Accessor(bufferView=len(document.bufferViews) - 1, componentType=FLOAT,
-                              count=len(array), type=kind)
-        if minmax:
-            accessor.min, accessor.max = [float(array.min())], [float(array.max())]
-        document.accessors.append(accessor)
-        return len(document.accessors) - 1
-
-    time_accessor = add(times, "SCALAR", minmax=True)
+    buffer = BufferWriter(document)
+    time_accessor = buffer.accessor(np.asarray(times, np.float32), FLOAT, "SCALAR", minmax=True)
+    outputs = [(node, "rotation", np.asarray(quaternions[:, k], np.float32), "VEC4")
+               for k, node in enumerate(rig.joint_nodes)]
+    outputs.append((rig.joint_nodes[0], "translation", np.asarray(hips, np.float32), "VEC3"))
     samplers, channels = [], []
-    for k, node in enumerate(rig.joint_nodes):
+    for node, path, values, kind in outputs:
         samplers.append(g.AnimationSampler(input=time_accessor, interpolation="LINEAR",
-                                           output=add(quaternions[:, k], "VEC4")))
+                                           output=buffer.accessor(values, FLOAT, kind)))
         channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
-                                           target=g.AnimationChannelTarget(node=node, path="rotation")))
-    samplers.append(g.AnimationSampler(input=time_accessor, interpolation="LINEAR", output=add(hips, "VEC3")))
-    channels.append(g.AnimationChannel(sampler=len(samplers) - 1,
-                                       target=g.AnimationChannelTarget(node=rig.joint_nodes[0],
-                                                                       path="translation")))
+                                           target=g.AnimationChannelTarget(node=node, path=path)))
     document.animations = (document.animations or []) + [g.Animation(name=name, samplers=samplers,
                                                                      channels=channels)]
-    while len(blob) % 4:
-        blob.append(0)
-    document.buffers[0].byteLength = len(blob)
-    document.set_binary_blob(bytes(blob))
+    buffer.finish()
 
 
 _DTYPES = {5126: np.float32, 5125: np.uint32, 5123: np.uint16, 5121: np.uint8}

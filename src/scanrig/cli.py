@@ -24,19 +24,30 @@ class _Parser(argparse.ArgumentParser):
 def _interior(args) -> int:
     from .interior import interior_cloud
 
+    def one(path):
+        scan = load_scan(path, units=args.units)
+        cloud = interior_cloud(scan, n_spheres=args.n_spheres)
+        target = _out_dir(args, path) / f"{path.stem}.interior.ply"
+        # in the input's own frame and units, radius too
+        write_points_ply(target, cloud.centers_in_input(), radius=cloud.radii / scan.scale)
+        return f"{len(cloud)} interior points (units {scan.units}) -> {target}"
+
+    return _each_input(args.inputs, one)
+
+
+def _out_dir(args, path: Path) -> Path:
+    return Path(args.out) if args.out else path.parent
+
+
+def _each_input(inputs, one) -> int:
+    """Run `one(path) -> summary` on every input; a failure is one line on stderr and
+    does not stop the others. Exit 2 if any failed."""
     failed = 0
-    for name in args.inputs:
-        path = Path(name)
+    for name in inputs:
         try:
             start = time.perf_counter()
-            scan = load_scan(path, units=args.units)
-            cloud = interior_cloud(scan, n_spheres=args.n_spheres)
-            out_dir = Path(args.out) if args.out else path.parent
-            target = out_dir / f"{path.stem}.interior.ply"
-            # in the input's own frame and units, radius too
-            write_points_ply(target, cloud.centers_in_input(), radius=cloud.radii / scan.scale)
-            print(f"{name}: {len(cloud)} interior points (units {scan.units}) -> {target} "
-                  f"in {time.perf_counter() - start:.2f} s")
+            summary = one(Path(name))
+            print(f"{name}: {summary} in {time.perf_counter() - start:.2f} s")
         except ScanError as error:
             print(f"scanrig: error: {name}: {error}", file=sys.stderr)
             failed += 1
@@ -63,28 +74,19 @@ def _rig(args) -> int:
         print(f"scanrig: error: --up {args.up}: {error}", file=sys.stderr)
         return EXIT_USAGE
     options = RigOptions(units=args.units, up=args.up, orient=not args.no_orient)
-    failed = 0
-    for name in args.inputs:
-        path = Path(name)
-        try:
-            start = time.perf_counter()
-            result = rig(path, options)
-            out_dir = Path(args.out) if args.out else path.parent
-            out_dir.mkdir(parents=True, exist_ok=True)
-            written = [result.save(out_dir / f"{path.stem}.rig.{f}") for f in formats]
-            if args.preview:
-                written.append(result.save(out_dir / f"{path.stem}.rig.png"))
-            low = [n for n, c in zip(result.names, result.confidence) if c < 0.3]
-            print(f"{name}: 21 joints (units {result.units}"
-                  f"{', low confidence: ' + ' '.join(low) if low else ''}) -> "
-                  f"{', '.join(str(w) for w in written)} in {time.perf_counter() - start:.2f} s")
-        except ScanError as error:
-            print(f"scanrig: error: {name}: {error}", file=sys.stderr)
-            failed += 1
-        except OSError as error:
-            print(f"scanrig: error: {name}: cannot write output ({error.strerror})", file=sys.stderr)
-            failed += 1
-    return EXIT_USAGE if failed else EXIT_OK
+
+    def one(path):
+        result = rig(path, options)
+        out_dir = _out_dir(args, path)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        written = [result.save(out_dir / f"{path.stem}.rig.{f}") for f in formats]
+        if args.preview:
+            written.append(result.save(out_dir / f"{path.stem}.rig.png"))
+        low = [n for n, c in zip(result.names, result.confidence) if c < 0.3]
+        return (f"21 joints (units {result.units}{', low confidence: ' + ' '.join(low) if low else ''}) -> "
+                f"{', '.join(str(w) for w in written)}")
+
+    return _each_input(args.inputs, one)
 
 
 def _eval(args) -> int:

@@ -48,3 +48,10 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     return Rotation.random(random_state=int(rng.integers(2 ** 31))).as_matrix()
+
+
+def volume_centroid(centers, radii) -> np.ndarray:
+    """(3,) float: the centroid of spheres (n, 3), radii (n,), weighted by their volume,
+    so that the trunk outweighs the limbs, as the body's mass does."""
+    weights = np.asarray(radii, float) ** 3
+    return weights @ np.asarray(centers, float) / weights.sum()

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import Y, rotation_between
+from .geometry import Y, rotation_between, volume_centroid
 from .geometry import unit as _unit
 
 WEIGHTS = Path(__file__).parent / "weights" / "orient.pt"
@@ -100,25 +100,26 @@ def principal_frame(points, weights=None) -> np.ndarray:
 def up_input(centers, radii, n_points: int, rng=None):
     """The up network's input: (n_points, 4) float32 (x, y, z, r in the principal
     frame, centred, divided by the cloud's RMS size) and that frame (3, 3)."""
-    weights = radii ** 3  # volume: the trunk outweighs the limbs, as the mass does
-    axes = principal_frame(centers, weights)
-    centred = centers - (weights @ centers) / weights.sum()
-    size = np.sqrt((weights @ (centred ** 2).sum(1)) / weights.sum())
-    index = _choose(len(centers), n_points, rng)
-    local = centred[index] @ axes.T / size
-    return np.column_stack([local, radii[index] / size]).astype(np.float32), axes
+    axes = principal_frame(centers, radii ** 3)  # volume weights, as the body's mass
+    return _turned_input(centers, radii, axes, n_points, rng), axes
 
 
 def refine_input(centers, radii, up, n_points: int, rng=None):
     """The refinement network's input: the cloud turned so that `up` is +Y, centred,
     divided by its RMS size, as (n_points, 4) float32 (x, y, z, r), and that turn."""
     turn = align_up(up)
+    return _turned_input(centers, radii, turn, n_points, rng), turn
+
+
+def _turned_input(centers, radii, turn, n_points, rng):
+    """(n_points, 4) float32: a subset of the cloud centred on its volume centroid,
+    turned by `turn` (3, 3) and divided by its volume-weighted RMS size, with radii."""
     weights = radii ** 3
-    centred = centers - (weights @ centers) / weights.sum()
+    centred = centers - volume_centroid(centers, radii)
     size = np.sqrt((weights @ (centred ** 2).sum(1)) / weights.sum())
     index = _choose(len(centers), n_points, rng)
     local = centred[index] @ turn.T / size
-    return np.column_stack([local, radii[index] / size]).astype(np.float32), turn
+    return np.column_stack([local, radii[index] / size]).astype(np.float32)
 
 
 def _choose(n, k, rng):

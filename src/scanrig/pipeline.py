@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import unit
+from .geometry import unit, volume_centroid
 from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
 from .joints import JointOptions, extract_joints, implausibility
@@ -171,9 +171,8 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None) -> Rig:
         facing = np.array(AXES["z"], float) if abs(up[2]) < 0.9 else np.array(AXES["x"], float)
         orientation = Orientation(up=up, facing=unit(facing - (facing @ up) * up), confidence=0.0)
     clock.lap("orient")
-    weights = cloud.radii ** 3
-    origin = weights @ cloud.centers / weights.sum()
-    frame = CanonicalFrame.from_orientation(orientation.up, orientation.facing, origin)
+    frame = CanonicalFrame.from_orientation(orientation.up, orientation.facing,
+                                            volume_centroid(cloud.centers, cloud.radii))
     if options.method == "template":
         joints, confidence = template_joints(frame.to_canonical(cloud.centers), cloud.radii)
         labels = part_labels(frame.to_canonical(cloud.centers), joints)

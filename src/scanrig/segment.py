@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .geometry import volume_centroid
 from .skeleton import N_JOINTS
 
 WEIGHTS = Path(__file__).parent / "weights" / "segment.pt"
@@ -129,8 +130,7 @@ def normalise(canonical, radii, return_height: bool = False):
     """(n, 4) float32 network input: canonical points (metres) centred on their volume
     centroid and divided by the body's height along up, with the radii likewise (and
     that height, metres, when asked)."""
-    weights = radii ** 3
-    centre = weights @ canonical / weights.sum()
+    centre = volume_centroid(canonical, radii)
     height = float(np.ptp(canonical[:, 1]) + 2 * np.median(radii))
     x = np.column_stack([(canonical - centre) / height, radii / height]).astype(np.float32)
     return (x, height) if return_height else x

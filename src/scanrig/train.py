@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import random_rotation, rotate
+from .geometry import random_rotation, rotate, volume_centroid
 from .orient import OrientConfig, build_models, refine_input, slice_images, turn_slices, up_input, yaw_of
 from .synth.dataset import load_sample, split_of
 
@@ -237,8 +237,7 @@ def noisy_frame(sample, rng, *, yaw_deg=12.0, tilt_deg=4.0):
     up = _perturb(sample["up"], rng, tilt_deg)
     yaw = rng.normal(0, yaw_deg) if rng.random() < 0.8 else rng.uniform(-45, 45)
     facing = rotate(sample["facing"], up, np.radians(yaw))
-    weights = sample["radii"] ** 3
-    return CanonicalFrame.from_orientation(up, facing, weights @ sample["centers"] / weights.sum())
+    return CanonicalFrame.from_orientation(up, facing, volume_centroid(sample["centers"], sample["radii"]))
 
 
 def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
@@ -364,8 +363,7 @@ def evaluate_segment(net, config, samples) -> dict:
     correct, total, errors = 0, 0, []
     with torch.no_grad():
         for s in samples:
-            weights = s["radii"] ** 3
-            frame = CanonicalFrame.from_orientation(s["up"], s["facing"], weights @ s["centers"] / weights.sum())
+            frame = CanonicalFrame.from_orientation(s["up"], s["facing"], volume_centroid(s["centers"], s["radii"]))
             canonical = frame.to_canonical(s["centers"])
             x, height = normalise(canonical, s["radii"], return_height=True)
             logits, attention, offset = net(torch.from_numpy(x)[None], graph_tensors([s["graph"]]))

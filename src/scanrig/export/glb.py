@@ -57,20 +57,9 @@ def gltf_document(rig):
     weights0 = np.take_along_axis(weights, order, axis=1)
     weights0 /= weights0.sum(axis=1, keepdims=True)
     joints0[weights0 == 0] = 0  # unused influences point at joint 0, as the spec asks
-    blob = bytearray()
-    views, accessors = [], []
-
-    def add(array, component, kind, target=None, minmax=False):
-        array = np.ascontiguousarray(array)
-        views.append(g.BufferView(buffer=0, byteOffset=_pad(blob), byteLength=array.nbytes, target=target))
-        blob.extend(array.tobytes())
-        count = len(array)
-        accessor = g.Accessor(bufferView=len(views) - 1, componentType=component, count=count, type=kind)
-        if minmax:
-            accessor.min = array.reshape(count, -1).min(0).tolist()
-            accessor.max = array.reshape(count, -1).max(0).tolist()
-        accessors.append(accessor)
-        return len(accessors) - 1
+    document = g.GLTF2(asset=g.Asset(version="2.0", generator="scanrig"))
+    buffer = BufferWriter(document)
+    add = buffer.accessor
 
     attributes = g.Attributes(POSITION=add(vertices, FLOAT, "VEC3", ARRAY_BUFFER, minmax=True),
                               JOINTS_0=add(joints0, UNSIGNED_BYTE, "VEC4", ARRAY_BUFFER),
@@ -88,18 +77,14 @@ def gltf_document(rig):
             material = g.Material(name="scan", pbrMetallicRoughness=g.PbrMetallicRoughness(
                 metallicFactor=0.0, roughnessFactor=1.0))
             if image is not None:
-                views.append(g.BufferView(buffer=0, byteOffset=_pad(blob), byteLength=len(image)))
-                blob.extend(image)
-                images.append(g.Image(bufferView=len(views) - 1, mimeType="image/png"))
+                images.append(g.Image(bufferView=buffer.view(image), mimeType="image/png"))
                 samplers.append(g.Sampler())
                 textures.append(g.Texture(source=0, sampler=0))
                 material.pbrMetallicRoughness.baseColorTexture = g.TextureInfo(index=0)
             materials.append(material)
         else:
             colours = np.asarray(visual.vertex_colors, np.uint8)
-            attributes.COLOR_0 = len(accessors)
-            add(colours, UNSIGNED_BYTE, "VEC4", ARRAY_BUFFER)
-            accessors[-1].normalized = True
+            attributes.COLOR_0 = add(colours, UNSIGNED_BYTE, "VEC4", ARRAY_BUFFER, normalized=True)
     if faces is not None:
         indices = add(np.asarray(faces, np.uint32).reshape(-1), UNSIGNED_INT, "SCALAR", ELEMENT_ARRAY_BUFFER)
         primitive = g.Primitive(attributes=attributes, indices=indices, mode=TRIANGLES,
@@ -119,26 +104,55 @@ def gltf_document(rig):
         offset = rig.joints[k] - (rig.joints[parent] if parent >= 0 else 0.0)
         children = [joint_node[c] for c, p in enumerate(PARENTS) if p == k]
         nodes.append(g.Node(name=name, translation=[float(x) for x in offset], children=children or None))
-    document = g.GLTF2(
-        asset=g.Asset(version="2.0", generator="scanrig"),
-        scene=0, scenes=[g.Scene(nodes=[0, 1])], nodes=nodes,
-        meshes=[g.Mesh(name="scan", primitives=[primitive])],
-        skins=[g.Skin(name="scanrig", joints=[joint_node[k] for k in range(len(JOINT_NAMES))],
-                      inverseBindMatrices=ibm, skeleton=joint_node[0])],
-        accessors=accessors, bufferViews=views, materials=materials, textures=textures, images=images,
-        samplers=samplers)
-    while len(blob) % 4:
-        blob.append(0)
-    document.buffers = [g.Buffer(byteLength=len(blob))]
-    document.set_binary_blob(bytes(blob))
+    document.scene, document.scenes, document.nodes = 0, [g.Scene(nodes=[0, 1])], nodes
+    document.meshes = [g.Mesh(name="scan", primitives=[primitive])]
+    document.skins = [g.Skin(name="scanrig", joints=[joint_node[k] for k in range(len(JOINT_NAMES))],
+                             inverseBindMatrices=ibm, skeleton=joint_node[0])]
+    document.materials, document.textures, document.images, document.samplers = materials, textures, images, samplers
+    buffer.finish()
     return document
 
 
-def _pad(blob: bytearray) -> int:
-    """Pad the blob to a 4-byte boundary; returns its length."""
-    while len(blob) % 4:
-        blob.append(0)
-    return len(blob)
+class BufferWriter:
+    """Appends data to a glTF document's binary blob as buffer views and accessors
+    (4-byte aligned); `finish` stores the blob. Starts from the blob the document has."""
+
+    def __init__(self, document):
+        self.document = document
+        self.blob = bytearray(document.binary_blob() or b"")
+
+    def view(self, data: bytes, target=None) -> int:
+        """A buffer view over `data`; returns its index."""
+        import pygltflib as g
+
+        while len(self.blob) % 4:
+            self.blob.append(0)
+        self.document.bufferViews.append(g.BufferView(buffer=0, byteOffset=len(self.blob),
+                                                      byteLength=len(data), target=target))
+        self.blob.extend(data)
+        return len(self.document.bufferViews) - 1
+
+    def accessor(self, array, component, kind, target=None, minmax=False, normalized=False) -> int:
+        """An accessor over an array (its own view); returns the accessor's index."""
+        import pygltflib as g
+
+        array = np.ascontiguousarray(array)
+        count = len(array)
+        accessor = g.Accessor(bufferView=self.view(array.tobytes(), target), componentType=component,
+                              count=count, type=kind, normalized=True if normalized else None)
+        if minmax:
+            accessor.min = array.reshape(count, -1).min(0).tolist()
+            accessor.max = array.reshape(count, -1).max(0).tolist()
+        self.document.accessors.append(accessor)
+        return len(self.document.accessors) - 1
+
+    def finish(self) -> None:
+        import pygltflib as g
+
+        while len(self.blob) % 4:
+            self.blob.append(0)
+        self.document.buffers = [g.Buffer(byteLength=len(self.blob))]
+        self.document.set_binary_blob(bytes(self.blob))
 
 
 def _texture_png(visual) -> bytes | None:
