@@ -118,29 +118,3 @@ def _fill_missing(joints, missing):
                 joints[k] = joints[kids[0]]
     joints[np.isnan(joints[:, 0])] = np.nanmean(joints, axis=0)
 
-
-def implausibility(joints) -> str | None:
-    """Why a canonical skeleton (21, 3, metres) cannot be a human's, or None.
-
-    Loose bounds, far outside every body in the synthetic and real data (any pose), so
-    that a badly rigged person is still rigged and only a skeleton no person has is
-    refused: legs 10-80 % and arms 8-70 % of the skeleton's length from head to ankles,
-    left and right limbs within a factor 3, the head above the hips.
-    """
-    j = {n: joints[i] for i, n in enumerate(JOINT_NAMES)}
-
-    def chain(*names):
-        return sum(np.linalg.norm(j[a] - j[b]) for a, b in zip(names[:-1], names[1:]))
-
-    legs = [chain(f"{s}_hip", f"{s}_knee", f"{s}_ankle") for s in "lr"]
-    arms = [chain(f"{s}_shoulder", f"{s}_elbow", f"{s}_hand") for s in "lr"]
-    size = chain("head", "neck", "chest", "spine", "hips") + max(legs)
-    if size < 0.3:
-        return f"its skeleton is {size:.2f} m long"
-    if j["head"][1] <= j["hips"][1]:
-        return "its head is not above its hips"
-    for name, pair, low, high in (("legs", legs, 0.1, 0.8), ("arms", arms, 0.08, 0.7)):
-        share = np.array(pair) / size
-        if share.min() < low or share.max() > high or max(pair) > 3 * min(pair):
-            return f"its {name} are {share[0]:.0%} and {share[1]:.0%} of its length"
-    return None

@@ -13,7 +13,7 @@ import numpy as np
 from .geometry import unit, volume_centroid
 from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
-from .joints import JointOptions, extract_joints, implausibility
+from .joints import JointOptions, extract_joints
 from .orient import CanonicalFrame, Orientation, estimate_orientation
 from .segment import segment
 from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, part_labels
@@ -179,11 +179,8 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None) -> Rig:
         clock.lap("joints")
     else:
         frame, joints, confidence, labels = _segment_and_extract(cloud, frame, options, clock)
-        reason = implausibility(joints)
-        if reason is None and float(np.mean(confidence)) < MIN_CONFIDENCE:
-            reason = f"joint confidence {np.mean(confidence):.2f}"
-        if reason is not None:
-            raise ScanError(f"does not look like a human body ({reason})")
+        if float(np.mean(confidence)) < MIN_CONFIDENCE:
+            raise ScanError(f"does not look like a human body (joint confidence {np.mean(confidence):.2f})")
     weights = original_weights = None
     if options.skin:
         centers = frame.to_canonical(cloud.centers)
