@@ -63,10 +63,8 @@ RIG_FORMATS = ("glb", "json", "bvh")
 def _rig(args) -> int:
     from .pipeline import RigOptions, parse_up, rig
 
-    formats = [f.strip() for f in args.format.split(",") if f.strip()]
-    unknown = [f for f in formats if f not in RIG_FORMATS]
-    if unknown or not formats:
-        print(f"scanrig: error: --format {args.format}: choose from {', '.join(RIG_FORMATS)}", file=sys.stderr)
+    formats = _rig_formats(args.format)
+    if formats is None:
         return EXIT_USAGE
     try:
         parse_up(args.up)
@@ -87,6 +85,44 @@ def _rig(args) -> int:
                 f"{', '.join(str(w) for w in written)}")
 
     return _each_input(args.inputs, one)
+
+
+def _rig_formats(text):
+    """The --format list, or None (after one error line) when it names an unknown one."""
+    formats = [f.strip() for f in text.split(",") if f.strip()]
+    if not formats or any(f not in RIG_FORMATS for f in formats):
+        print(f"scanrig: error: --format {text}: choose from {', '.join(RIG_FORMATS)}", file=sys.stderr)
+        return None
+    return formats
+
+
+def _batch(args) -> int:
+    from .batch import run_batch, summary_table
+    from .pipeline import RigOptions, parse_up
+
+    formats = _rig_formats(args.format)
+    if formats is None:
+        return EXIT_USAGE
+    if args.workers < 1:
+        print("scanrig: error: --workers must be at least 1", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        parse_up(args.up)
+    except ScanError as error:
+        print(f"scanrig: error: --up {args.up}: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    options = RigOptions(units=args.units, up=args.up, orient=not args.no_orient)
+    try:
+        summary = run_batch(args.inputs, args.out, formats=formats, preview=args.preview, options=options,
+                            workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
+    except (ConnectionError, OSError) as error:
+        print(f"scanrig: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    for name, reason in summary["failed"]:
+        print(f"scanrig: error: {name}: {reason}", file=sys.stderr)
+    print(summary_table(summary))
+    print(f"log -> {Path(args.out) / 'batch.jsonl'}")
+    return EXIT_USAGE if summary["failed"] else EXIT_OK
 
 
 def _eval(args) -> int:
@@ -193,6 +229,19 @@ def build_parser() -> argparse.ArgumentParser:
     rig.add_argument("--format", default="glb,json", help=f"outputs, comma-separated: {', '.join(RIG_FORMATS)}")
     rig.add_argument("--preview", action="store_true", help="also write <stem>.rig.png (front and side)")
     rig.set_defaults(run=_rig)
+
+    batch = sub.add_parser("batch", help="rig many scans on a Dask cluster, resumably")
+    batch.add_argument("inputs", nargs="+", metavar="INPUT", help="scan files, folders (searched recursively) or globs")
+    batch.add_argument("--out", required=True, help="output folder (a folder input's sub-folders are kept)")
+    batch.add_argument("--scheduler", help="address of a running Dask scheduler (default: a local cluster)")
+    batch.add_argument("--workers", type=int, default=2, help="local worker processes")
+    batch.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
+    batch.add_argument("--up", default="auto", help="the up axis when known: auto, x, y, z, -x, -y, -z")
+    batch.add_argument("--no-orient", action="store_true", help="as for rig")
+    batch.add_argument("--format", default="glb,json", help=f"outputs, comma-separated: {', '.join(RIG_FORMATS)}")
+    batch.add_argument("--preview", action="store_true", help="also write <name>.rig.png")
+    batch.add_argument("--quiet", action="store_true", help="no progress bar")
+    batch.set_defaults(run=_batch)
 
     anim = sub.add_parser("animate", help="retarget a BVH motion onto a rigged GLB")
     anim.add_argument("rig", metavar="RIG.glb", help="a GLB from scanrig rig")

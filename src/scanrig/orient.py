@@ -329,16 +329,20 @@ class OrientationModel:
 _MODEL = None
 
 
+def shipped_model() -> OrientationModel:
+    """The shipped networks, loaded on first use."""
+    global _MODEL
+    if _MODEL is None:
+        _MODEL = OrientationModel()
+    return _MODEL
+
+
 def estimate_orientation(cloud, *, up=None, model: OrientationModel | None = None) -> Orientation:
     """Up and facing of an interior cloud, in the cloud's frame.
 
     cloud : InteriorCloud; up : (3,) known up vector (the `--up` option), or None
     """
-    global _MODEL
-    if model is None:
-        if _MODEL is None:
-            _MODEL = OrientationModel()
-        model = _MODEL
+    model = model or shipped_model()
     up = model.predict_up(cloud.centers, cloud.radii) if up is None else _unit(np.asarray(up, float))
     facing, confidence = model.predict_facing(cloud.centers, cloud.radii, up)
     return Orientation(up=up, facing=facing, confidence=confidence)

@@ -57,8 +57,29 @@ class Rig:
     weights: np.ndarray | None = None   # (V, 21) skin weights of scan.vertices
     original_weights: np.ndarray | None = None  # of scan.original's vertices, when kept
     source: str = "<array>"
+    centers: np.ndarray | None = None   # (n, 3) the interior spheres, canonical metres
+    labels: np.ndarray | None = None    # (n,) their body parts (the skin follows them)
     names: tuple = JOINT_NAMES
     parents: tuple = PARENTS
+
+    def with_joints(self, moved: dict) -> "Rig":
+        """A copy with some joints moved ({name: position}, input frame and units) and
+        its skin weights recomputed; moved joints get confidence 1 (a person placed them)."""
+        unknown = sorted(set(moved) - set(self.names))
+        if unknown:
+            raise ValueError(f"unknown joint {unknown[0]!r}")
+        joints, confidence = self.joints.copy(), self.confidence.copy()
+        for name, position in moved.items():
+            position = np.asarray(position, float).reshape(3)
+            if not np.isfinite(position).all():
+                raise ValueError(f"joint {name!r}: the position must be 3 finite numbers")
+            joints[JOINT_INDEX[name]] = position
+            confidence[JOINT_INDEX[name]] = 1.0
+        result = dataclasses.replace(self, joints=joints, confidence=confidence)
+        if self.weights is not None:
+            result.weights, result.original_weights = skin_scan(self.scan, self.frame, self.centers, self.labels,
+                                                                self.frame.to_canonical(joints))
+        return result
 
     def to_json(self) -> dict:
         return {
@@ -181,21 +202,39 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None) -> Rig:
         frame, joints, confidence, labels = _segment_and_extract(cloud, frame, options, clock)
         if float(np.mean(confidence)) < MIN_CONFIDENCE:
             raise ScanError(f"does not look like a human body (joint confidence {np.mean(confidence):.2f})")
-    weights = original_weights = None
-    if options.skin:
-        centers = frame.to_canonical(cloud.centers)
-        weights = skin_weights(frame.to_canonical(scan.vertices * scan.scale), scan.faces, centers, labels, joints)
-        if scan.original is not None:  # the mesh as given, with its UVs or colours
-            original = scan.original
-            original_weights = skin_weights(frame.to_canonical(np.asarray(original.vertices) * scan.scale),
-                                            np.asarray(original.faces), centers, labels, joints)
-        clock.lap("skin")
     # so far the frame took metres in the scan's axes; the rig's frame takes input units
     input_frame = CanonicalFrame(frame.rotation, frame.origin, scan.scale)
+    centers = frame.to_canonical(cloud.centers)
+    weights = original_weights = None
+    if options.skin:
+        weights, original_weights = skin_scan(scan, input_frame, centers, labels, joints)
+        clock.lap("skin")
     return Rig(joints=input_frame.to_input(joints), confidence=confidence, up=frame.rotation[1],
                facing=frame.rotation[2], units=scan.units, scan=scan, frame=input_frame,
                timings=clock.timings, weights=weights, original_weights=original_weights,
-               source=scan.source)
+               source=scan.source, centers=centers, labels=labels)
+
+
+def skin_scan(scan: Scan, frame: CanonicalFrame, centers, labels, joints):
+    """Skin weights of the cleaned scan's vertices and of the mesh as given (None
+    unless kept for its UVs or colours). frame: input units <-> canonical; centers,
+    joints: canonical metres."""
+    weights = skin_weights(frame.to_canonical(scan.vertices), scan.faces, centers, labels, joints)
+    original_weights = None
+    if scan.original is not None:
+        original = scan.original
+        original_weights = skin_weights(frame.to_canonical(np.asarray(original.vertices)),
+                                        np.asarray(original.faces), centers, labels, joints)
+    return weights, original_weights
+
+
+def load_models() -> None:
+    """Load the shipped networks now rather than on the first scan (a batch worker or
+    a server process does it once, at start)."""
+    from . import orient, segment as segment_module
+
+    orient.shipped_model()
+    segment_module.shipped_model()
 
 
 def _segment_and_extract(cloud, frame, options, clock):

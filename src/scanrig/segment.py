@@ -313,7 +313,8 @@ class SegmentModel:
 _MODEL = None
 
 
-def _shipped() -> SegmentModel:
+def shipped_model() -> SegmentModel:
+    """The shipped network, loaded on first use."""
     global _MODEL
     if _MODEL is None:
         _MODEL = SegmentModel()
@@ -322,10 +323,10 @@ def _shipped() -> SegmentModel:
 
 def segment(canonical, radii, model: SegmentModel | None = None) -> Segmentation:
     """Labels and attention of a canonical cloud with the shipped weights (loaded once)."""
-    return (model or _shipped()).predict(canonical, radii)
+    return (model or shipped_model()).predict(canonical, radii)
 
 
 def template() -> np.ndarray:
     """(21, 3): the mean training skeleton stored with the shipped weights, in units of
     the canonical cloud's extent along each axis (the template baseline's)."""
-    return _shipped().template
+    return shipped_model().template

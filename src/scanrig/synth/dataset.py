@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import os
 from pathlib import Path
 
@@ -47,6 +46,10 @@ def write_sample(out: str, seed: int, index: int, params: dict, motions: str) ->
     with atomic_write(path) as file:
         np.savez_compressed(file, **arrays)
     return str(path)
+
+
+def _write_one(index, out, seed, params, motions):
+    return write_sample(out, seed, index, params, motions)
 
 
 def manifest_for(n: int, seed: int, params: dict, motions: Path) -> dict:
@@ -99,33 +102,19 @@ def synthesize(out, n: int, seed: int, *, workers: int = 2, scheduler: str | Non
             bar.update(1)
         bar.close()
         return summary
-    from dask.distributed import Client, LocalCluster, as_completed
+    from ..cluster import dask_client, map_unordered
 
     os.environ.setdefault("ANNY_CACHE_DIR", str(_anny_cache()))
-    cluster = None
-    if scheduler is None:
-        # one sample per process: threads inside each (OpenMP, BLAS) would only fight
-        for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-            os.environ.setdefault(name, "1")
-        cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR)
-    client = Client(scheduler or cluster)
     try:
-        futures = client.map(write_sample, [args[0]] * len(pending), [seed] * len(pending), pending,
-                             [params] * len(pending), [str(motions)] * len(pending), pure=False)
-        index_of = {f.key: i for f, i in zip(futures, pending)}
-        for future in as_completed(futures):
-            try:
-                future.result()
-                summary["made"] += 1
-            except Exception as error:
-                summary["failed"][index_of[future.key]] = f"{type(error).__name__}: {error}"
-            bar.update(1)
+        with dask_client(workers, scheduler) as client:
+            for index, _, error in map_unordered(client, _write_one, pending, args[0], seed, params, str(motions)):
+                if error is None:
+                    summary["made"] += 1
+                else:
+                    summary["failed"][index] = f"{type(error).__name__}: {error}"
+                bar.update(1)
     finally:
         bar.close()
-        client.close()
-        if cluster is not None:
-            cluster.close()
     return summary
 
 

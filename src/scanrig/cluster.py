@@ -1,0 +1,79 @@
+"""Many independent tasks on a Dask cluster: a LocalCluster of worker processes by
+default, or the cluster at a scheduler address (the same code path for both). Used by
+`scanrig synth` and `scanrig batch`.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import warnings
+from collections.abc import Callable, Iterable, Iterator
+
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def dask_client(workers: int = 2, scheduler: str | None = None, setup: Callable[[], None] | None = None):
+    """A connected `distributed.Client`, closed (with its LocalCluster) on exit.
+
+    workers: local worker processes when no scheduler address is given; setup: run once
+    in every worker process (now and in workers that join or restart later), e.g. to
+    load the models.
+    """
+    from dask.distributed import Client, LocalCluster
+
+    cluster = None
+    if scheduler is None:
+        # one task per process: threads inside each (OpenMP, BLAS, torch) would only fight
+        for name in THREAD_VARIABLES:
+            os.environ.setdefault(name, "1")
+        with warnings.catch_warnings():  # "port 8787 is in use" is no concern of ours
+            warnings.simplefilter("ignore", UserWarning)
+            cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=logging.ERROR)
+    try:
+        client = Client(scheduler or cluster, timeout=10)
+    except OSError as error:
+        if cluster is not None:
+            cluster.close()
+        raise ConnectionError(f"cannot reach the Dask scheduler at {scheduler} ({error})") from None
+    try:
+        if setup is not None:
+            client.register_plugin(_setup_plugin(setup), name="scanrig-setup")
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _setup_plugin(function):
+    """A Dask worker plugin that runs `function` once in each worker as it starts."""
+    from dask.distributed import WorkerPlugin
+
+    class Setup(WorkerPlugin):
+        def setup(self, worker):
+            function()
+
+    return Setup()
+
+
+def map_unordered(client, function: Callable, items: Iterable, *args) -> Iterator[tuple[object, object, Exception | None]]:
+    """Run `function(item, *args)` for every item on the cluster and yield
+    (item, result, None) or (item, None, error) as each finishes, in finishing order.
+    A task whose worker dies is retried on another (Dask's allowed-failures), then
+    reported as failed; one failure never stops the others."""
+    from dask.distributed import as_completed
+
+    items = list(items)
+    futures = [client.submit(function, item, *args, pure=False) for item in items]
+    item_of = {future.key: item for future, item in zip(futures, items)}
+    try:
+        for future in as_completed(futures):
+            try:
+                yield item_of[future.key], future.result(), None
+            except Exception as error:
+                yield item_of[future.key], None, error
+    finally:  # on Ctrl-C or an early stop, nothing is left queued on the cluster
+        client.cancel([f for f in futures if not f.done()])
