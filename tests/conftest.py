@@ -1,9 +1,30 @@
+import json
+import shutil
+import subprocess
+
 import numpy as np
 import pytest
 import trimesh
 from pathlib import Path
 
 DATA = Path(__file__).parent / "data"
+ROOT = Path(__file__).resolve().parents[1]
+TOOLS = ROOT / "tools" / "gltf"
+WEB = ROOT / "src" / "scanrig" / "web"
+
+
+def npm_ci(folder):
+    """Install a folder's locked npm packages (first use only)."""
+    if shutil.which("node") is None or shutil.which("npm") is None:
+        pytest.fail("node and npm are needed (apt install nodejs npm)")
+    if not (folder / "node_modules").exists():
+        subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=folder, check=True, capture_output=True)
+
+
+@pytest.fixture(scope="session")
+def viewer_assets():
+    """three.js for scanrig serve's page, from the committed lockfile."""
+    npm_ci(WEB)
 
 
 @pytest.fixture(scope="session")
@@ -40,3 +61,15 @@ def fixed_scans():
     """Three fixed synthetic scans with their truth (seed 7777: no dataset uses it)."""
     from scanrig.synth.sample import make_sample
     return [make_sample(7777, index) for index in range(3)]
+
+
+@pytest.fixture(scope="session")
+def validator():
+    """The Khronos glTF Validator (npm gltf-validator), installed on first use."""
+    npm_ci(TOOLS)
+
+    def validate(path):
+        out = subprocess.run(["node", str(TOOLS / "validate.mjs"), str(path)], capture_output=True,
+                             text=True, check=True)
+        return json.loads(out.stdout)["issues"]
+    return validate

@@ -1,8 +1,5 @@
 """Skinning weights, the skinned GLB (checked by the Khronos glTF Validator), BVH, and
 animation that moves the right vertices."""
-import json
-import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -16,24 +13,8 @@ from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS
 from scanrig.skin import NEIGHBOURHOOD
 
 ROOT = Path(__file__).resolve().parents[1]
-TOOLS = ROOT / "tools" / "gltf"
 from scanrig.animate import MOTIONS  # noqa: E402  (the bundled clips)
 EXAMPLE = ROOT / "examples" / "scan.ply"
-
-
-@pytest.fixture(scope="session")
-def validator():
-    """The Khronos glTF Validator (npm gltf-validator), installed on first use."""
-    if shutil.which("node") is None or shutil.which("npm") is None:
-        pytest.fail("node and npm are needed to validate glTF (apt install nodejs npm)")
-    if not (TOOLS / "node_modules" / "gltf-validator").exists():
-        subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=TOOLS, check=True, capture_output=True)
-
-    def validate(path):
-        out = subprocess.run(["node", str(TOOLS / "validate.mjs"), str(path)], capture_output=True,
-                             text=True, check=True)
-        return json.loads(out.stdout)["issues"]
-    return validate
 
 
 @pytest.fixture(scope="module")

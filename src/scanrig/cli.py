@@ -125,6 +125,18 @@ def _batch(args) -> int:
     return EXIT_USAGE if summary["failed"] else EXIT_OK
 
 
+def _serve(args) -> int:
+    from .serve import serve
+
+    try:
+        serve(args.host, args.port, jobs_dir=args.jobs, max_upload=int(args.max_upload_mb * 2 ** 20),
+              workers=args.workers)
+    except ScanError as error:
+        print(f"scanrig: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    return EXIT_OK
+
+
 def _eval(args) -> int:
     import json
 
@@ -242,6 +254,14 @@ def build_parser() -> argparse.ArgumentParser:
     batch.add_argument("--preview", action="store_true", help="also write <name>.rig.png")
     batch.add_argument("--quiet", action="store_true", help="no progress bar")
     batch.set_defaults(run=_batch)
+
+    serve = sub.add_parser("serve", help="a web app: upload scans, inspect and correct the rig, download it")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--jobs", default="scanrig-jobs", help="folder for uploads and results (kept until deleted)")
+    serve.add_argument("--max-upload-mb", type=float, default=1024, help="the upload size limit")
+    serve.add_argument("--workers", type=int, default=1, help="rigging processes (each holds the models)")
+    serve.set_defaults(run=_serve)
 
     anim = sub.add_parser("animate", help="retarget a BVH motion onto a rigged GLB")
     anim.add_argument("rig", metavar="RIG.glb", help="a GLB from scanrig rig")

@@ -134,28 +134,33 @@ def parse_up(up) -> np.ndarray | None:
 
 
 class _Clock:
-    """Seconds per stage, summed when a stage runs twice."""
+    """Seconds per stage, summed when a stage runs twice; `progress(stage)` is told as
+    each stage ends."""
 
-    def __init__(self, timings=None):
+    def __init__(self, timings=None, progress=None):
         self.timings = dict(timings or {})
+        self.progress = progress
         self.last = time.perf_counter()
 
     def lap(self, stage):
         now = time.perf_counter()
         self.timings[stage] = self.timings.get(stage, 0.0) + now - self.last
         self.last = now
+        if self.progress is not None:
+            self.progress(stage)
 
 
-def rig(source, options: RigOptions | None = None, **overrides) -> Rig:
+def rig(source, options: RigOptions | None = None, *, progress=None, **overrides) -> Rig:
     """Rig a scan: a path, a trimesh geometry, (V, F) arrays or an (n, 3|6) point array.
 
     Options come as a RigOptions or as keyword overrides of its fields
-    (`rig("scan.ply", units="mm", up="z")`). Raises ScanError for scans that cannot be
-    rigged.
+    (`rig("scan.ply", units="mm", up="z")`); `progress(stage)` is called as each stage
+    ends ("load", "interior", "orient", ...). Raises ScanError for scans that cannot
+    be rigged.
     """
     options = dataclasses.replace(options or RigOptions(), **overrides)
     parse_up(options.up)  # a bad option fails before any work
-    clock = _Clock()
+    clock = _Clock(progress=progress)
     scan = load_scan(source, units=options.units)
     clock.lap("load")
     cloud = interior_cloud(scan)
@@ -166,7 +171,7 @@ def rig(source, options: RigOptions | None = None, **overrides) -> Rig:
         raise ScanError(f"does not look like a human body (a solid blob: it fills {solid:.0%} of its hull "
                         "with no room for limbs)")
     clock.lap("interior")
-    return rig_cloud(scan, cloud, options, clock.timings)
+    return rig_cloud(scan, cloud, options, clock.timings, progress=progress)
 
 
 def solidity(cloud) -> float:
@@ -180,10 +185,10 @@ def solidity(cloud) -> float:
     return float((4 / 3 * np.pi * cloud.radii ** 3).sum() / max(hull, 1e-12))
 
 
-def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None) -> Rig:
+def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=None) -> Rig:
     """The stages after the interior cloud: orientation, segmentation, joints. (Eval
     calls it once per ablation on the same cloud.)"""
-    clock = _Clock(timings)
+    clock = _Clock(timings, progress)
     up = parse_up(options.up)
     if options.orient:
         orientation = estimate_orientation(cloud, up=up)

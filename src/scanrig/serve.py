@@ -1,0 +1,436 @@
+"""`scanrig serve`: a web app to rig scans and inspect them in the browser.
+
+    JOBS/<id>/scan.<ext>       the upload, streamed to disk (the user's file name is
+                               never a path: only its suffix is used, once checked)
+    JOBS/<id>/status.json      state, stage, progress, error, version (atomic writes)
+    JOBS/<id>/rig.pkl          the Rig, so that joint corrections recompute the skin
+    JOBS/<id>/scan.rig.glb|json|bvh, anim-<motion>-v<version>.glb
+
+    GET    /                                  the page (web/index.html)
+    POST   /api/jobs?name=FILE                body: the scan's bytes -> 201 {"id": ...}
+    GET    /api/jobs/{id}                     its status
+    PUT    /api/jobs/{id}/joints              {"joints": {name: [x, y, z]}} (input frame)
+    POST   /api/jobs/{id}/animation?motion=M  bake a bundled clip onto the rig
+    GET    /api/jobs/{id}/files/{kind}        glb, json, bvh or anim-<motion>
+    DELETE /api/jobs/{id}
+    GET    /api/motions
+
+Rigging runs in worker processes (each loads the models once), so memory is bounded by
+the number of workers, never by the number of uploads; jobs left queued or running
+when the server stopped are resumed when it starts again.
+"""
+import asyncio
+import json
+import multiprocessing
+import pickle
+import re
+import shutil
+import time
+import uuid
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+
+from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError, atomic_write
+
+WEB = Path(__file__).parent / "web"
+THREE = WEB / "node_modules" / "three"
+DEFAULT_LIMIT = 1 << 30  # bytes per upload
+SCAN_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES)))
+JOB_ID = re.compile(r"^[0-9a-f]{32}$")
+# how far along a job is when each stage of rig() ends
+STAGE_PROGRESS = {"load": 0.1, "interior": 0.5, "orient": 0.6, "segment": 0.8, "joints": 0.85, "skin": 0.9}
+OUTPUTS = {"glb": "scan.rig.glb", "json": "scan.rig.json", "bvh": "scan.rig.bvh"}
+MEDIA = {"glb": "model/gltf-binary", "json": "application/json", "bvh": "text/plain"}
+
+
+class UploadError(ValueError):
+    """An upload refused with a 4xx status and a message for the page."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+
+
+# ---------------------------------------------------------------- content checks
+
+def check_content(path: Path, suffix: str) -> str | None:
+    """Why the file's bytes are not the type its suffix claims, or None if they are.
+    A cheap look at the head (and the size, for binary STL); load_scan judges the rest."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    if not head.strip():
+        return "the file is empty"
+    kind = suffix[1:].upper()
+    text = b"\0" not in head
+    words = head.decode("latin-1").split()
+    if suffix == ".ply":
+        ok = head.startswith(b"ply") and b"format " in head
+    elif suffix == ".glb":
+        ok = head[:4] == b"glTF" and int.from_bytes(head[4:8], "little") == 2
+    elif suffix == ".gltf":
+        ok = text and head.lstrip().startswith(b"{")
+    elif suffix == ".npy":
+        ok = head.startswith(b"\x93NUMPY")
+    elif suffix == ".stl":
+        triangles = int.from_bytes(head[80:84], "little") if size >= 84 else -1
+        ok = (text and head.lstrip().lower().startswith(b"solid")) or size == 84 + 50 * triangles
+    elif suffix == ".off":
+        ok = text and bool(words) and words[0].endswith("OFF")
+    elif suffix == ".obj":
+        tokens = {"v", "vn", "vt", "f", "o", "g", "s", "mtllib", "usemtl", "l", "vp", "#"}
+        lines = [l.split()[0] for l in head.decode("latin-1").splitlines() if l.strip()][:-1] or words[:1]
+        ok = text and bool(lines) and all(t in tokens or t.startswith("#") for t in lines)
+    else:  # .xyz: rows of numbers
+        ok = text and bool(words) and all(re.fullmatch(r"[-+0-9.eE]+", w) for w in words[:-1] or words)
+    return None if ok else f"the file's content is not {'an' if kind[0] in 'AEIOS' else 'a'} {kind} file"
+
+
+def display_name(name: str) -> str:
+    """The upload's name for the page and downloads: letters, digits, . _ - only."""
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", Path(name).name).strip("._") or "scan"
+    return stem[:80]
+
+
+# ---------------------------------------------------------------- the workers' side
+
+def _status(job: Path) -> dict:
+    try:
+        return json.loads((job / "status.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _set_status(job: Path, **fields) -> dict:
+    status = {**_status(job), **fields, "updated": time.time()}
+    with atomic_write(job / "status.json", "w") as f:
+        json.dump(status, f)
+    return status
+
+
+def _worker_init():
+    import torch
+
+    from .pipeline import load_models
+
+    torch.set_num_threads(1)  # the processes are the parallelism
+    load_models()
+
+
+def _noop():
+    return None
+
+
+def _save_outputs(job: Path, result) -> None:
+    for kind, name in OUTPUTS.items():
+        result.save(job / name)
+    with atomic_write(job / "rig.pkl", "wb") as f:
+        pickle.dump(result, f, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def _rig_job(job_dir: str) -> None:
+    """Rig the job's scan (in a worker process); the outcome goes to its status."""
+    from .pipeline import rig
+
+    job = Path(job_dir)
+    _set_status(job, state="running", stage="load", progress=0.02, started=time.time())
+    try:
+        result = rig(job / f"scan{_status(job)['suffix']}", progress=lambda stage: _set_status(job, stage=stage,
+                                                                progress=STAGE_PROGRESS.get(stage, 0.9)))
+        _set_status(job, stage="export", progress=0.95)
+        _save_outputs(job, result)
+        _set_status(job, **_rig_summary(result), state="done", stage="done", progress=1.0,
+                    version=_status(job).get("version", 0) + 1, finished=time.time())
+    except ScanError as error:
+        _set_status(job, state="failed", error=str(error), finished=time.time())
+    except Exception as error:  # a bug, still one line for the page
+        _set_status(job, state="failed", error=f"internal error: {type(error).__name__}: {error}",
+                    finished=time.time())
+
+
+def _rig_summary(result) -> dict:
+    return {"units": result.units, "joints": {n: [float(x) for x in p] for n, p in zip(result.names, result.joints)},
+            "confidence": {n: round(float(c), 3) for n, c in zip(result.names, result.confidence)},
+            "parents": {n: (None if p < 0 else result.names[p]) for n, p in zip(result.names, result.parents)},
+            "timings_s": {k: round(v, 3) for k, v in result.timings.items()}}
+
+
+def _edit_job(job_dir: str, moved: dict) -> str | None:
+    """Move joints and recompute the skin and files; returns an error message or None."""
+    job = Path(job_dir)
+    with open(job / "rig.pkl", "rb") as f:
+        result = pickle.load(f)
+    try:
+        result = result.with_joints(moved)
+    except ValueError as error:
+        return str(error)
+    _save_outputs(job, result)
+    _set_status(job, **_rig_summary(result), version=_status(job).get("version", 0) + 1)
+    return None
+
+
+def _animate_job(job_dir: str, motion: str, target: str) -> None:
+    from .animate import MOTIONS, animate
+
+    animate(Path(job_dir) / OUTPUTS["glb"], MOTIONS / f"{motion}.bvh", target)
+
+
+def motions() -> list[str]:
+    from .animate import MOTIONS
+
+    return sorted(p.stem for p in MOTIONS.glob("*.bvh"))
+
+
+# ---------------------------------------------------------------- the server's side
+
+class Jobs:
+    """The jobs folder and the worker pools: `rig` for uploads (FIFO), `edit` (one
+    process) for joint corrections and animations, so that they never wait behind a
+    queue of uploads."""
+
+    def __init__(self, root, workers: int = 1):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.workers = max(1, workers)
+        self.queue: list[str] = []   # ids sent to the rig pool, in order, not yet finished
+        self.rig_pool = self.edit_pool = None
+
+    def start(self):
+        context = multiprocessing.get_context("spawn")  # no fork of a threaded server
+        self.rig_pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=_worker_init)
+        self.edit_pool = ProcessPoolExecutor(1, mp_context=context)
+        for _ in range(self.workers):  # start the workers and load their models now
+            self.rig_pool.submit(_noop)
+        for job in sorted(self.root.iterdir(), key=lambda p: _status(p).get("created", 0)):
+            if _status(job).get("state") in ("queued", "running"):  # the server stopped mid-way
+                _set_status(job, state="queued", stage="queued", progress=0.0)
+                self.submit(job.name)
+
+    def stop(self):
+        for pool in (self.rig_pool, self.edit_pool):
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
+
+    def path(self, job_id: str) -> Path:
+        """The job's folder; KeyError for an id that is malformed or unknown."""
+        if not JOB_ID.match(job_id) or not (self.root / job_id / "status.json").exists():
+            raise KeyError(job_id)
+        return self.root / job_id
+
+    def create(self) -> tuple[str, Path]:
+        job_id = uuid.uuid4().hex
+        job = self.root / job_id
+        job.mkdir()
+        return job_id, job
+
+    def submit(self, job_id: str):
+        self.queue.append(job_id)
+        future = asyncio.get_running_loop().run_in_executor(self.rig_pool, _rig_job, str(self.root / job_id))
+        future.add_done_callback(lambda f: self._finished(job_id, f))
+
+    def _finished(self, job_id, future):
+        if job_id in self.queue:
+            self.queue.remove(job_id)
+        error = None if future.cancelled() else future.exception()
+        if isinstance(error, BrokenProcessPool):
+            # a worker died (killed, out of memory): its own job fails, the others retry
+            job = self.root / job_id
+            if not job.exists():
+                return
+            if _status(job).get("state") == "running":
+                _set_status(job, state="failed", error="the rigging process died (out of memory?)")
+            else:
+                self._restart_pool()
+                self.submit(job_id)
+
+    def _restart_pool(self):
+        if getattr(self.rig_pool, "_broken", False):
+            self.rig_pool.shutdown(wait=False, cancel_futures=True)
+            self.rig_pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                                initializer=_worker_init)
+
+    def status(self, job_id: str) -> dict:
+        status = _status(self.path(job_id))
+        if status.get("state") == "queued" and job_id in self.queue:
+            ahead = self.queue[:self.queue.index(job_id)]
+            status["position"] = sum(_status(self.root / j).get("state") == "queued" for j in ahead)
+        return {"id": job_id, **status}
+
+    async def run_edit(self, function, *args):
+        return await asyncio.get_running_loop().run_in_executor(self.edit_pool, function, *args)
+
+    def delete(self, job_id: str):
+        job = self.path(job_id)
+        if job_id in self.queue:
+            _set_status(job, state="deleted")
+        shutil.rmtree(job, ignore_errors=True)
+
+
+def create_app(jobs_dir, *, max_upload: int = DEFAULT_LIMIT, workers: int = 1):
+    """The FastAPI application (uvicorn runs it)."""
+    import contextlib
+
+    from fastapi import FastAPI, Request
+    from fastapi.exceptions import RequestValidationError
+    from fastapi.responses import FileResponse, JSONResponse, Response
+    from fastapi.staticfiles import StaticFiles
+    from starlette.exceptions import HTTPException
+    from starlette.requests import ClientDisconnect
+
+    jobs = Jobs(jobs_dir, workers)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app):
+        jobs.start()
+        yield
+        jobs.stop()
+
+    app = FastAPI(title="scanrig", lifespan=lifespan)
+    app.state.jobs = jobs
+    app.mount("/static", StaticFiles(directory=WEB / "static"), name="static")
+    app.mount("/vendor/three", StaticFiles(directory=THREE), name="three")
+
+    @app.exception_handler(UploadError)
+    async def refused(request, error: UploadError):
+        return JSONResponse({"error": str(error)}, status_code=error.status)
+
+    def job_path(job_id):
+        try:
+            return jobs.path(job_id)
+        except KeyError:
+            raise UploadError(404, "no such job (it may have been deleted)") from None
+
+    @app.get("/")
+    async def index():
+        return FileResponse(WEB / "static" / "index.html")
+
+    @app.get("/favicon.ico")
+    async def favicon():
+        return Response(status_code=204)
+
+    @app.get("/api/motions")
+    async def list_motions():
+        return {"motions": motions()}
+
+    @app.post("/api/jobs", status_code=201)
+    async def upload(request: Request, name: str = ""):
+        suffix = Path(name).suffix.lower()
+        if suffix not in SCAN_SUFFIXES:
+            raise UploadError(415, f"unsupported file type {suffix or '(none)'}; use one of {' '.join(SCAN_SUFFIXES)}")
+        declared = request.headers.get("content-length")
+        if declared and declared.isdigit() and int(declared) > max_upload:
+            raise UploadError(413, f"the file is over the {_size(max_upload)} upload limit")
+        job_id, job = jobs.create()
+        part = job / "upload.part"
+        size = 0
+        try:
+            with open(part, "wb") as f:  # streamed: never the whole file in memory
+                async for chunk in request.stream():
+                    size += len(chunk)
+                    if size > max_upload:
+                        raise UploadError(413, f"the file is over the {_size(max_upload)} upload limit")
+                    f.write(chunk)
+            problem = "the file is empty" if size == 0 else check_content(part, suffix)
+            if problem:
+                raise UploadError(415 if size else 400, problem)
+        except ClientDisconnect:
+            shutil.rmtree(job, ignore_errors=True)
+            raise UploadError(400, "the upload was interrupted") from None
+        except BaseException:
+            shutil.rmtree(job, ignore_errors=True)
+            raise
+        part.rename(job / f"scan{suffix}")
+        _set_status(job, state="queued", stage="queued", progress=0.0, name=display_name(name),
+                    suffix=suffix, size=size, created=time.time(), version=0)
+        jobs.submit(job_id)
+        return jobs.status(job_id)
+
+    @app.get("/api/jobs/{job_id}")
+    async def status(job_id: str):
+        job_path(job_id)
+        return jobs.status(job_id)
+
+    @app.put("/api/jobs/{job_id}/joints")
+    async def move_joints(job_id: str, request: Request):
+        job = job_path(job_id)
+        if _status(job).get("state") != "done":
+            raise UploadError(409, "the rig is not ready yet")
+        try:
+            body = await request.json()
+            moved = {str(k): [float(x) for x in v] for k, v in body["joints"].items()}
+            if not moved or any(len(v) != 3 for v in moved.values()):
+                raise ValueError
+        except (ValueError, KeyError, TypeError, AttributeError):
+            raise UploadError(400, 'send {"joints": {"name": [x, y, z], ...}}') from None
+        problem = await jobs.run_edit(_edit_job, str(job), moved)
+        if problem:
+            raise UploadError(400, problem)
+        return jobs.status(job_id)
+
+    @app.post("/api/jobs/{job_id}/animation")
+    async def animation(job_id: str, motion: str):
+        job = job_path(job_id)
+        status = _status(job)
+        if status.get("state") != "done":
+            raise UploadError(409, "the rig is not ready yet")
+        if motion not in motions():
+            raise UploadError(404, f"no bundled motion {motion!r}; there are {', '.join(motions())}")
+        target = job / f"anim-{motion}-v{status['version']}.glb"
+        if not target.exists():
+            await jobs.run_edit(_animate_job, str(job), motion, str(target))
+        return {"url": f"/api/jobs/{job_id}/files/anim-{motion}?v={status['version']}"}
+
+    @app.get("/api/jobs/{job_id}/files/{kind}")
+    async def download(job_id: str, kind: str):
+        job = job_path(job_id)
+        status = _status(job)
+        stem = Path(status.get("name", "scan")).stem
+        if kind in OUTPUTS:
+            path, filename, media = job / OUTPUTS[kind], f"{stem}.rig.{kind}", MEDIA[kind]
+        elif kind.startswith("anim-") and kind[5:] in motions():
+            path = job / f"{kind}-v{status.get('version')}.glb"
+            filename, media = f"{stem}.{kind}.glb", MEDIA["glb"]
+        else:
+            raise UploadError(404, f"no file {kind!r}; there are glb, json, bvh and anim-<motion>")
+        if status.get("state") != "done" or not path.exists():
+            raise UploadError(404, "the file is not ready")
+        return FileResponse(path, media_type=media, filename=filename,
+                            headers={"Cache-Control": "no-store"})
+
+    @app.delete("/api/jobs/{job_id}")
+    async def delete(job_id: str):
+        job_path(job_id)
+        jobs.delete(job_id)
+        return {"deleted": job_id}
+
+    @app.exception_handler(HTTPException)
+    async def http_error(request, error: HTTPException):
+        return JSONResponse({"error": str(error.detail)}, status_code=error.status_code)
+
+    @app.exception_handler(RequestValidationError)
+    async def bad_request(request, error: RequestValidationError):
+        first = error.errors()[0] if error.errors() else {}
+        where = ".".join(str(x) for x in first.get("loc", ()))
+        return JSONResponse({"error": f"bad request: {where}: {first.get('msg', 'invalid')}"}, status_code=400)
+
+    return app
+
+
+def _size(n: int) -> str:
+    for unit in ("bytes", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:g} {unit}" if unit == "bytes" else f"{n:.0f} {unit}"
+        n /= 1024
+
+
+def serve(host: str = "127.0.0.1", port: int = 8000, *, jobs_dir="scanrig-jobs", max_upload: int = DEFAULT_LIMIT,
+          workers: int = 1) -> None:
+    """Run the web app until Ctrl-C."""
+    import uvicorn
+
+    if not (THREE / "build" / "three.module.js").exists():
+        raise ScanError(f"the viewer's three.js is not installed: run `npm ci --prefix {WEB}`")
+    app = create_app(jobs_dir, max_upload=max_upload, workers=workers)
+    print(f"scanrig: serving on http://{host}:{port} (jobs in {Path(jobs_dir).resolve()})", flush=True)
+    uvicorn.run(app, host=host, port=port, log_level="warning")

@@ -1,0 +1,134 @@
+"""End to end in a real browser: Debian's headless Chromium (driven by Selenium with
+/usr/bin/chromium and /usr/bin/chromedriver; no browser download) uploads a scan to
+`scanrig serve`, waits for the rig, checks the viewer draws the skeleton and lists 21
+joints, drags a joint, plays a motion, and downloads a GLB that the glTF Validator
+accepts."""
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+EXAMPLE = Path(__file__).parents[1] / "examples" / "scan.ply"
+CHROMIUM, DRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server_url(tmp_path_factory, viewer_assets):
+    port = _free_port()
+    jobs = tmp_path_factory.mktemp("jobs")
+    process = subprocess.Popen([sys.executable, "-m", "scanrig", "serve", "--port", str(port), "--jobs", str(jobs)],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{port}"
+    start = time.monotonic()
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            break
+        except OSError:
+            assert process.poll() is None, process.stdout.read()
+            assert time.monotonic() - start < 60, "the server did not start"
+            time.sleep(0.2)
+    yield url
+    process.terminate()
+    process.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    if not (Path(CHROMIUM).exists() and Path(DRIVER).exists()):
+        message = "the browser test needs Debian's chromium and chromium-driver (apt install chromium chromium-driver)"
+        if os.environ.get("CI"):
+            pytest.fail(message)
+        pytest.skip(message)
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    downloads = tmp_path_factory.mktemp("downloads")
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for argument in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1280,800",
+                     "--use-angle=swiftshader", "--enable-unsafe-swiftshader"):  # WebGL without a GPU
+        options.add_argument(argument)
+    options.add_experimental_option("prefs", {"download.default_directory": str(downloads),
+                                              "download.prompt_for_download": False})
+    driver = webdriver.Chrome(service=Service(DRIVER), options=options)
+    driver.downloads = downloads
+    yield driver
+    driver.quit()
+
+
+def _state(driver):
+    return driver.find_element("tag name", "body").get_attribute("data-state")
+
+
+def _wait(condition, timeout=180):
+    start = time.monotonic()
+    while not condition():
+        assert time.monotonic() - start < timeout, "timed out"
+        time.sleep(0.2)
+
+
+def test_upload_view_correct_animate_download(server_url, browser, validator, tmp_path):
+    from PIL import Image
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    browser.get(server_url)
+    browser.find_element("id", "file").send_keys(str(EXAMPLE))
+    _wait(lambda: _state(browser) in ("done", "failed"))
+    message = browser.find_element("id", "message").text
+    assert _state(browser) == "done", message
+    joints = browser.find_elements("css selector", "#joints li")
+    assert len(joints) == 21 and joints[0].get_attribute("data-joint") == "hips"
+    time.sleep(0.5)  # a few frames
+
+    canvas = browser.find_element("id", "canvas")
+    shot = tmp_path / "view.png"
+    canvas.screenshot(str(shot))
+    pixels = np.asarray(Image.open(shot).convert("RGB")).reshape(-1, 3).astype(int)
+    background = np.median(pixels, axis=0)
+    drawn = np.abs(pixels - background).sum(1) > 30
+    assert drawn.mean() > 0.03, "the view is blank"
+    red = (pixels[:, 0] > 150) & (pixels[:, 1] < 90) & (pixels[:, 2] < 120)
+    assert red.sum() > 200, "no joint markers drawn"
+
+    # drag the left elbow 40 px up: the server recomputes the skin, the page reloads it
+    x, y = browser.execute_script("return window.scanrigViewer.jointOnPage('l_elbow')")
+    rect = canvas.rect
+    ActionChains(browser).move_to_element_with_offset(canvas, int(x - rect["x"] - rect["width"] / 2),
+                                                      int(y - rect["y"] - rect["height"] / 2)) \
+        .click_and_hold().move_by_offset(0, -20).move_by_offset(0, -20).release().perform()
+    _wait(lambda: browser.find_element("tag name", "body").get_attribute("data-version") == "2", timeout=60)
+    moved = browser.find_element("css selector", "#joints li[data-joint='l_elbow']")
+    assert moved.get_attribute("class") == "moved"
+
+    browser.find_element("id", "play").click()
+    _wait(lambda: browser.find_element("id", "message").text.startswith("Playing"), timeout=60)
+
+    browser.find_element("id", "dl-glb").click()
+    _wait(lambda: [p for p in browser.downloads.iterdir() if p.suffix == ".glb"], timeout=30)
+    glb = next(p for p in browser.downloads.iterdir() if p.suffix == ".glb")
+    assert glb.name == "scan.rig.glb"
+    issues = validator(glb)
+    assert issues["numErrors"] == 0, issues["messages"][:3]
+
+
+def test_a_bad_upload_is_explained_in_the_page(server_url, browser, tmp_path):
+    bad = tmp_path / "notes.ply"
+    bad.write_text("these are not the droids you are looking for")
+    browser.get(server_url)
+    browser.find_element("id", "file").send_keys(str(bad))
+    _wait(lambda: _state(browser) == "failed", timeout=30)
+    message = browser.find_element("id", "message")
+    assert "not a PLY" in message.text and message.get_attribute("class") == "error"

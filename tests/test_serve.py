@@ -1,0 +1,157 @@
+"""`scanrig serve` through its HTTP API: upload, progress, result, joint correction,
+animation, downloads; the upload limits, content checks and path-safety rules."""
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from scanrig.animate import accessor_array, load_rig_glb
+from scanrig.serve import check_content, create_app, display_name
+
+EXAMPLE = Path(__file__).parents[1] / "examples" / "scan.ply"
+LIMIT = 2 * 2 ** 20  # the example scan is 0.7 MB
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory, viewer_assets):
+    from fastapi.testclient import TestClient
+
+    jobs = tmp_path_factory.mktemp("jobs")
+    with TestClient(create_app(jobs, max_upload=LIMIT, workers=1)) as client:
+        client.jobs = jobs
+        yield client
+
+
+def _wait(client, job_id, timeout=180):
+    start = time.monotonic()
+    while True:
+        status = client.get(f"/api/jobs/{job_id}").json()
+        if status["state"] in ("done", "failed"):
+            return status
+        assert time.monotonic() - start < timeout
+        time.sleep(0.2)
+
+
+@pytest.fixture(scope="module")
+def rigged(server):
+    response = server.post("/api/jobs", params={"name": "../../My Scan (1).ply"}, content=EXAMPLE.read_bytes())
+    assert response.status_code == 201
+    first = response.json()
+    assert first["state"] == "queued" and "position" in first
+    return first, _wait(server, first["id"])
+
+
+def test_upload_rigs_and_serves_the_files(server, rigged):
+    first, status = rigged
+    assert status["state"] == "done", status.get("error")
+    assert status["name"] == "My_Scan_1_.ply"  # the name is shown, never used as a path
+    assert len(status["joints"]) == 21 and status["version"] == 1
+    job = server.jobs / first["id"]
+    assert (job / "scan.ply").read_bytes() == EXAMPLE.read_bytes()
+    glb = server.get(f"/api/jobs/{first['id']}/files/glb")
+    assert glb.status_code == 200 and glb.content[:4] == b"glTF"
+    assert 'filename="My_Scan_1_.rig.glb"' in glb.headers["content-disposition"]
+    rig = json.loads(server.get(f"/api/jobs/{first['id']}/files/json").content)
+    assert rig["format"] == "scanrig.rig/1" and len(rig["joints"]) == 21
+    assert server.get(f"/api/jobs/{first['id']}/files/bvh").text.startswith("HIERARCHY")
+
+
+def test_a_moved_joint_recomputes_the_skin(server, rigged, tmp_path):
+    job_id = rigged[0]["id"]
+    before = tmp_path / "before.glb"
+    before.write_bytes(server.get(f"/api/jobs/{job_id}/files/glb").content)
+    elbow = np.array(server.get(f"/api/jobs/{job_id}/files/json").json()["joints"]["l_elbow"])
+    target = elbow + [0.0, 80.0, 0.0]  # the scan is in millimetres: 8 cm up
+    response = server.put(f"/api/jobs/{job_id}/joints", json={"joints": {"l_elbow": target.tolist()}})
+    assert response.status_code == 200, response.text
+    assert response.json()["version"] == 2 and response.json()["confidence"]["l_elbow"] == 1.0
+    assert np.allclose(server.get(f"/api/jobs/{job_id}/files/json").json()["joints"]["l_elbow"], target, atol=1e-3)
+    after = tmp_path / "after.glb"
+    after.write_bytes(server.get(f"/api/jobs/{job_id}/files/glb").content)
+
+    def weights(path):
+        rig = load_rig_glb(path)
+        primitive = rig.document.meshes[0].primitives[0]
+        return accessor_array(rig.document, primitive.attributes.WEIGHTS_0), rig.joints
+
+    (w0, j0), (w1, j1) = weights(before), weights(after)
+    assert np.abs(w0 - w1).max() > 0.1          # some vertices now follow other bones
+    assert np.allclose(j1[7], target, atol=1e-3)  # the GLB's skeleton moved too
+    bad = server.put(f"/api/jobs/{job_id}/joints", json={"joints": {"nose": [0, 0, 0]}})
+    assert bad.status_code == 400 and "nose" in bad.json()["error"]
+    assert server.put(f"/api/jobs/{job_id}/joints", content=b"not json").status_code == 400
+
+
+def test_a_bundled_motion_plays_on_the_rig(server, rigged):
+    job_id = rigged[0]["id"]
+    motions = server.get("/api/motions").json()["motions"]
+    assert "cmu_mb_02_01_walk" in motions
+    url = server.post(f"/api/jobs/{job_id}/animation", params={"motion": "cmu_mb_02_01_walk"}).json()["url"]
+    animated = server.get(url)
+    assert animated.status_code == 200 and animated.content[:4] == b"glTF"
+    assert server.post(f"/api/jobs/{job_id}/animation", params={"motion": "../../x"}).status_code == 404
+
+
+def test_upload_limits_and_content_checks(server):
+    def refused(name, content, status, words, **kw):
+        response = server.post("/api/jobs", params={"name": name}, content=content, **kw)
+        assert response.status_code == status, response.text
+        assert words in response.json()["error"]
+
+    before = set(server.jobs.iterdir())
+    refused("big.ply", b"ply\nformat ascii 1.0\n" + b"0" * LIMIT, 413, "upload limit")
+
+    def chunks():  # no Content-Length: the limit is counted while streaming
+        yield b"ply\nformat ascii 1.0\n"
+        for _ in range(LIMIT // 65536 + 2):
+            yield b"0" * 65536
+    refused("big.ply", chunks(), 413, "upload limit")
+    refused("scan.exe", b"MZ\x90\x00", 415, "unsupported file type .exe")
+    refused("noext", b"ply\n", 415, "unsupported file type (none)")
+    refused("scan.ply", b"", 400, "empty")
+    refused("scan.ply", b"solid cube\nfacet normal 0 0 1\n", 415, "not a PLY")
+    refused("scan.glb", b"PK\x03\x04zipfile", 415, "not a GLB")
+    refused("scan.obj", b"\x89PNG\r\n\x1a\n\0\0\0binary", 415, "not an OBJ")
+    assert set(server.jobs.iterdir()) == before  # nothing of a refused upload is kept
+
+
+def test_content_sniffing_accepts_real_files(tmp_path, body):
+    for suffix in (".ply", ".obj", ".stl", ".off", ".glb"):
+        path = tmp_path / f"body{suffix}"
+        body.export(path)
+        assert check_content(path, suffix) is None, suffix
+    (tmp_path / "points.xyz").write_text("0.1 0.2 0.3\n-1e-2 2 3\n")
+    assert check_content(tmp_path / "points.xyz", ".xyz") is None
+    np.save(tmp_path / "points.npy", np.zeros((10, 3)))
+    assert check_content(tmp_path / "points.npy", ".npy") is None
+
+
+def test_names_and_ids_are_never_paths(server, rigged):
+    assert display_name("../../etc/passwd") == "passwd"
+    assert display_name("..") == "scan"
+    for path in ("/api/jobs/..%2F..%2Fetc", "/api/jobs/" + "0" * 32, "/api/jobs/ABC",
+                 f"/api/jobs/{rigged[0]['id']}/files/..%2Fstatus", f"/api/jobs/{rigged[0]['id']}/files/rig.pkl"):
+        response = server.get(path)
+        assert response.status_code == 404, path
+        assert "error" in response.json()
+
+
+def test_a_scan_that_cannot_be_rigged_fails_in_the_page(server, ball, tmp_path):
+    path = tmp_path / "ball.ply"
+    ball.export(path)
+    response = server.post("/api/jobs", params={"name": "ball.ply"}, content=path.read_bytes())
+    assert response.status_code == 201
+    status = _wait(server, response.json()["id"])
+    assert status["state"] == "failed" and "human" in status["error"]
+    assert server.get(f"/api/jobs/{status['id']}/files/glb").status_code == 404
+
+
+def test_delete_removes_the_job(server):
+    job_id = server.post("/api/jobs", params={"name": "x.ply"}, content=EXAMPLE.read_bytes()).json()["id"]
+    _wait(server, job_id)
+    assert server.delete(f"/api/jobs/{job_id}").status_code == 200
+    assert not (server.jobs / job_id).exists()
+    assert server.get(f"/api/jobs/{job_id}").status_code == 404
