@@ -136,13 +136,14 @@ def rig_job(job: Job, options) -> dict:
 
 
 def _worker_setup():
-    """Once per worker process: one torch thread (the processes are the parallelism),
-    the networks loaded before the first scan."""
+    """Once per worker process: torch on cluster.WORKER_THREADS, the networks loaded
+    before the first scan."""
     import torch
 
+    from .cluster import WORKER_THREADS
     from .pipeline import load_models
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(WORKER_THREADS)
     load_models()
 
 

@@ -11,6 +11,10 @@ import warnings
 from collections.abc import Callable, Iterable, Iterator
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+# threads in each worker process (OpenMP, BLAS, torch): the processes are the
+# parallelism, and rig() on 2 threads is no faster than on 1 (0.734 against 0.720 s a
+# scan, benchmarks/batch.py's body), while a second thread per worker fights the others
+WORKER_THREADS = 1
 
 
 @contextlib.contextmanager
@@ -21,13 +25,18 @@ def dask_client(workers: int = 2, scheduler: str | None = None, setup: Callable[
     in every worker process (now and in workers that join or restart later), e.g. to
     load the models.
     """
+    import dask
     from dask.distributed import Client, LocalCluster
 
-    cluster = None
+    cluster, settings = None, contextlib.ExitStack()
     if scheduler is None:
-        # one task per process: threads inside each (OpenMP, BLAS, torch) would only fight
-        for name in THREAD_VARIABLES:
-            os.environ.setdefault(name, "1")
+        # Settings the nannies give the workers they start: WORKER_THREADS, and not two
+        # of Dask's defaults, which made each scan 1.7x slower (measured on rig()): its
+        # sampling profiler (the GIL every 10 ms) and MALLOC_TRIM_THRESHOLD_=64k
+        # (memory handed back to the OS after every big array).
+        settings.enter_context(dask.config.set({
+            "distributed.worker.profile.enabled": False,
+            "distributed.nanny.pre-spawn-environ": {name: WORKER_THREADS for name in THREAD_VARIABLES}}))
         with warnings.catch_warnings():  # "port 8787 is in use" is no concern of ours
             warnings.simplefilter("ignore", UserWarning)
             cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
@@ -37,6 +46,7 @@ def dask_client(workers: int = 2, scheduler: str | None = None, setup: Callable[
     except OSError as error:
         if cluster is not None:
             cluster.close()
+        settings.close()
         raise ConnectionError(f"cannot reach the Dask scheduler at {scheduler} ({error})") from None
     try:
         if setup is not None:
@@ -46,6 +56,7 @@ def dask_client(workers: int = 2, scheduler: str | None = None, setup: Callable[
         client.close()
         if cluster is not None:
             cluster.close()
+        settings.close()
 
 
 def _setup_plugin(function):

@@ -31,6 +31,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
+from .cluster import WORKER_THREADS
 from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError, atomic_write
 
 WEB = Path(__file__).parent / "web"
@@ -114,7 +115,7 @@ def _worker_init():
 
     from .pipeline import load_models
 
-    torch.set_num_threads(1)  # the processes are the parallelism
+    torch.set_num_threads(WORKER_THREADS)  # the processes are the parallelism
     load_models()
 
 
@@ -198,7 +199,7 @@ class Jobs:
 
     def start(self):
         context = multiprocessing.get_context("spawn")  # no fork of a threaded server
-        self.rig_pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=_worker_init)
+        self.rig_pool = self._rig_pool()
         self.edit_pool = ProcessPoolExecutor(1, mp_context=context)
         for _ in range(self.workers):  # start the workers and load their models now
             self.rig_pool.submit(_noop)
@@ -206,6 +207,10 @@ class Jobs:
             if _status(job).get("state") in ("queued", "running"):  # the server stopped mid-way
                 _set_status(job, state="queued", stage="queued", progress=0.0)
                 self.submit(job.name)
+
+    def _rig_pool(self):
+        return ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_worker_init)
 
     def stop(self):
         for pool in (self.rig_pool, self.edit_pool):
@@ -247,8 +252,7 @@ class Jobs:
     def _restart_pool(self):
         if getattr(self.rig_pool, "_broken", False):
             self.rig_pool.shutdown(wait=False, cancel_futures=True)
-            self.rig_pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                                initializer=_worker_init)
+            self.rig_pool = self._rig_pool()
 
     def status(self, job_id: str) -> dict:
         status = _status(self.path(job_id))

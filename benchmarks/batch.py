@@ -1,0 +1,122 @@
+"""`scanrig batch` on a local Dask cluster against rigging in process.
+
+    python benchmarks/batch.py [--scans 40] [--subdivisions 1]
+
+The scans: the committed test body (subdivided to ~107k faces by default) under N
+seeded SO(3) rotations, in millimetres, as PLY. Each way writes the GLB and JSON of
+every scan:
+- in process: a loop of rig() + save, as a user would write it, models loaded;
+- batch with 1 and 2 workers (wall time of run_batch, cluster start and model loading
+  included, and the steady rate between the first and last finished scan).
+- two plain Python processes, each rigging half the scans in a loop: what two
+  processes get from this machine with no Dask at all (start-up included).
+Prints the throughput ratio of 2 workers over 1 (target >= 1.7x) and the overhead per
+scan of batch over the in-process loop (target <= 10 %).
+"""
+import argparse
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from bodies import body  # noqa: E402
+
+
+# one process's loop: start-up and model loading, then rig + save of every scan given
+PLAIN_LOOP = """
+import sys, torch
+torch.set_num_threads(1)
+from scanrig.pipeline import load_models, rig
+load_models()
+for path in sys.argv[2:]:
+    result = rig(path)
+    for suffix in ("glb", "json"):
+        result.save(sys.argv[1] + "/" + path.rsplit("/", 1)[-1][:-4] + ".rig." + suffix)
+"""
+
+
+def make_scans(folder: Path, n: int, subdivisions: int) -> list[Path]:
+    mesh = body(subdivisions=subdivisions)
+    paths = []
+    for i in range(n):
+        rotation = Rotation.random(random_state=1000 + i).as_matrix()
+        path = folder / f"scan{i:03d}.ply"
+        trimesh.Trimesh(np.asarray(mesh.vertices) @ rotation.T * 1000.0, mesh.faces, process=False).export(path)
+        paths.append(path)
+    return paths, len(mesh.faces)
+
+
+def steady_rate(out: Path) -> float:
+    """Scans per second between the first and the last finished scan (the log's times
+    are whole seconds, so this is for runs of tens of seconds)."""
+    records = [json.loads(l) for l in (out / "batch.jsonl").read_text().splitlines()]
+    times = sorted(datetime.datetime.fromisoformat(r["time"]).timestamp() for r in records if r["status"] == "done")
+    return (len(times) - 1) / max(times[-1] - times[0], 1e-9)
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--scans", type=int, default=40)
+    parser.add_argument("--subdivisions", type=int, default=1)
+    args = parser.parse_args()
+    import torch
+
+    from scanrig.batch import run_batch
+    from scanrig.pipeline import load_models, rig
+
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        (folder / "in").mkdir()
+        scans, faces = make_scans(folder / "in", args.scans, args.subdivisions)
+        print(f"data: {args.scans} rotated copies of the test body, {faces} faces each, mm, PLY")
+
+        load_models()
+        start = time.perf_counter()
+        for path in scans:
+            result = rig(path)
+            for suffix in ("glb", "json"):
+                result.save(folder / "inproc" / f"{path.stem}.rig.{suffix}")
+        in_process = time.perf_counter() - start
+        rows = [(f"in process, {torch.get_num_threads()} threads", in_process, args.scans / in_process)]
+
+        # the machine's own ceiling: two plain processes, each rigging half in a loop
+        plain = [sys.executable, "-c", PLAIN_LOOP]
+        start = time.perf_counter()
+        halves = [subprocess.Popen(plain + [str(folder / f"plain{h}")] + [str(p) for p in scans[h::2]],
+                                   env={**os.environ, "OMP_NUM_THREADS": "1"}) for h in (0, 1)]
+        assert all(h.wait() == 0 for h in halves)
+        two_plain = time.perf_counter() - start
+        rows.append(("2 plain processes, 1 thread each", two_plain, float("nan")))
+
+        for workers in (1, 2):
+            out = folder / f"batch{workers}"
+            summary = run_batch([str(folder / "in")], out, workers=workers, progress=False)
+            assert len(summary["done"]) == args.scans, summary["failed"]
+            rows.append((f"batch, {workers} worker{'s' * (workers > 1)}", summary["seconds"], steady_rate(out)))
+
+    print(f"\n| way | wall s | s per scan | steady scans/s |\n|---|---:|---:|---:|")
+    for name, seconds, rate in rows:
+        print(f"| {name} | {seconds:.1f} | {seconds / args.scans:.3f} | {rate:.3f} |")
+    one, two = rows[2], rows[3]
+    print(f"\nthroughput, 2 workers over 1: {one[1] / two[1]:.2f}x wall, {two[2] / one[2]:.2f}x steady "
+          f"(target >= 1.7x)")
+    print(f"the machine's ceiling, 2 plain processes over the in-process loop: {in_process / two_plain:.2f}x")
+    print(f"overhead per scan, batch (1 worker) over in process: {one[1] / in_process - 1:+.1%} wall, "
+          f"{(1 / one[2]) / (in_process / args.scans) - 1:+.1%} steady (target <= 10 %)")
+
+
+if __name__ == "__main__":
+    main()
