@@ -75,11 +75,10 @@ class Rig:
                 raise ValueError(f"joint {name!r}: the position must be 3 finite numbers")
             joints[JOINT_INDEX[name]] = position
             confidence[JOINT_INDEX[name]] = 1.0
-        result = dataclasses.replace(self, joints=joints, confidence=confidence)
-        if self.weights is not None:
-            result.weights, result.original_weights = skin_scan(self.scan, self.frame, self.centers, self.labels,
-                                                                self.frame.to_canonical(joints))
-        return result
+        weights, original_weights = skin_scan(self.scan, self.frame, self.centers, self.labels,
+                                              self.frame.to_canonical(joints))
+        return dataclasses.replace(self, joints=joints, confidence=confidence, weights=weights,
+                                   original_weights=original_weights)
 
     def to_json(self) -> dict:
         return {

@@ -20,6 +20,7 @@ the number of workers, never by the number of uploads; jobs left queued or runni
 when the server stopped are resumed when it starts again.
 """
 import asyncio
+import dataclasses
 import json
 import multiprocessing
 import pickle
@@ -126,8 +127,9 @@ def _noop():
 def _save_outputs(job: Path, result) -> None:
     for kind, name in OUTPUTS.items():
         result.save(job / name)
-    with atomic_write(job / "rig.pkl", "wb") as f:
-        pickle.dump(result, f, protocol=pickle.HIGHEST_PROTOCOL)
+    with atomic_write(job / "rig.pkl", "wb") as f:  # without the weights: an edit recomputes them
+        pickle.dump(dataclasses.replace(result, weights=None, original_weights=None), f,
+                    protocol=pickle.HIGHEST_PROTOCOL)
 
 
 def _rig_job(job_dir: str) -> None:
