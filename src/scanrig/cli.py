@@ -222,8 +222,8 @@ def _train(args) -> int:
         metrics = train_orient(args.data, args.out, epochs_up=args.epochs_up, epochs_facing=args.epochs_facing,
                                epochs_refine=args.epochs_refine, seed=args.seed, progress=not args.quiet)
     else:
-        metrics = train_segment(args.data, args.out, epochs=args.epochs, seed=args.seed,
-                                progress=not args.quiet)
+        metrics = train_segment(args.data, args.out, epochs=args.epochs, seed=args.seed, lr=args.lr,
+                                init=args.init, progress=not args.quiet)
     print(f"{args.out}: validation {metrics}")
     return EXIT_OK
 
@@ -309,6 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--epochs-facing", type=int, default=180)
     train.add_argument("--epochs-refine", type=int, default=100, help="orient: up refinement epochs")
     train.add_argument("--epochs", type=int, default=20, help="segment: training epochs")
+    train.add_argument("--lr", type=float, default=1e-3, help="segment: peak learning rate (cosine decay)")
+    train.add_argument("--init", help="segment: start from these weights (fine-tuning)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true")
     train.set_defaults(run=_train)

@@ -160,6 +160,7 @@ def rig(source, options: RigOptions | None = None, *, progress=None, **overrides
     options = dataclasses.replace(options or RigOptions(), **overrides)
     parse_up(options.up)  # a bad option fails before any work
     clock = _Clock(progress=progress)
+    loading = _load_models_meanwhile() if options.method == "network" else None
     scan = load_scan(source, units=options.units)
     clock.lap("load")
     cloud = interior_cloud(scan)
@@ -170,6 +171,8 @@ def rig(source, options: RigOptions | None = None, *, progress=None, **overrides
         raise ScanError(f"does not look like a human body (a solid blob: it fills {solid:.0%} of its hull "
                         "with no room for limbs)")
     clock.lap("interior")
+    if loading is not None:
+        loading.join()
     return rig_cloud(scan, cloud, options, clock.timings, progress=progress)
 
 
@@ -230,6 +233,29 @@ def skin_scan(scan: Scan, frame: CanonicalFrame, centers, labels, joints):
         original_weights = skin_weights(frame.to_canonical(np.asarray(original.vertices)),
                                         np.asarray(original.faces), centers, labels, joints)
     return weights, original_weights
+
+
+def _load_models_meanwhile():
+    """On a first scan, import torch and load the networks in a thread while the scan
+    loads and its interior is built (on 2 cores: a second off the command's start-up).
+    A failure there is left for the networks' first use to report."""
+    import sys
+    import threading
+
+    from . import orient, segment as segment_module
+
+    if "torch" in sys.modules and orient._MODEL is not None and segment_module._MODEL is not None:
+        return None
+
+    def load():
+        try:
+            load_models()
+        except Exception:
+            pass
+
+    thread = threading.Thread(target=load, daemon=True)
+    thread.start()
+    return thread
 
 
 def load_models() -> None:

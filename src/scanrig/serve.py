@@ -105,6 +105,8 @@ def _status(job: Path) -> dict:
 
 
 def _set_status(job: Path, **fields) -> dict:
+    if not job.is_dir():  # deleted meanwhile: never bring it back
+        return {}
     status = {**_status(job), **fields, "updated": time.time()}
     with atomic_write(job / "status.json", "w") as f:
         json.dump(status, f)
@@ -125,6 +127,8 @@ def _noop():
 
 
 def _save_outputs(job: Path, result) -> None:
+    if not job.is_dir():  # deleted while it was rigged
+        return
     for kind, name in OUTPUTS.items():
         result.save(job / name)
     with atomic_write(job / "rig.pkl", "wb") as f:  # without the weights: an edit recomputes them

@@ -240,9 +240,10 @@ def noisy_frame(sample, rng, *, yaw_deg=12.0, tilt_deg=4.0):
     return CanonicalFrame.from_orientation(up, facing, volume_centroid(sample["centers"], sample["radii"]))
 
 
-def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
-                  progress: bool = True) -> dict:
-    """Train the segmentation network on a synthetic dataset; write `out`.
+def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8, lr: float = 1e-3,
+                  init=None, progress: bool = True) -> dict:
+    """Train the segmentation network on a synthetic dataset; write `out`. `init`: start
+    from these weights (a fine-tuning run, usually with a lower `lr`).
 
     Every batch puts each cloud in a canonical frame from its true orientation turned
     by orientation-like errors, and mirrors half of them (left and right swapped, labels
@@ -258,14 +259,19 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
     rng = np.random.default_rng(seed)
     config = SegmentConfig()
     net = build_model(config)
+    if init is not None:
+        start_from = torch.load(init, map_location="cpu", weights_only=False)
+        config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in start_from["config"].items()})
+        net = build_model(config)
+        net.load_state_dict(start_from["net"])
     train = load_segment_samples(data, "train", config, rng)
     val = load_segment_samples(data, "val", config, rng)
     if not train or not val:
         raise ValueError(f"{data} has no train or val samples")
     out = Path(out)
     checkpoint = out.with_suffix(".ckpt")
-    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
-    state = {"epoch": 0, "wall_s": 0.0, "history": []}
+    optimizer = torch.optim.Adam(net.parameters(), lr=lr)
+    state = {"epoch": 0, "wall_s": 0.0, "history": [], "init": None if init is None else str(init), "lr": lr}
     if checkpoint.exists():
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
         net.load_state_dict(saved["net"])
@@ -298,9 +304,9 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
     bar = tqdm(total=epochs, initial=state["epoch"], desc="segment", disable=not progress)
     while state["epoch"] < epochs:
         start = time.perf_counter()
-        # cosine decay from 1e-3, computed from the epoch (a resumed run may change `epochs`)
+        # cosine decay from lr, computed from the epoch (a resumed run may change `epochs`)
         for group in optimizer.param_groups:
-            group["lr"] = 1e-3 * 0.5 * (1 + np.cos(np.pi * state["epoch"] / epochs))
+            group["lr"] = lr * 0.5 * (1 + np.cos(np.pi * state["epoch"] / epochs))
         net.train()
         losses = []
         for chunk in np.array_split(rng.permutation(len(train)), max(1, len(train) // batch)):
@@ -346,6 +352,7 @@ def _save_segment(out, net, config, data, train, seed, state, metrics):
     torch.save({"config": dataclasses.asdict(config), "net": net.state_dict(),
                 "template": skeleton_template(train).tolist(),
                 "meta": {"data": str(data), "train": len(train), "seed": seed, "epochs": state["epoch"],
+                         "init": state.get("init"), "lr": state.get("lr", 1e-3),
                          "wall_s": round(state["wall_s"], 1), "val_metrics": metrics,
                          "history": state["history"]}}, out)
 
