@@ -5,7 +5,8 @@
 The scans: the committed test body (subdivided to ~107k faces by default) under N
 seeded SO(3) rotations, in millimetres, as PLY. Each way writes the GLB and JSON of
 every scan:
-- in process: a loop of rig() + save, as a user would write it, models loaded;
+- in process: a loop of rig() + save, as a user would write it, models loaded; and
+  the same on one thread (torch, OpenMP, BLAS), as a batch worker runs;
 - batch with 1 and 2 workers (wall time of run_batch, cluster start and model loading
   included, and the steady rate between the first and last finished scan).
 - two plain Python processes, each rigging half the scans in a loop: what two
@@ -32,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from bodies import body  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
 
 
 # one process's loop: start-up and model loading, then rig + save of every scan given
@@ -84,14 +86,23 @@ def main():
         print(f"data: {args.scans} rotated copies of the test body, {faces} faces each, mm, PLY")
 
         load_models()
-        start = time.perf_counter()
-        for path in scans:
-            result = rig(path)
-            for suffix in ("glb", "json"):
-                result.save(folder / "inproc" / f"{path.stem}.rig.{suffix}")
-        in_process = time.perf_counter() - start
-        rows = [(f"in process, {torch.get_num_threads()} threads", in_process, args.scans / in_process)]
 
+        def loop(name):
+            start = time.perf_counter()
+            for path in scans:
+                result = rig(path)
+                for suffix in ("glb", "json"):
+                    result.save(folder / name / f"{path.stem}.rig.{suffix}")
+            return time.perf_counter() - start
+
+        in_process = loop("inproc")
+        rows = [(f"in process, {torch.get_num_threads()} threads", in_process, args.scans / in_process)]
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        with threadpool_limits(1):  # OpenMP and BLAS too: as one batch worker
+            one_thread = loop("inproc1")
+        torch.set_num_threads(threads)
+        rows.append(("in process, 1 thread (as a worker)", one_thread, args.scans / one_thread))
         # the machine's own ceiling: two plain processes, each rigging half in a loop
         plain = [sys.executable, "-c", PLAIN_LOOP]
         start = time.perf_counter()
@@ -110,12 +121,13 @@ def main():
     print(f"\n| way | wall s | s per scan | steady scans/s |\n|---|---:|---:|---:|")
     for name, seconds, rate in rows:
         print(f"| {name} | {seconds:.1f} | {seconds / args.scans:.3f} | {rate:.3f} |")
-    one, two = rows[2], rows[3]
+    one, two = rows[3], rows[4]
     print(f"\nthroughput, 2 workers over 1: {one[1] / two[1]:.2f}x wall, {two[2] / one[2]:.2f}x steady "
           f"(target >= 1.7x)")
     print(f"the machine's ceiling, 2 plain processes over the in-process loop: {in_process / two_plain:.2f}x")
-    print(f"overhead per scan, batch (1 worker) over in process: {one[1] / in_process - 1:+.1%} wall, "
-          f"{(1 / one[2]) / (in_process / args.scans) - 1:+.1%} steady (target <= 10 %)")
+    for name, base in (("in process", in_process), ("in process on 1 thread", one_thread)):
+        print(f"overhead per scan, batch (1 worker) over {name}: {one[1] / base - 1:+.1%} wall, "
+              f"{(1 / one[2]) / (base / args.scans) - 1:+.1%} steady (target <= 10 %)")
 
 
 if __name__ == "__main__":

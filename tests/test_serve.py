@@ -155,3 +155,14 @@ def test_delete_removes_the_job(server):
     assert server.delete(f"/api/jobs/{job_id}").status_code == 200
     assert not (server.jobs / job_id).exists()
     assert server.get(f"/api/jobs/{job_id}").status_code == 404
+
+
+def test_serve_command_refuses_a_busy_port(tmp_path, capsys, viewer_assets):
+    import socket
+
+    from scanrig.cli import main
+
+    with socket.create_server(("127.0.0.1", 0)) as busy:
+        port = busy.getsockname()[1]
+        assert main(["serve", "--port", str(port), "--jobs", str(tmp_path)]) == 2
+    assert f"cannot listen on 127.0.0.1:{port} (address already in use)" in capsys.readouterr().err

@@ -439,8 +439,15 @@ def serve(host: str = "127.0.0.1", port: int = 8000, *, jobs_dir="scanrig-jobs",
     """Run the web app until Ctrl-C."""
     import uvicorn
 
+    import socket
+
     if not (THREE / "build" / "three.module.js").exists():
         raise ScanError(f"the viewer's three.js is not installed: run `npm ci --prefix {WEB}`")
+    try:  # a clear line now rather than uvicorn's log after start-up
+        with socket.create_server((host, port)):
+            pass
+    except OSError as error:
+        raise ScanError(f"cannot listen on {host}:{port} ({(error.strerror or str(error)).split(' (')[0].lower()})") from None
     app = create_app(jobs_dir, max_upload=max_upload, workers=workers)
     print(f"scanrig: serving on http://{host}:{port} (jobs in {Path(jobs_dir).resolve()})", flush=True)
     uvicorn.run(app, host=host, port=port, log_level="warning")
