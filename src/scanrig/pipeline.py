@@ -37,7 +37,10 @@ class RigOptions:
     up: str | np.ndarray | None = None   # 'auto'/None, an axis name ('y', '-z', ...) or a vector
     orient: bool = True                  # False: the input frame is taken as canonical
     refine_facing: bool = True           # re-run segmentation facing the joints' own front
-    check_facing: bool = True            # also try the facing turned round; toes forward wins
+    # also try the facing turned round (toes forward wins): it helped segmentation run 1,
+    # but with run 2 it flips more than it fixes (PCK 79.0 % without it against 76.5 %
+    # with, 8 against 14 swaps on 150 synthetic scans; 64.5 % against 61.9 % on realval)
+    check_facing: bool = False
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
