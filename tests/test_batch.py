@@ -120,3 +120,13 @@ def test_batch_command_errors(tmp_path, capsys):
     assert main(["batch", str(EXAMPLE), "--out", str(tmp_path / "o"), "--quiet",
                  "--scheduler", "tcp://127.0.0.1:1"]) == 2
     assert "cannot reach the Dask scheduler" in capsys.readouterr().err
+
+
+def test_batch_on_a_running_cluster(tmp_path):
+    from dask.distributed import LocalCluster
+
+    inputs = _scans(tmp_path / "in", 2)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        summary = run_batch([str(inputs)], tmp_path / "out", scheduler=cluster.scheduler_address, progress=False)
+    assert len(summary["done"]) == 2 and not summary["failed"]
+    assert all(r["status"] == "done" for r in _records(tmp_path / "out"))
