@@ -120,7 +120,7 @@ def rig_job(job: Job, options) -> dict:
         for path in job.outputs():
             written.append(result.save(path))
         record.update(status="done", outputs=[str(p) for p in written], units=result.units,
-                      low_confidence=[n for n, c in zip(result.names, result.confidence) if c < 0.3],
+                      low_confidence=result.low_confidence,
                       timings_s={k: round(v, 4) for k, v in result.timings.items()})
     except Exception as error:
         job.remove_outputs()

@@ -60,18 +60,30 @@ def _each_input(inputs, one) -> int:
 RIG_FORMATS = ("glb", "json", "bvh")
 
 
-def _rig(args) -> int:
-    from .pipeline import RigOptions, parse_up, rig
+def _rig_request(args):
+    """(formats, RigOptions) from the options `rig` and `batch` share, or None after one
+    error line for a bad --format or --up."""
+    from .pipeline import RigOptions, parse_up
 
-    formats = _rig_formats(args.format)
-    if formats is None:
-        return EXIT_USAGE
+    formats = [f.strip() for f in args.format.split(",") if f.strip()]
+    if not formats or any(f not in RIG_FORMATS for f in formats):
+        print(f"scanrig: error: --format {args.format}: choose from {', '.join(RIG_FORMATS)}", file=sys.stderr)
+        return None
     try:
         parse_up(args.up)
     except ScanError as error:
         print(f"scanrig: error: --up {args.up}: {error}", file=sys.stderr)
+        return None
+    return formats, RigOptions(units=args.units, up=args.up, orient=not args.no_orient)
+
+
+def _rig(args) -> int:
+    from .pipeline import rig
+
+    request = _rig_request(args)
+    if request is None:
         return EXIT_USAGE
-    options = RigOptions(units=args.units, up=args.up, orient=not args.no_orient)
+    formats, options = request
 
     def one(path):
         result = rig(path, options)
@@ -80,38 +92,23 @@ def _rig(args) -> int:
         written = [result.save(out_dir / f"{path.stem}.rig.{f}") for f in formats]
         if args.preview:
             written.append(result.save(out_dir / f"{path.stem}.rig.png"))
-        low = [n for n, c in zip(result.names, result.confidence) if c < 0.3]
+        low = result.low_confidence
         return (f"21 joints (units {result.units}{', low confidence: ' + ' '.join(low) if low else ''}) -> "
                 f"{', '.join(str(w) for w in written)}")
 
     return _each_input(args.inputs, one)
 
 
-def _rig_formats(text):
-    """The --format list, or None (after one error line) when it names an unknown one."""
-    formats = [f.strip() for f in text.split(",") if f.strip()]
-    if not formats or any(f not in RIG_FORMATS for f in formats):
-        print(f"scanrig: error: --format {text}: choose from {', '.join(RIG_FORMATS)}", file=sys.stderr)
-        return None
-    return formats
-
-
 def _batch(args) -> int:
     from .batch import run_batch, summary_table
-    from .pipeline import RigOptions, parse_up
 
-    formats = _rig_formats(args.format)
-    if formats is None:
+    request = _rig_request(args)
+    if request is None:
         return EXIT_USAGE
+    formats, options = request
     if args.workers < 1:
         print("scanrig: error: --workers must be at least 1", file=sys.stderr)
         return EXIT_USAGE
-    try:
-        parse_up(args.up)
-    except ScanError as error:
-        print(f"scanrig: error: --up {args.up}: {error}", file=sys.stderr)
-        return EXIT_USAGE
-    options = RigOptions(units=args.units, up=args.up, orient=not args.no_orient)
     try:
         summary = run_batch(args.inputs, args.out, formats=formats, preview=args.preview, options=options,
                             workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)

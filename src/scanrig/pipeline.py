@@ -24,6 +24,8 @@ AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1),
 # below this mean joint confidence the cloud is not taken for a human body (bodies in
 # the synthetic and real validation data: 0.59 and more)
 MIN_CONFIDENCE = 0.3
+# a joint below this confidence is reported (and drawn) as a guess
+LOW_CONFIDENCE = 0.3
 # the spheres' volume over their convex hull's: up to 0.36 for synthetic bodies and
 # 0.27 for the real ones (limbs leave the hull mostly empty), 0.74 for a ball; a
 # cylinder (0.40) or a capsule (0.49) passes this test, a limitation
@@ -64,6 +66,11 @@ class Rig:
     labels: np.ndarray | None = None    # (n,) their body parts (the skin follows them)
     names: tuple = JOINT_NAMES
     parents: tuple = PARENTS
+
+    @property
+    def low_confidence(self) -> list[str]:
+        """The joints placed with a confidence below LOW_CONFIDENCE."""
+        return [n for n, c in zip(self.names, self.confidence) if c < LOW_CONFIDENCE]
 
     def with_joints(self, moved: dict) -> "Rig":
         """A copy with some joints moved ({name: position}, input frame and units) and
@@ -240,14 +247,13 @@ def skin_scan(scan: Scan, frame: CanonicalFrame, centers, labels, joints):
 
 def _load_models_meanwhile():
     """On a first scan, import torch and load the networks in a thread while the scan
-    loads and its interior is built (on 2 cores: a second off the command's start-up).
-    A failure there is left for the networks' first use to report."""
-    import sys
+    loads and its interior is built (the GIL lets the two overlap only in part). A
+    failure there is left for the networks' first use to report."""
     import threading
 
     from . import orient, segment as segment_module
 
-    if "torch" in sys.modules and orient._MODEL is not None and segment_module._MODEL is not None:
+    if orient._MODEL is not None and segment_module._MODEL is not None:
         return None
 
     def load():

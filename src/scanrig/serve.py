@@ -157,10 +157,9 @@ def _rig_job(job_dir: str) -> None:
 
 
 def _rig_summary(result) -> dict:
-    return {"units": result.units, "joints": {n: [float(x) for x in p] for n, p in zip(result.names, result.joints)},
-            "confidence": {n: round(float(c), 3) for n, c in zip(result.names, result.confidence)},
-            "parents": {n: (None if p < 0 else result.names[p]) for n, p in zip(result.names, result.parents)},
-            "timings_s": {k: round(v, 3) for k, v in result.timings.items()}}
+    """What the page shows of a rig: its JSON's units, joints, parents, confidence, timings."""
+    rig_json = result.to_json()
+    return {k: rig_json[k] for k in ("units", "joints", "parents", "confidence", "timings_s")}
 
 
 def _edit_job(job_dir: str, moved: dict) -> str | None:
@@ -237,10 +236,11 @@ class Jobs:
 
     def submit(self, job_id: str):
         self.queue.append(job_id)
-        future = asyncio.get_running_loop().run_in_executor(self.rig_pool, _rig_job, str(self.root / job_id))
-        future.add_done_callback(lambda f: self._finished(job_id, f))
+        pool = self.rig_pool
+        future = asyncio.get_running_loop().run_in_executor(pool, _rig_job, str(self.root / job_id))
+        future.add_done_callback(lambda f: self._finished(job_id, f, pool))
 
-    def _finished(self, job_id, future):
+    def _finished(self, job_id, future, pool):
         if job_id in self.queue:
             self.queue.remove(job_id)
         error = None if future.cancelled() else future.exception()
@@ -252,13 +252,10 @@ class Jobs:
             if _status(job).get("state") == "running":
                 _set_status(job, state="failed", error="the rigging process died (out of memory?)")
             else:
-                self._restart_pool()
+                if pool is self.rig_pool:  # the first of its jobs to report: a new pool
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    self.rig_pool = self._rig_pool()
                 self.submit(job_id)
-
-    def _restart_pool(self):
-        if getattr(self.rig_pool, "_broken", False):
-            self.rig_pool.shutdown(wait=False, cancel_futures=True)
-            self.rig_pool = self._rig_pool()
 
     def status(self, job_id: str) -> dict:
         status = _status(self.path(job_id))

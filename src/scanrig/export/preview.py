@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..io import atomic_write
+from ..pipeline import LOW_CONFIDENCE
 from ..skeleton import JOINT_NAMES, PARENTS
 
 SIDE_COLOURS = {"l_": "#1f77b4", "r_": "#d62728"}
@@ -22,7 +23,7 @@ def draw_skeleton(ax, joints2d, confidence=None, *, colour=None, style="-", labe
             ax.plot(*joints2d[[parent, k]].T, style, color=colour or _colour(JOINT_NAMES[k]), lw=2,
                     label=label if label and k == 1 else None)
     for k, name in enumerate(JOINT_NAMES):
-        weak = confidence is not None and confidence[k] < 0.3
+        weak = confidence is not None and confidence[k] < LOW_CONFIDENCE
         ax.scatter(*joints2d[k], s=18, zorder=3, edgecolors=colour or _colour(name),
                    facecolors="none" if weak else (colour or _colour(name)))
 
