@@ -6,8 +6,11 @@ Scans: the test and val splits, each under --rotations uniform SO(3) rotations. 
 true weights (anny's, carried to the damaged scan by nearest skin point) are compared
 on the scan's vertices: mean per-vertex L1 between weight vectors, and precision and
 recall of the influencing joints (weight >= 0.05). Posing: every joint in turn rotated
-45 degrees with its descendants; no vertex farther than 15 cm from that part's bones
-may move by more than 1 cm (weights leaking onto another limb), and none may be NaN.
+45 degrees with its descendants. The part's own reach is how far from its bones its
+vertices lie in the truth (the 99.5th percentile distance of the vertices whose true
+weights are at least half on the part); no vertex farther than that reach + 2 cm from
+the part's bones may move by more than 1 cm (weights leaking onto another limb or
+across the body), and none may be NaN.
 """
 import argparse
 import sys
@@ -38,10 +41,10 @@ def subtree(k):
     return sorted(out)
 
 
-def posing_violations(vertices, weights, joints, scale) -> int:
+def posing_violations(vertices, weights, truth, joints, scale) -> int:
     """Turn each joint 45 degrees with everything below it (LBS); count the vertices
-    that move more than 1 cm although they lie over 15 cm from every bone of that
-    part of the skeleton (weights leaking onto another limb), or become NaN."""
+    that move more than 1 cm although they lie farther from that part's bones than
+    the part's own reach + 2 cm (see the module's docstring), or become NaN."""
     bad = 0
     ends, first, last = bone_segments(joints)
     for k in range(1, len(joints)):
@@ -56,7 +59,9 @@ def posing_violations(vertices, weights, joints, scale) -> int:
                 ab = b - a
                 t = np.clip((vertices - a) @ ab / max(ab @ ab, 1e-12), 0, 1)
                 near = np.minimum(near, np.linalg.norm(vertices - (a + t[:, None] * ab), axis=1) * scale)
-        bad += int(np.sum(~np.isfinite(step) | ((step > 0.01) & (near > 0.15))))
+        own = truth[:, below].sum(1) >= 0.5
+        reach = np.percentile(near[own], 99.5) if own.any() else 0.0
+        bad += int(np.sum(~np.isfinite(step) | ((step > 0.01) & (near > reach + 0.02))))
     return bad
 
 
@@ -68,6 +73,7 @@ def main():
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
     l1, tp, fp, fn, seconds, violations, n, failed = [], 0, 0, 0, [], 0, 0, 0
+    pairs, scans_bad = 0, 0
     for path in sorted((Path(args.data) / "samples").glob("*.npz")):
         if split_of(int(path.stem)) not in ("test", "val"):
             continue
@@ -90,11 +96,16 @@ def main():
             tp += int(((t >= 0.05) & (p >= 0.05)).sum())
             fp += int(((t < 0.05) & (p >= 0.05)).sum())
             fn += int(((t >= 0.05) & (p < 0.05)).sum())
-            violations += posing_violations(rig.scan.vertices, rig.weights, rig.joints, rig.scan.scale)
+            bad = posing_violations(rig.scan.vertices, rig.weights, t, rig.joints, rig.scan.scale)
+            violations += bad
+            pairs += 20 * len(t)
+            scans_bad += bad > 0
             n += 1
     print(f"{n} scans: mean per-vertex L1 {np.mean(l1):.3f} (median over scans {np.median(l1):.3f}); "
           f"influence precision {100 * tp / (tp + fp):.1f} %, recall {100 * tp / (tp + fn):.1f} %; "
-          f"skin stage median {np.median(seconds) * 1000:.0f} ms; posing violations {violations}; "
+          f"skin stage median {np.median(seconds) * 1000:.0f} ms; posing: {violations} vertices moved "
+          f"beyond their part's reach ({100 * violations / max(pairs, 1):.3f} % of vertex-joint turns; "
+          f"{scans_bad} of {n} scans have any); "
           f"{failed} scans not rigged")
 
 

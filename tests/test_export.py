@@ -88,7 +88,7 @@ def test_animation_moves_the_posed_limbs_only(tmp_path, example, validator):
     j = JOINT_INDEX
     feet = weights[:, [j["l_ankle"], j["r_ankle"]]].sum(1) > 0.9
     head = weights[:, j["head"]] > 0.9
-    hips_shift = (later - first)[weights[:, j["hips"]] > 0.9].mean(0)
+    hips_shift = (later - first)[weights[:, j["hips"]] > 0.5].mean(0)  # (the pelvis blends)
     foot_move = np.linalg.norm((later - first)[feet] - hips_shift, axis=1).mean()
     head_move = np.linalg.norm((later - first)[head] - hips_shift, axis=1).mean()
     assert foot_move > head_move

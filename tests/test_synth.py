@@ -10,7 +10,8 @@ pytest.importorskip("anny")
 
 from scanrig.skeleton import JOINT_INDEX, N_JOINTS, PARENTS, part_labels  # noqa: E402
 from scanrig.synth import damage  # noqa: E402
-from scanrig.synth.body import rest_body, sample_phenotype  # noqa: E402
+from scanrig.skin import skin_weights  # noqa: E402
+from scanrig.synth.body import rest_body, rig_joints, sample_phenotype  # noqa: E402
 from scanrig.synth.dataset import DatasetError, load_sample, sample_path, synthesize  # noqa: E402
 from scanrig.synth.pose import NAMED_POSES, Pose, _directions, _flatten, limbs_collide, pose_body  # noqa: E402
 from scanrig.synth.sample import DEFAULTS, clean_body, dense_weights, make_sample  # noqa: E402
@@ -147,6 +148,31 @@ def test_sample_ground_truth(sample):
     assert weights.shape == (len(sample["vertices"]), N_JOINTS)
     assert np.allclose(weights.sum(axis=1), 1, atol=1e-2)
     assert meta["index"] == 5 and meta["seed"] == 3
+
+
+def test_spine_and_chest_sit_where_rigs_put_them(posed):
+    body, _, heads = posed
+    joints = rig_joints(heads)
+    j = JOINT_INDEX
+    hips, neck = joints[j["hips"]], joints[j["neck"]]
+    along = (joints - hips) @ (neck - hips) / np.sum((neck - hips) ** 2)
+    # top spine bone at 65-75 % of pelvis -> neck, the lowest at 15-25 % (Biped, Mixamo, UE)
+    assert 0.65 < along[j["chest"]] < 0.75 and 0.15 < along[j["spine"]] < 0.25
+    others = [i for i in range(N_JOINTS) if i not in (j["spine"], j["chest"])]
+    assert np.array_equal(joints[others], heads[others])
+
+
+def test_shipped_skin_model_matches_true_weights(sample):
+    """A floor on one fixed sample with its true joints and labels (the benchmark,
+    benchmarks/skin.py, measures the whole pipeline on the test split)."""
+    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
+    truth = dense_weights(sample)
+    weights = skin_weights(sample["vertices"].astype(float) * scale, sample["faces"],
+                           sample["interior_centers_m"].astype(float), sample["labels"].astype(int),
+                           sample["joints"].astype(float) * scale)
+    body = sample["is_body"]
+    l1 = np.abs(weights - truth).sum(axis=1)[body].mean()
+    assert l1 < 0.35, l1
 
 
 # ---------------------------------------------------------------- datasets

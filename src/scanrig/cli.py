@@ -209,7 +209,7 @@ def _synth(args) -> int:
 
 
 def _train(args) -> int:
-    from .train import train_orient, train_segment
+    from .train import train_orient, train_segment, train_skin
 
     if not (Path(args.data) / "manifest.json").exists():
         print(f"scanrig: error: {args.data}: not a dataset from scanrig synth (no manifest.json)",
@@ -217,10 +217,14 @@ def _train(args) -> int:
         return EXIT_USAGE
     if args.model == "orient":
         metrics = train_orient(args.data, args.out, epochs_up=args.epochs_up, epochs_facing=args.epochs_facing,
-                               epochs_refine=args.epochs_refine, seed=args.seed, progress=not args.quiet)
-    else:
-        metrics = train_segment(args.data, args.out, epochs=args.epochs, seed=args.seed, lr=args.lr,
+                               epochs_refine=args.epochs_refine, seed=args.seed, lr_facing=args.lr or 5e-4,
+                               init=args.init, progress=not args.quiet)
+    elif args.model == "segment":
+        metrics = train_segment(args.data, args.out, epochs=args.epochs or 20, seed=args.seed, lr=args.lr or 1e-3,
                                 init=args.init, progress=not args.quiet)
+    else:
+        metrics = train_skin(args.data, args.out, epochs=args.epochs or 40, seed=args.seed,
+                             progress=not args.quiet)
     print(f"{args.out}: validation {metrics}")
     return EXIT_OK
 
@@ -299,15 +303,16 @@ def build_parser() -> argparse.ArgumentParser:
     synth.set_defaults(run=_synth)
 
     train = sub.add_parser("train", help="train the models on a synthetic dataset")
-    train.add_argument("model", choices=["orient", "segment"])
+    train.add_argument("model", choices=["orient", "segment", "skin"])
     train.add_argument("--data", required=True, help="a dataset folder from scanrig synth")
     train.add_argument("--out", required=True, help="weights file (a checkpoint beside it resumes)")
     train.add_argument("--epochs-up", type=int, default=150)
     train.add_argument("--epochs-facing", type=int, default=180)
     train.add_argument("--epochs-refine", type=int, default=100, help="orient: up refinement epochs")
-    train.add_argument("--epochs", type=int, default=20, help="segment: training epochs")
-    train.add_argument("--lr", type=float, default=1e-3, help="segment: peak learning rate (cosine decay)")
-    train.add_argument("--init", help="segment: start from these weights (fine-tuning)")
+    train.add_argument("--epochs", type=int, help="segment (default 20) and skin (default 40): epochs")
+    train.add_argument("--lr", type=float, help="peak learning rate, cosine decay (segment: default 1e-3; "
+                       "orient: of the facing stage, default 5e-4)")
+    train.add_argument("--init", help="orient, segment: start from these weights (fine-tuning)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true")
     train.set_defaults(run=_train)

@@ -5,13 +5,19 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    segmentation's label k: the bones into and out of joint k), the nearest; the
    sphere follows that bone's start joint. The labels keep an arm resting on the
    torso from taking the torso's spheres.
-2. Each vertex takes the inverse-square-distance mix of its 8 nearest spheres, but
-   only spheres whose deformer is the nearest sphere's or one skeleton hop from it:
-   the inside of a thigh never follows the other leg.
-3. On meshes, two rounds of averaging over the mesh's edges blend the weights
-   across each joint; then the 4 largest are kept and renormalised.
+2. A vertex may only follow its nearest sphere's deformer and the joints one skeleton
+   hop from it: the inside of a thigh never follows the other leg.
+3. Within those, a small learned model (`scanrig train skin`, weights/skin.npz) gives
+   the weights from where the vertex lies along and away from each bone and from the
+   labels of its nearest spheres: it learns how wide each joint's blend is on real
+   bodies (anny's artist-made weights), which no fixed falloff gets right.
+4. On meshes, two rounds of averaging over the mesh's edges smooth label seams; then
+   the 4 largest weights are kept and renormalised.
 """
 from __future__ import annotations
+
+import functools
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
@@ -22,6 +28,7 @@ from .skeleton import N_JOINTS, PARENTS, bone_segments
 MAX_INFLUENCES = 4
 NEAREST_SPHERES = 8
 SMOOTHING_ROUNDS = 2
+WEIGHTS = Path(__file__).parent / "weights" / "skin.npz"
 
 
 def _neighbourhood() -> np.ndarray:
@@ -36,34 +43,76 @@ def _neighbourhood() -> np.ndarray:
 NEIGHBOURHOOD = _neighbourhood()
 
 
+def _along_bones(points, joints):
+    """Each point's distance (n, s) to each bone segment, in units of the mean bone
+    length, and its position t (n, s) along the bone (0 at its start joint)."""
+    ends, _, _ = bone_segments(joints)
+    a, ab = ends[:, 0], ends[:, 1] - ends[:, 0]
+    t = np.einsum("nsd,sd->ns", points[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-12)
+    gap = np.linalg.norm(points[:, None] - (a[None] + np.clip(t, 0, 1)[..., None] * ab[None]), axis=2)
+    scale = np.mean([np.linalg.norm(joints[c] - joints[p]) for c, p in enumerate(PARENTS) if p >= 0])
+    return gap / max(scale, 1e-9), t
+
+
 def sphere_deformers(centers, labels, joints) -> np.ndarray:
     """(n,) int: the joint whose bone each sphere follows (see the module's step 1)."""
-    ends, first, last = bone_segments(joints)
-    a, ab = ends[:, 0], ends[:, 1] - ends[:, 0]
-    t = np.einsum("nsd,sd->ns", centers[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-12)
-    gap = np.linalg.norm(centers[:, None] - (a[None] + np.clip(t, 0, 1)[..., None] * ab[None]), axis=2)
+    _, first, last = bone_segments(joints)
+    gap, _ = _along_bones(centers, joints)
     # only the bones into or out of the sphere's labelled joint
     adjacent = (first[None] == labels[:, None]) | (last[None] == labels[:, None])
-    gap = np.where(adjacent, gap, np.inf)
-    return first[gap.argmin(axis=1)]
+    return first[np.where(adjacent, gap, np.inf).argmin(axis=1)]
 
 
-def skin_weights(vertices, faces, centers, labels, joints) -> np.ndarray:
+def vertex_features(vertices, centers, labels, joints):
+    """The skin model's input per vertex, (v, f) float32, and the joints each vertex
+    may follow, (v, 21) bool (step 2)."""
+    deformer = sphere_deformers(centers, labels, joints)
+    k = min(NEAREST_SPHERES, len(centers))
+    distance, index = cKDTree(centers).query(vertices, k=k, workers=-1)
+    distance, index = distance.reshape(len(vertices), k), index.reshape(len(vertices), k)
+    allowed = NEIGHBOURHOOD[deformer[index[:, 0]]]
+    mix = 1.0 / np.maximum(distance, 1e-4) ** 2
+    mix /= mix.sum(axis=1, keepdims=True)
+    label_share = np.zeros((len(vertices), N_JOINTS))
+    np.add.at(label_share, (np.repeat(np.arange(len(vertices)), k), labels[index].ravel()), mix.ravel())
+    gap, t = _along_bones(vertices, joints)
+    features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1)
+    return features.astype(np.float32), allowed
+
+
+@functools.lru_cache(maxsize=1)
+def shipped_model() -> dict:
+    """The shipped skin model's arrays (weights/skin.npz), loaded on first use."""
+    with np.load(WEIGHTS) as data:
+        return {k: data[k] for k in data.files}
+
+
+def predict_logits(model: dict, features: np.ndarray) -> np.ndarray:
+    """(v, 21): the model's scores (a ReLU MLP over standardised features)."""
+    h = (features - model["mean"]) / model["std"]
+    layers = sorted(k[1:] for k in model if k.startswith("w"))
+    for i, name in enumerate(layers):
+        h = h @ model["w" + name] + model["b" + name]
+        if i < len(layers) - 1:
+            np.maximum(h, 0.0, out=h)
+    return h
+
+
+def masked_softmax(logits, allowed) -> np.ndarray:
+    logits = np.where(allowed, logits, -np.inf)
+    logits -= logits.max(axis=1, keepdims=True)
+    weights = np.exp(logits)
+    return weights / weights.sum(axis=1, keepdims=True)
+
+
+def skin_weights(vertices, faces, centers, labels, joints, model: dict | None = None) -> np.ndarray:
     """(v, 21) float32 weights: non-negative, rows summing to 1, at most 4 non-zero.
 
     vertices (v, 3), centers (n, 3), joints (21, 3): one frame and unit (metres);
     faces (f, 3) or None (point cloud); labels (n,) the spheres' body parts.
     """
-    deformer = sphere_deformers(centers, labels, joints)
-    k = min(NEAREST_SPHERES, len(centers))
-    distance, index = cKDTree(centers).query(vertices, k=k, workers=-1)
-    distance, index = distance.reshape(len(vertices), k), index.reshape(len(vertices), k)
-    near = deformer[index]                                      # (v, k)
-    allowed = NEIGHBOURHOOD[near[:, 0]]                         # (v, 21), from the nearest
-    mix = 1.0 / np.maximum(distance, 1e-4) ** 2
-    mix *= np.take_along_axis(allowed, near, axis=1)
-    weights = np.zeros((len(vertices), N_JOINTS))
-    np.add.at(weights, (np.repeat(np.arange(len(vertices)), k), near.ravel()), mix.ravel())
+    features, allowed = vertex_features(vertices, centers, labels, joints)
+    weights = masked_softmax(predict_logits(model or shipped_model(), features), allowed)
     if faces is not None and len(faces):
         average = _edge_average(len(vertices), faces)
         for _ in range(SMOOTHING_ROUNDS):

@@ -37,9 +37,11 @@ def _perturb(up, rng, degrees):
 
 
 def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, epochs_refine: int = 100,
-                 seed: int = 0, batch: int = 32, progress: bool = True) -> dict:
+                 seed: int = 0, batch: int = 32, lr_facing: float = 5e-4, init=None,
+                 progress: bool = True) -> dict:
     """Train the up network, the facing ViT and the up refinement on a synthetic
-    dataset; write `out`.
+    dataset; write `out`. `init`: start all three from these weights (a fine-tuning
+    run; a stage given 0 epochs keeps them as they are).
 
     Returns the validation metrics (median and p95 angle errors, degrees).
     """
@@ -53,10 +55,14 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
     train, val = load_clouds(data, "train"), load_clouds(data, "val")
     if not train or not val:
         raise ValueError(f"{data} has no train or val samples")
+    if init is not None:
+        start = torch.load(init, map_location="cpu", weights_only=False)
+        for net, key in ((up_net, "up"), (facing_net, "facing"), (refine_net, "refine")):
+            net.load_state_dict(start[key])
     out = Path(out)
     checkpoint = out.with_suffix(".ckpt")
     optim_up = torch.optim.Adam(up_net.parameters(), lr=1e-3)
-    optim_facing = torch.optim.Adam(facing_net.parameters(), lr=5e-4)
+    optim_facing = torch.optim.Adam(facing_net.parameters(), lr=lr_facing)
     # cosine decay: the facing Transformer keeps improving long after a step schedule
     # has frozen it (MODEL_CARD, run 2)
     sched_up = torch.optim.lr_scheduler.CosineAnnealingLR(optim_up, T_max=epochs_up)
@@ -132,7 +138,13 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
 
     def facing_loss(chunk):
         angle = torch.from_numpy(rng.uniform(0, 2 * np.pi, len(chunk)).astype(np.float32))
-        turned, target = turn_slices(torch.from_numpy(images[chunk]), torch.from_numpy(yaws[chunk]), angle)
+        batch_images, batch_yaws = torch.from_numpy(images[chunk]), torch.from_numpy(yaws[chunk])
+        # half of them mirrored (x -> -x: image columns, the yaw's x): mirrored people
+        # face the same way, so that doubles the bodies without new left/right cues
+        mirror = torch.from_numpy(rng.random(len(chunk)) < 0.5)
+        batch_images = torch.where(mirror[:, None, None, None], batch_images.flip(-1), batch_images)
+        batch_yaws = torch.where(mirror[:, None], batch_yaws * torch.tensor([-1.0, 1.0]), batch_yaws)
+        turned, target = turn_slices(batch_images, batch_yaws, angle)
         merged, per_slice = facing_net(turned)
         unit = merged / merged.norm(dim=1, keepdim=True).clamp_min(1e-6)
         return ((unit - target) ** 2).sum(1).mean() + 0.2 * ((per_slice - target[:, None]) ** 2).sum(2).mean()
@@ -163,6 +175,7 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
                 "facing": facing_net.state_dict(), "refine": refine_net.state_dict(),
                 "meta": {"data": str(data), "train": len(train), "val_n": len(val), "seed": seed,
                          "epochs_up": epochs_up, "epochs_facing": epochs_facing, "epochs_refine": epochs_refine,
+                         "init": None if init is None else str(init), "lr_facing": lr_facing,
                          "wall_s": round(state["wall_s"], 1), "val_metrics": metrics}}, out)
     return metrics
 
@@ -383,3 +396,115 @@ def evaluate_segment(net, config, samples) -> dict:
     errors = np.concatenate(errors)
     return {"label_accuracy": correct / total, "pck5": float(np.mean(errors <= 0.05)),
             "joint_error_cm": float(100 * errors.mean())}
+
+
+# ---------------------------------------------------------------- skinning
+
+def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | None = None,
+                   joint_noise_m: float = 0.015):
+    """Features, allowed joints and true weights of `per_scan` random body vertices of
+    each scan of a split. The joints get N(0, joint_noise_m) noise, as predicted joints
+    would; the sphere labels are the true ones."""
+    from .skin import vertex_features
+    from .synth.sample import dense_weights
+    from .units import UNIT_SCALE
+
+    keys = ("vertices", "is_body", "units", "joints", "interior_centers_m", "labels",
+            "skin_index", "skin_weight")
+    paths = [p for p in sorted((Path(folder) / "samples").glob("*.npz")) if split_of(int(p.stem)) == split]
+    features, allowed, truth = [], [], []
+    for path in paths[:max_scans]:
+        s = load_sample(path, keys)
+        scale = UNIT_SCALE[s["units"]]
+        body = np.flatnonzero(s["is_body"])
+        pick = rng.choice(body, min(per_scan, len(body)), replace=False)
+        joints = s["joints"].astype(np.float64) * scale
+        joints = joints + rng.normal(0, joint_noise_m, joints.shape)
+        f, a = vertex_features(s["vertices"][pick].astype(np.float64) * scale,
+                               s["interior_centers_m"].astype(np.float64), s["labels"].astype(np.int64), joints)
+        features.append(f)
+        allowed.append(a)
+        truth.append(dense_weights({k: s[k][pick] for k in ("skin_index", "skin_weight")}))
+    return np.concatenate(features), np.concatenate(allowed), np.concatenate(truth)
+
+
+def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 600, max_scans: int | None = None,
+               hidden: int = 128, batch: int = 4096, progress: bool = True) -> dict:
+    """Train the skin model (skin.py, step 3) on a synthetic dataset's true weights;
+    write `out` (.npz, numpy arrays, run by skin.predict_logits). The loss is the L1
+    between weight vectors (the benchmark's metric) plus the cross-entropy to the true
+    weights within the allowed joints: alone, the L1 lets a joint's score sink where
+    the softmax gives it no gradient (one run never chose r_ankle). Returns the
+    validation metrics."""
+    import torch
+    from tqdm import tqdm
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    start = time.time()
+    x, allowed, y = load_skin_rows(data, "train", rng, per_scan=per_scan, max_scans=max_scans)
+    vx, vallowed, vy = load_skin_rows(data, "val", rng, per_scan=per_scan)
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], hidden), torch.nn.ReLU(),
+                              torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+                              torch.nn.Linear(hidden, y.shape[1]))
+    optim = torch.optim.Adam(net.parameters(), lr=2e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=epochs)
+    tx = torch.from_numpy((x - mean) / std)
+    ta, ty = torch.from_numpy(allowed), torch.from_numpy(y)
+
+    def log_weights_of(features, mask):
+        return torch.log_softmax(net(features).masked_fill(~mask, -1e9), dim=1)
+
+    def weights_of(features, mask):
+        return log_weights_of(features, mask).exp()
+
+    reachable = ty * ta
+    reachable = reachable / reachable.sum(1, keepdim=True).clamp_min(1e-9)
+
+    history = []
+    bar = tqdm(range(epochs), desc="skin", disable=not progress)
+    for epoch in bar:
+        net.train()
+        order = torch.randperm(len(tx))
+        total = 0.0
+        for i in range(0, len(order), batch):
+            b = order[i:i + batch]
+            log_p = log_weights_of(tx[b], ta[b])
+            loss = (log_p.exp() - ty[b]).abs().sum(1).mean() - (reachable[b] * log_p.clamp_min(-30)).sum(1).mean()
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+            total += loss.item() * len(b)
+        sched.step()
+        metrics = _skin_metrics(net, weights_of, (vx - mean) / std, vallowed, vy)
+        history.append({"epoch": epoch + 1, "loss": total / len(tx), **metrics})
+        bar.set_postfix(l1=f"{metrics['l1']:.3f}", precision=f"{metrics['precision']:.3f}",
+                        recall=f"{metrics['recall']:.3f}")
+    arrays = {"mean": mean, "std": std}
+    for i, layer in enumerate(m for m in net if isinstance(m, torch.nn.Linear)):
+        arrays[f"w{i}"] = layer.weight.detach().numpy().T.astype(np.float32)
+        arrays[f"b{i}"] = layer.bias.detach().numpy().astype(np.float32)
+    meta = {"data": str(data), "train_rows": len(x), "per_scan": per_scan, "seed": seed, "epochs": epochs,
+            "hidden": hidden, "wall_s": round(time.time() - start, 1), "history": history}
+    from .io import atomic_write
+
+    with atomic_write(Path(out)) as file:
+        np.savez(file, meta=np.array(json.dumps(meta)), **arrays)
+    return history[-1]
+
+
+def _skin_metrics(net, weights_of, features, allowed, truth) -> dict:
+    """Mean L1 between weight vectors (top 4 kept, as shipped) and the precision and
+    recall of the influencing joints (weight >= 0.05)."""
+    import torch
+
+    from .skin import MAX_INFLUENCES, _top
+
+    net.eval()
+    with torch.no_grad():
+        p = weights_of(torch.from_numpy(features), torch.from_numpy(allowed)).numpy()
+    p = _top(p, MAX_INFLUENCES)
+    tp = int(((truth >= 0.05) & (p >= 0.05)).sum())
+    return {"l1": float(np.abs(p - truth).sum(1).mean()),
+            "precision": tp / max(int((p >= 0.05).sum()), 1), "recall": tp / max(int((truth >= 0.05).sum()), 1)}

@@ -17,7 +17,8 @@ import numpy as np
 
 from ..skeleton import JOINT_NAMES, N_JOINTS
 
-# each of our 21 joints is the head of one game_engine bone (DESIGN.md section 1)
+# each of our 21 joints is the head of one game_engine bone (DESIGN.md section 1),
+# except spine and chest, which rig_joints() moves along the spine
 JOINT_BONES = {
     "hips": "pelvis", "spine": "spine_01", "chest": "spine_03", "neck": "neck_01",
     "head": "head",
@@ -75,7 +76,7 @@ class RestBody:
     weight_value: np.ndarray
     phenotype: dict
 
-    def joints(self, bone_positions=None) -> np.ndarray:
+    def joints(self, bone_positions=None) -> np.ndarray:  # bone heads; see rig_joints
         """(21, 3) float: our joints, from the rest heads or from posed bone heads."""
         heads = self.bone_heads if bone_positions is None else bone_positions
         return heads[[self.bone_names.index(JOINT_BONES[n]) for n in JOINT_NAMES]]
@@ -87,6 +88,24 @@ class RestBody:
         rows = np.repeat(np.arange(len(self.vertices)), self.weight_index.shape[1])
         np.add.at(dense, (rows, to_joint[self.weight_index.ravel()]), self.weight_value.ravel())
         return dense / np.maximum(dense.sum(axis=1, keepdims=True), 1e-12)
+
+
+def rig_joints(heads: np.ndarray) -> np.ndarray:
+    """(21, 3): our joints from the 21 bone heads of JOINT_BONES, rest or posed.
+
+    anny's game_engine spine has three bones, and its top one (spine_03) starts only
+    41 % of the way from the pelvis to the neck. The top spine bone of the rigs our
+    users bring (3ds Max Biped Spine2, Mixamo Spine2, Unreal's spine_03, MakeHuman's
+    spine01) starts at 65 to 75 %, under the shoulder blades, and DESIGN.md's chest is
+    that bone. So our chest is half way along spine_03 -> neck_01 (70 %) and our spine
+    a fifth of the way along spine_01 -> spine_03 (19 %, against their 18 to 26 %).
+    Both segments are rigid in our posing, so the points are exact on a posed body.
+    """
+    j = {name: i for i, name in enumerate(JOINT_NAMES)}
+    out = heads.copy()
+    out[j["chest"]] = 0.5 * (heads[j["chest"]] + heads[j["neck"]])
+    out[j["spine"]] = 0.8 * heads[j["spine"]] + 0.2 * heads[j["chest"]]
+    return out
 
 
 def bone_to_joint(bone_names, bone_parents) -> np.ndarray:

@@ -20,11 +20,11 @@ from ..interior import interior_cloud
 from ..io import load_scan
 from ..skeleton import part_labels
 from ..units import UNIT_SCALE
-from .body import rest_body, sample_phenotype
+from .body import rest_body, rig_joints, sample_phenotype
 from .damage import damage_scan
 from .pose import bvh_poses, limbs_collide, mocap_pose, pose_body, sample_procedural_pose
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"  # 2: spine and chest by rig_joints
 MOTIONS = Path(__file__).resolve().parents[4] / "shared" / "data" / "motions"
 DEFAULTS = {
     "yaw_only_share": 0.3,     # the rest get a uniform rotation on SO(3)
@@ -70,6 +70,7 @@ def make_sample(seed: int, index: int, params: dict | None = None, motions=MOTIO
     weights = body.joint_weights()
     height = float(np.ptp(vertices[:, 1]))
     scan_v, scan_f, is_body, damage = damage_scan(vertices, body.faces, joints, rng)
+    joints = rig_joints(joints)  # after the damage, which places clothing by bone heads
     # ground truth weights follow the nearest skin point of the clean posed body
     _, nearest = cKDTree(vertices).query(scan_v, workers=1)
     scan_weights = weights[nearest]
