@@ -205,3 +205,27 @@ def test_dask_path_on_a_local_cluster(tmp_path):
     local = make_sample(9, 1)
     remote = load_sample(sample_path(tmp_path / "ds", 1))
     assert np.array_equal(local["joints"], remote["joints"])
+
+
+def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path):
+    from scanrig.cli import main
+    from scanrig.skin import predict_logits
+
+    data = tmp_path / "ds"
+    synthesize(data, 3, seed=9, workers=0, progress=False)  # 0 test, 1 val, 2 train
+    runs = []
+    for name in ("a.npz", "b.npz"):
+        assert main(["train", "skin", "--data", str(data), "--out", str(tmp_path / name),
+                     "--epochs", "2", "--quiet"]) == 0
+        with np.load(tmp_path / name) as model:
+            runs.append({k: model[k] for k in model.files})
+    assert all(np.array_equal(runs[0][k], runs[1][k]) for k in runs[0] if k != "meta")
+    meta = json.loads(str(runs[0]["meta"]))
+    assert meta["epochs"] == 2 and 0 < meta["history"][-1]["l1"] < 2
+    sample = load_sample(sample_path(data, 0))
+    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[sample["units"]]
+    weights = skin_weights(sample["vertices"].astype(float) * scale, sample["faces"],
+                           sample["interior_centers_m"].astype(float), sample["labels"].astype(int),
+                           sample["joints"].astype(float) * scale, model=runs[0])
+    assert np.allclose(weights.sum(1), 1, atol=1e-5) and ((weights > 0).sum(1) <= 4).all()
+    assert predict_logits(runs[0], np.zeros((1, len(runs[0]["mean"])), np.float32)).shape == (1, 21)

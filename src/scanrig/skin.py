@@ -48,8 +48,13 @@ def _along_bones(points, joints):
     length, and its position t (n, s) along the bone (0 at its start joint)."""
     ends, _, _ = bone_segments(joints)
     a, ab = ends[:, 0], ends[:, 1] - ends[:, 0]
-    t = np.einsum("nsd,sd->ns", points[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-12)
-    gap = np.linalg.norm(points[:, None] - (a[None] + np.clip(t, 0, 1)[..., None] * ab[None]), axis=2)
+    length2 = np.maximum((ab * ab).sum(1), 1e-12)
+    # |p - a - c ab|^2 expanded into (n, 3) @ (3, s) products: no (n, s, 3) arrays
+    along = points @ ab.T - (a * ab).sum(1)                     # (p - a) . ab
+    t = along / length2
+    c = np.clip(t, 0, 1)
+    square = (points * points).sum(1)[:, None] - 2 * points @ a.T + (a * a).sum(1)
+    gap = np.sqrt(np.maximum(square - 2 * c * along + c * c * length2, 0.0))
     scale = np.mean([np.linalg.norm(joints[c] - joints[p]) for c, p in enumerate(PARENTS) if p >= 0])
     return gap / max(scale, 1e-9), t
 
@@ -57,7 +62,10 @@ def _along_bones(points, joints):
 def sphere_deformers(centers, labels, joints) -> np.ndarray:
     """(n,) int: the joint whose bone each sphere follows (see the module's step 1)."""
     _, first, last = bone_segments(joints)
-    gap, _ = _along_bones(centers, joints)
+    gap, t = _along_bones(centers, joints)
+    # a sphere past a joint is as near the bone into it as the bone out of it (both
+    # nearest at the joint); the bone it overshoots less wins, not the listing order
+    gap = gap + 1e-3 * np.abs(t - np.clip(t, 0, 1))
     # only the bones into or out of the sphere's labelled joint
     adjacent = (first[None] == labels[:, None]) | (last[None] == labels[:, None])
     return first[np.where(adjacent, gap, np.inf).argmin(axis=1)]
@@ -73,8 +81,8 @@ def vertex_features(vertices, centers, labels, joints):
     allowed = NEIGHBOURHOOD[deformer[index[:, 0]]]
     mix = 1.0 / np.maximum(distance, 1e-4) ** 2
     mix /= mix.sum(axis=1, keepdims=True)
-    label_share = np.zeros((len(vertices), N_JOINTS))
-    np.add.at(label_share, (np.repeat(np.arange(len(vertices)), k), labels[index].ravel()), mix.ravel())
+    cell = np.arange(len(vertices))[:, None] * N_JOINTS + labels[index]
+    label_share = np.bincount(cell.ravel(), mix.ravel(), len(vertices) * N_JOINTS).reshape(-1, N_JOINTS)
     gap, t = _along_bones(vertices, joints)
     features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1)
     return features.astype(np.float32), allowed
