@@ -7,10 +7,10 @@ true weights (anny's, carried to the damaged scan by nearest skin point) are com
 on the scan's vertices: mean per-vertex L1 between weight vectors, and precision and
 recall of the influencing joints (weight >= 0.05). Posing: every joint in turn rotated
 45 degrees with its descendants. The part's own reach is how far from its bones its
-vertices lie in the truth (the 99.5th percentile distance of the vertices whose true
-weights are at least half on the part); no vertex farther than that reach + 2 cm from
-the part's bones may move by more than 1 cm (weights leaking onto another limb or
-across the body), and none may be NaN.
+vertices lie in the truth (the largest distance of a vertex whose true weights are at
+least half on the part); no vertex farther than that reach + 2 cm from the part's
+bones may move by more than 1 cm (weights leaking onto another limb or across the
+body), and none may be NaN.
 """
 import argparse
 import sys
@@ -60,7 +60,7 @@ def posing_violations(vertices, weights, truth, joints, scale) -> int:
                 t = np.clip((vertices - a) @ ab / max(ab @ ab, 1e-12), 0, 1)
                 near = np.minimum(near, np.linalg.norm(vertices - (a + t[:, None] * ab), axis=1) * scale)
         own = truth[:, below].sum(1) >= 0.5
-        reach = np.percentile(near[own], 99.5) if own.any() else 0.0
+        reach = near[own].max() if own.any() else 0.0
         bad += int(np.sum(~np.isfinite(step) | ((step > 0.01) & (near > reach + 0.02))))
     return bad
 

@@ -1,8 +1,9 @@
-"""Training: `scanrig train orient` (and, later, `segment`).
+"""Training: `scanrig train orient`, `segment` and `skin`.
 
-Seeded, resumable (a checkpoint after every epoch beside the output, picked up by the
-next run with the same output path), with a progress bar. Training reads the geometry
-that the data engine precomputed (interior clouds) and never recomputes it.
+Seeded, with a progress bar; orient and segment are resumable (a checkpoint after
+every epoch beside the output, picked up by the next run with the same output path);
+skin takes minutes and simply reruns. Training reads the geometry that the data
+engine precomputed (interior clouds) and never recomputes it.
 """
 from __future__ import annotations
 
