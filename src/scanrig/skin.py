@@ -55,7 +55,8 @@ def _along_bones(points, joints):
     c = np.clip(t, 0, 1)
     square = (points * points).sum(1)[:, None] - 2 * points @ a.T + (a * a).sum(1)
     gap = np.sqrt(np.maximum(square - 2 * c * along + c * c * length2, 0.0))
-    scale = np.mean([np.linalg.norm(joints[c] - joints[p]) for c, p in enumerate(PARENTS) if p >= 0])
+    scale = np.mean([np.linalg.norm(joints[child] - joints[parent])
+                     for child, parent in enumerate(PARENTS) if parent >= 0])
     return gap / max(scale, 1e-9), t
 
 
