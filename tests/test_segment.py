@@ -76,3 +76,18 @@ def test_graph_is_invariant_to_rotation_and_scale():
     b = build_graph(points @ rotation.T + 5.0, radii, config)
     for x, y in zip(a.arrays().values(), b.arrays().values()):
         assert np.allclose(x, y, atol=1e-5)
+
+
+def test_mirror_averaging_makes_the_prediction_mirror_equivariant():
+    from scanrig.segment import shipped_model
+    from scanrig.skeleton import MIRROR
+
+    points, radii = _cloud(1500, seed=3)
+    model = shipped_model()
+    flip = np.array([-1.0, 1.0, 1.0])
+    a, b = model.predict(points, radii), model.predict(points * flip, radii)
+    assert np.allclose(b.probabilities, a.probabilities[:, list(MIRROR)], atol=1e-5)
+    assert np.allclose(b.attention, a.attention, atol=1e-5)
+    assert np.allclose(b.votes, a.votes * flip, atol=1e-5)
+    plain = model.predict(points, radii, mirror=False)
+    assert not np.allclose(plain.probabilities, a.probabilities, atol=1e-3)

@@ -294,20 +294,35 @@ class SegmentModel:
         self.net.eval()
         self.template = np.array(state["template"]) if "template" in state else None
 
-    def predict(self, canonical, radii) -> Segmentation:
-        """Labels and attention for a canonical cloud (n, 3) metres, radii (n,)."""
+    def predict(self, canonical, radii, mirror: bool = True) -> Segmentation:
+        """Labels and attention for a canonical cloud (n, 3) metres, radii (n,).
+
+        With `mirror`, the cloud's mirror image (x -> -x) goes through the network in
+        the same batch, and its answers, mirrored back (left and right labels
+        swapped), are averaged in: the mirror is a body too, and has the same graph."""
         import torch
+
+        from .skeleton import MIRROR
 
         graph = build_graph(canonical, radii, self.config)
         x, height = normalise(canonical, radii, return_height=True)
+        flip = np.array([-1.0, 1.0, 1.0, 1.0], np.float32)
+        batch = np.stack([x, x * flip]) if mirror else x[None]
         with torch.no_grad():
-            logits, attention, offset = self.net(torch.from_numpy(x)[None], graph_tensors([graph]))
-        probabilities = torch.softmax(logits[0], dim=0).T.numpy()
-        offset = offset[0].T.numpy().astype(np.float64)
+            logits, attention, offset = self.net(torch.from_numpy(batch), graph_tensors([graph] * len(batch)))
+        probabilities = torch.softmax(logits, dim=1).transpose(1, 2).numpy()   # (b, n, 21)
+        offset = offset.transpose(1, 2).numpy().astype(np.float64)              # (b, n, 3)
+        attention = attention.numpy()
+        if mirror:
+            probabilities = 0.5 * (probabilities[0] + probabilities[1][:, list(MIRROR)])
+            offset = 0.5 * (offset[0] + offset[1] * flip[:3])
+            attention = 0.5 * (attention[0] + attention[1])
+        else:
+            probabilities, offset, attention = probabilities[0], offset[0], attention[0]
         # no part reaches further than a quarter of the body from its joint
         length = np.linalg.norm(offset, axis=1, keepdims=True)
         votes = canonical + offset * np.minimum(1.0, 0.25 / np.maximum(length, 1e-9)) * height
-        return Segmentation(probabilities.argmax(1), probabilities, attention[0].numpy(), votes)
+        return Segmentation(probabilities.argmax(1), probabilities, attention, votes)
 
 
 _MODEL = None
