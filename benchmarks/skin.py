@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 import scanrig  # noqa: E402
 from scanrig.geometry import random_rotation  # noqa: E402
-from scanrig.skeleton import PARENTS, bone_segments  # noqa: E402
+from scanrig.skeleton import PARENTS, bone_distances, bone_segments  # noqa: E402
 from scanrig.synth.dataset import load_sample, split_of  # noqa: E402
 from scanrig.synth.sample import dense_weights  # noqa: E402
 
@@ -46,19 +46,16 @@ def posing_violations(vertices, weights, truth, joints, scale) -> int:
     that move more than 1 cm although they lie farther from that part's bones than
     the part's own reach + 2 cm (see the module's docstring), or become NaN."""
     bad = 0
-    ends, first, last = bone_segments(joints)
+    _, first, last = bone_segments(joints)
+    gap = bone_distances(vertices, joints)[0] * scale
     for k in range(1, len(joints)):
         below = subtree(k)
         turn = Rotation.from_rotvec([0, 0, np.pi / 4]).as_matrix()
         moved = (vertices - joints[k]) @ turn.T + joints[k]
         share = weights[:, below].sum(1, keepdims=True)
         step = np.linalg.norm(share * (moved - vertices), axis=1) * scale
-        near = np.full(len(vertices), np.inf)
-        for (a, b), f, e in zip(ends, first, last):
-            if f in below or e in below:  # its bones and the one into it
-                ab = b - a
-                t = np.clip((vertices - a) @ ab / max(ab @ ab, 1e-12), 0, 1)
-                near = np.minimum(near, np.linalg.norm(vertices - (a + t[:, None] * ab), axis=1) * scale)
+        part = np.isin(first, below) | np.isin(last, below)  # its bones and the one into it
+        near = gap[:, part].min(axis=1)
         own = truth[:, below].sum(1) >= 0.5
         reach = near[own].max() if own.any() else 0.0
         bad += int(np.sum(~np.isfinite(step) | ((step > 0.01) & (near > reach + 0.02))))

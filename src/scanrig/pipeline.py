@@ -40,8 +40,9 @@ class RigOptions:
     orient: bool = True                  # False: the input frame is taken as canonical
     refine_facing: bool = True           # re-run segmentation facing the joints' own front
     # also try the facing turned round (toes forward wins): it helped segmentation run 1,
-    # but with run 2 it flips more than it fixes (PCK 79.0 % without it against 76.5 %
-    # with, 8 against 14 swaps on 150 synthetic scans; 64.5 % against 61.9 % on realval)
+    # but since run 2 it flips more than it fixes (run 4: PCK 86.2 % without it against
+    # 83.6 % with, 6 against 11 swaps on 150 synthetic scans; 67.9 % against 61.4 % on
+    # 20 realval ones; docs/RESULTS.md)
     check_facing: bool = False
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)

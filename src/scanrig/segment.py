@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .geometry import volume_centroid
-from .skeleton import N_JOINTS
+from .skeleton import MIRROR, N_JOINTS
 
 WEIGHTS = Path(__file__).parent / "weights" / "segment.pt"
 # Our packing keeps sphere centres at least 0.85 x (r_i + r_j) apart, so strict overlap
@@ -301,8 +301,6 @@ class SegmentModel:
         the same batch, and its answers, mirrored back (left and right labels
         swapped), are averaged in: the mirror is a body too, and has the same graph."""
         import torch
-
-        from .skeleton import MIRROR
 
         graph = build_graph(canonical, radii, self.config)
         x, height = normalise(canonical, radii, return_height=True)

@@ -68,8 +68,27 @@ def bone_segments(joints):
     return np.stack([np.array(starts), np.array(ends)], axis=1), np.array(first), np.array(last)
 
 
+def bone_distances(points, joints):
+    """Each point's distance (n, s) to each bone segment of bone_segments (same units
+    as the input) and its position t (n, s) along the line of the bone, not clipped
+    (0 at the bone's start, 1 at its end)."""
+    ends, _, _ = bone_segments(joints)
+    a, ab = ends[:, 0], ends[:, 1] - ends[:, 0]
+    length2 = np.maximum((ab * ab).sum(1), 1e-12)
+    # |p - a - c ab|^2 expanded into (n, 3) @ (3, s) products: no (n, s, 3) arrays
+    along = points @ ab.T - (a * ab).sum(1)                     # (p - a) . ab
+    t = along / length2
+    c = np.clip(t, 0, 1)
+    square = (points * points).sum(1)[:, None] - 2 * points @ a.T + (a * a).sum(1)
+    return np.sqrt(np.maximum(square - 2 * c * along + c * c * length2, 0.0)), t
+
+
 def nearest_bone(points, joints):
     """For each point, its nearest bone.
+
+    (It keeps its own (n, s, 3) arithmetic rather than bone_distances': the data
+    engine's damage step takes each vertex's bone from it, so a rounding change at a
+    joint, where two bones are equally near, would change regenerated datasets.)
 
     points : (n, 3) float, joints : (21, 3) float
     Returns start (n,) int and end (n,) int joint of that bone (end -1 for a leaf's

@@ -23,7 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .skeleton import N_JOINTS, PARENTS, bone_segments
+from .skeleton import N_JOINTS, PARENTS, bone_distances, bone_segments
 
 MAX_INFLUENCES = 4
 NEAREST_SPHERES = 8
@@ -46,15 +46,7 @@ NEIGHBOURHOOD = _neighbourhood()
 def _along_bones(points, joints):
     """Each point's distance (n, s) to each bone segment, in units of the mean bone
     length, and its position t (n, s) along the bone (0 at its start joint)."""
-    ends, _, _ = bone_segments(joints)
-    a, ab = ends[:, 0], ends[:, 1] - ends[:, 0]
-    length2 = np.maximum((ab * ab).sum(1), 1e-12)
-    # |p - a - c ab|^2 expanded into (n, 3) @ (3, s) products: no (n, s, 3) arrays
-    along = points @ ab.T - (a * ab).sum(1)                     # (p - a) . ab
-    t = along / length2
-    c = np.clip(t, 0, 1)
-    square = (points * points).sum(1)[:, None] - 2 * points @ a.T + (a * a).sum(1)
-    gap = np.sqrt(np.maximum(square - 2 * c * along + c * c * length2, 0.0))
+    gap, t = bone_distances(points, joints)
     scale = np.mean([np.linalg.norm(joints[child] - joints[parent])
                      for child, parent in enumerate(PARENTS) if parent >= 0])
     return gap / max(scale, 1e-9), t

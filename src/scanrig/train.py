@@ -440,6 +440,8 @@ def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 60
     import torch
     from tqdm import tqdm
 
+    from .io import atomic_write
+
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     start = time.time()
@@ -488,8 +490,6 @@ def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 60
         arrays[f"b{i}"] = layer.bias.detach().numpy().astype(np.float32)
     meta = {"data": str(data), "train_rows": len(x), "per_scan": per_scan, "seed": seed, "epochs": epochs,
             "hidden": hidden, "wall_s": round(time.time() - start, 1), "history": history}
-    from .io import atomic_write
-
     with atomic_write(Path(out)) as file:
         np.savez(file, meta=np.array(json.dumps(meta)), **arrays)
     return history[-1]

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..skeleton import JOINT_NAMES, N_JOINTS
+from ..skeleton import JOINT_INDEX, JOINT_NAMES, N_JOINTS
 
 # each of our 21 joints is the head of one game_engine bone (DESIGN.md section 1),
 # except spine and chest, which rig_joints() moves along the spine
@@ -101,7 +101,7 @@ def rig_joints(heads: np.ndarray) -> np.ndarray:
     a fifth of the way along spine_01 -> spine_03 (19 %, against their 18 to 26 %).
     Both segments are rigid in our posing, so the points are exact on a posed body.
     """
-    j = {name: i for i, name in enumerate(JOINT_NAMES)}
+    j = JOINT_INDEX
     out = heads.copy()
     out[j["chest"]] = 0.5 * (heads[j["chest"]] + heads[j["neck"]])
     out[j["spine"]] = 0.8 * heads[j["spine"]] + 0.2 * heads[j["chest"]]
