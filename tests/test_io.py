@@ -1,4 +1,5 @@
 import json
+import os
 
 import numpy as np
 import pytest
@@ -189,6 +190,27 @@ def test_cleaning_keeps_a_hand_cut_off_by_a_hole(body):
     assert scan.vertices[:, 0].max() > 0.5
 
 
+def test_cleaning_keeps_an_avatar_made_of_pieces_and_drops_what_is_inside_or_flat(body):
+    # an avatar's face, hair and clothes are separate pieces, each with its own vertex
+    # copies along the seams (a hair's breadth apart, so welding does not join them)
+    rng = np.random.default_rng(0)
+    band = np.digitize(body.triangles_center[:, 1], [0.3, 0.6, 0.9, 1.2, 1.4])
+    pieces = []
+    for k in np.unique(band):
+        piece = trimesh.Trimesh(body.vertices, body.faces[band == k], process=False)
+        piece.remove_unreferenced_vertices()
+        piece.vertices = piece.vertices + rng.normal(scale=2e-4, size=piece.vertices.shape)
+        pieces.append(piece)
+    kept_faces = sum(len(p.faces) for p in pieces)
+    eye = trimesh.creation.icosphere(subdivisions=2, radius=0.012)  # inside the head
+    eye.apply_translation(body.vertices[body.vertices[:, 1].argmax()] - [0, 0.1, 0])
+    slab = trimesh.creation.box(extents=[0.8, 0.03, 0.8])            # a thick floor
+    slab.apply_translation([0, body.vertices[:, 1].min() - 0.015, 0])
+    scan = load_scan(trimesh.util.concatenate(pieces + [eye, slab]))
+    assert len(scan.faces) == kept_faces
+    assert np.allclose(np.ptp(scan.vertices, axis=0), body.extents, atol=2e-3)
+
+
 def test_point_cloud_cleaning_drops_debris_and_nan(body):
     points = np.asarray(body.vertices)
     rng = np.random.default_rng(0)
@@ -210,3 +232,7 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path):
         json.dump({"ok": 1}, file)
     assert json.loads(target.read_text()) == {"ok": 1}
     assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
+    # the permissions a plain open() gives (mkstemp's 0600 would hide outputs from others)
+    mask = os.umask(0)
+    os.umask(mask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~mask

@@ -13,6 +13,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import point_cloud_utils as pcu
 import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.csgraph
@@ -318,15 +319,37 @@ def _keep_body_components(vertices, faces, area):
     if present.sum() == 1:
         return faces
     label = (np.cumsum(present) - 1)[vertex_label[faces[:, 0]]]
-    keep = _body_pieces(vertices[faces[:, 0]], area, label, int(present.sum()))
+    keep, big = _body_pieces(vertices[faces[:, 0]], area, label, int(present.sum()))
+    keep &= ~_inner_pieces(vertices, faces, label, big, keep & ~big)
     return faces[keep[label]]
 
 
+def _inner_pieces(vertices, faces, label, big, candidates):
+    """(count,) bool: the candidate pieces that lie inside the big ones (generalized
+    winding number of the big pieces' faces above 3/4 at their vertices): an
+    avatar's eyes and teeth, or a mouth bag a hole cut loose. Kept, they would add
+    skin inside the head."""
+    if not candidates.any():
+        return np.zeros(len(big), bool)
+    in_candidate = candidates[label]
+    corners = np.unique(faces[in_candidate])
+    corners = corners[:: max(1, len(corners) // 5000)]  # a sample is enough for a mean
+    vertex_piece = np.full(len(vertices), -1)
+    vertex_piece[faces[in_candidate]] = label[in_candidate][:, None]
+    winding = pcu.triangle_soup_fast_winding_number(
+        np.ascontiguousarray(vertices), np.ascontiguousarray(faces[big[label]]),
+        np.ascontiguousarray(vertices[corners]))
+    pieces = vertex_piece[corners]
+    mean = np.bincount(pieces, winding, len(big)) / np.maximum(np.bincount(pieces, minlength=len(big)), 1)
+    return candidates & (mean > 0.75)
+
+
 def _body_pieces(points, weight, label, count):
-    """Which of `count` labelled pieces to keep: the big, non-flat ones.
+    """Which of `count` labelled pieces to keep: the big, non-flat ones and the small
+    ones that touch them.
 
     points : (n, 3) float, weight : (n,) float (area or 1), label : (n,) int in [0, count)
-    Returns keep : (count,) bool
+    Returns keep, big : (count,) bool
     """
     total = np.bincount(label, weight, minlength=count)
     mean = np.stack([np.bincount(label, weight * points[:, i], minlength=count)
@@ -339,27 +362,27 @@ def _body_pieces(points, weight, label, count):
                 label, weight * centred[:, i] * centred[:, j], minlength=count)
     cov /= np.maximum(total, 1e-300)[:, None, None]
     spread = np.sqrt(np.maximum(np.linalg.eigvalsh(cov), 0))  # ascending
-    # a piece thinner than 3 % of its length is a floor, wall or turntable, never a body
-    flat = spread[:, 0] < 0.03 * np.maximum(spread[:, 2], 1e-300)
+    # a piece thinner than 8 % of its width is a floor, wall or turntable, never a body
+    # (a 3 cm slab of 80 cm is 4 %; a limb or torso is 30 % and more)
+    flat = spread[:, 0] < 0.08 * np.maximum(spread[:, 1], 1e-300)
     solid = np.where(flat, 0.0, total)
     if solid.max() <= 0:
-        return total >= total.max()  # all flat: keep the largest, the shape check decides
+        largest = total >= total.max()  # all flat: keep the largest, the shape check decides
+        return largest, largest
     big = solid >= 0.1 * solid.max()
-    # a small piece is the body's too (a hand cut off by a hole) when it touches a big
-    # one; debris floats further off, and a duplicate layer (a misaligned re-scan of a
-    # patch of skin) lies along the big piece for most of its length
+    # a small piece is the body's too when it touches a big one: a hand cut off by a
+    # hole, or an avatar's separate face, hair and clothes (Rocketbox has up to 80
+    # pieces); debris floats further off
     small = np.flatnonzero((solid > 0) & ~big)
     if len(small) == 0:
-        return big
+        return big, big
     in_big = big[label]
     extent = np.ptp(points[in_big], axis=0).max()
     tree = cKDTree(points[in_big][:: max(1, in_big.sum() // 200_000)])
     in_small = np.isin(label, small)
     gap, _ = tree.query(points[in_small], distance_upper_bound=0.02 * extent)
-    close = np.bincount(label[in_small], np.isfinite(gap), minlength=count)
-    share = close / np.maximum(np.bincount(label[in_small], minlength=count), 1)
-    near = (share > 0) & (share < 0.5)
-    return big | near
+    touching = np.bincount(label[in_small], np.isfinite(gap), minlength=count) > 0
+    return big | touching, big
 
 
 def _clean_points(vertices, normals):
@@ -397,7 +420,7 @@ def _point_body_mask(points):
     if count <= 1:
         return np.ones(len(points), bool)
     label = labels[tuple(keys.T)] - 1
-    keep = _body_pieces(points, np.ones(len(points)), label, count)
+    keep, _ = _body_pieces(points, np.ones(len(points)), label, count)
     return keep[label]
 
 
@@ -433,6 +456,15 @@ def _resolve_units(vertices, units):
 
 # ---------------------------------------------------------------- writing
 
+def _umask_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+_CREATE_MODE = _umask_mode()
+
+
 @contextlib.contextmanager
 def atomic_write(path, mode: str = "wb"):
     """Open a temporary file beside `path`; rename it onto `path` only on success.
@@ -447,6 +479,7 @@ def atomic_write(path, mode: str = "wb"):
             yield file
             file.flush()
             os.fsync(file.fileno())
+        os.chmod(tmp, _CREATE_MODE)  # mkstemp makes 0600; outputs get what open() would give
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -38,7 +38,7 @@ def damage_scan(vertices, faces, joints, rng):
         record["decimate"] = {"kept": keep}
     if rng.random() < PROBABILITY["noise"]:
         sigma = float(rng.uniform(0.0005, 0.003))
-        vertices = vertices + rng.normal(scale=sigma, size=vertices.shape)
+        vertices = vertices + _noise_per_position(vertices, rng.normal(scale=sigma, size=vertices.shape))
         record["noise"] = {"sigma_m": sigma}
     if rng.random() < PROBABILITY["holes"]:
         vertices, faces, record["holes"] = holes(vertices, faces, joints, rng)
@@ -60,6 +60,15 @@ def damage_scan(vertices, faces, joints, rng):
         vertices = np.vstack([vertices, extra_v])
         is_body = np.concatenate([is_body, np.zeros(len(extra_v), bool)])
     return vertices, faces, is_body, record
+
+
+def _noise_per_position(vertices, noise):
+    """The noise of the first copy of each position, for every copy of it: a mesh split
+    at UV or normal seams (Rocketbox avatars) keeps its seams closed, as a scanner's
+    noise moves the surface, not the file's vertex copies. A welded mesh (anny's) gets
+    `noise` unchanged."""
+    _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
+    return noise[first[inverse.reshape(-1)]]
 
 
 # ---------------------------------------------------------------- clothing and re-meshing
