@@ -57,8 +57,9 @@ def test_slices_turn_with_yaw(body):
 def test_network_shapes():
     torch = pytest.importorskip("torch")
     config = OrientConfig()
-    up_net, facing_net, refine_net = build_models(config)
+    up_net, facing_net, refine_net, flip_net = build_models(config)
     assert up_net(torch.zeros(2, config.up_points, 4)).shape == (2, 3)
+    assert flip_net(torch.zeros(2, config.flip_points, 4)).shape == (2, 4)
     merged, per_slice = facing_net(torch.zeros(2, config.slices, config.image, config.image))
     assert merged.shape == (2, 2) and per_slice.shape == (2, config.slices, 2)
 
@@ -84,3 +85,21 @@ def test_shipped_weights_on_fixed_scans(body, fixed_scans):
         facing_errors.append(angle_deg(o.facing, s["facing"]))
     assert np.median(up_errors) < 10 and np.median(facing_errors) < 25, (up_errors, facing_errors)
     assert np.max(facing_errors) < 120  # no scan turned fully around
+
+
+def test_half_turn_check_names_the_half_turn(body):
+    """The shipped half-turn check on the upright test body (Y up, facing +Z) put in
+    each of the four half-turned frames; with the up given, it never turns up over."""
+    from scanrig import interior_cloud, load_scan
+    from scanrig.orient import HALF_TURNS, estimate_orientation, shipped_model
+
+    cloud = interior_cloud(load_scan(body))
+    model = shipped_model()
+    up, facing = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    for k, turn in enumerate(HALF_TURNS):
+        found, posterior = model.half_turn(cloud.centers, cloud.radii, turn[1] * up, turn[2] * facing)
+        assert found == k and posterior > 0.8, (k, found, posterior)
+        found, _ = model.half_turn(cloud.centers, cloud.radii, turn[1] * up, turn[2] * facing, hypotheses=2)
+        assert found in (0, 1)
+    given = estimate_orientation(cloud, up=-up)  # a wrong up, given: it stands
+    assert np.allclose(given.up, -up)

@@ -217,7 +217,8 @@ def _train(args) -> int:
         return EXIT_USAGE
     if args.model == "orient":
         metrics = train_orient(args.data, args.out, epochs_up=args.epochs_up, epochs_facing=args.epochs_facing,
-                               epochs_refine=args.epochs_refine, seed=args.seed, lr_facing=args.lr or 5e-4,
+                               epochs_refine=args.epochs_refine, epochs_flip=args.epochs_flip, seed=args.seed,
+                               lr_facing=args.lr or 5e-4,
                                init=args.init, progress=not args.quiet)
     elif args.model == "segment":
         metrics = train_segment(args.data, args.out, epochs=args.epochs or 20, seed=args.seed, lr=args.lr or 1e-3,
@@ -309,6 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--epochs-up", type=int, default=150)
     train.add_argument("--epochs-facing", type=int, default=180)
     train.add_argument("--epochs-refine", type=int, default=100, help="orient: up refinement epochs")
+    train.add_argument("--epochs-flip", type=int, default=80, help="orient: half-turn check epochs")
     train.add_argument("--epochs", type=int, help="segment (default 20) and skin (default 40): epochs")
     train.add_argument("--lr", type=float, help="peak learning rate, cosine decay (segment: default 1e-3; "
                        "orient: of the facing stage, default 5e-4)")

@@ -152,7 +152,6 @@ def variants(ablations: bool) -> dict:
             "no score, no SDF": RigOptions(joints=JointOptions(use_attention=False, use_sdf=False), skin=False),
             "no DBSCAN": RigOptions(joints=JointOptions(use_dbscan=False), skin=False),
             "no facing refinement": RigOptions(refine_facing=False, skin=False),
-            "with facing check": RigOptions(check_facing=True, skin=False),
             "no orientation": RigOptions(orient=False, skin=False),
             "template baseline": RigOptions(method="template", skin=False),
         })

@@ -27,6 +27,10 @@ from .geometry import Y, rotation_between, volume_centroid
 from .geometry import unit as _unit
 
 WEIGHTS = Path(__file__).parent / "weights" / "orient.pt"
+# the half-turn check overrules the networks only when this sure (orientation run 5 on
+# the 150 test scans: facing flips 8 -> 4 at any posterior, 8 -> 3 from 0.8; on 60
+# realval cases it made one flip below 0.8 and none above)
+FLIP_MIN_POSTERIOR = 0.8
 
 
 # ---------------------------------------------------------------- the canonical frame
@@ -128,6 +132,19 @@ def _choose(n, k, rng):
     return rng.choice(n, k, replace=n < k)
 
 
+# The four half turns that keep the canonical axes on their lines: none, about up
+# (facing backwards), about left (upside down) and about facing (upside down, facing
+# right). Each is its own inverse and composing two gives the third: turn i then turn
+# j is turn i ^ j (the Klein group on two bits).
+HALF_TURNS = np.array([[1.0, 1.0, 1.0], [-1.0, 1.0, -1.0], [1.0, -1.0, -1.0], [-1.0, -1.0, 1.0]])
+
+
+def flip_input(centers, radii, rows, n_points: int, rng=None):
+    """The flip network's input: the cloud in the frame whose rows (left, up, facing)
+    are `rows` (3, 3), centred, divided by its RMS size, as (n_points, 4) float32."""
+    return _turned_input(centers, radii, rows, n_points, rng)
+
+
 def align_up(up) -> np.ndarray:
     """(3, 3): the smallest rotation taking `up` to +Y."""
     return rotation_between(up, Y)
@@ -198,6 +215,7 @@ class OrientConfig:
     heads: int = 4
     mlp_dim: int = 128
     facing_turns: int = 16   # inference averages the slices turned to this many yaws
+    flip_points: int = 1024
 
 
 def _torch():
@@ -206,25 +224,26 @@ def _torch():
 
 
 def build_models(config: OrientConfig):
-    """(UpNet, FacingViT, UpNet for the refinement) for a config."""
+    """(UpNet, FacingViT, UpNet for the refinement, UpNet for the half-turn check)."""
     torch = _torch()
     nn = torch.nn
 
     class UpNet(nn.Module):
-        """PointNet: a shared MLP per point, max pooling, an MLP to the up vector."""
+        """PointNet: a shared MLP per point, max pooling, an MLP to the up vector (or,
+        as the flip network, to the scores of the four half turns)."""
 
-        def __init__(self):
+        def __init__(self, outputs=3, widths=(4, 64, 128, 256)):
             super().__init__()
-            widths = [4, 64, 128, 256]
             layers = []
             for a, b in zip(widths[:-1], widths[1:]):
                 layers += [nn.Conv1d(a, b, 1), nn.BatchNorm1d(b), nn.ReLU()]
             self.points = nn.Sequential(*layers)
-            self.head = nn.Sequential(nn.Linear(256, 128), nn.BatchNorm1d(128), nn.ReLU(), nn.Linear(128, 3))
+            self.head = nn.Sequential(nn.Linear(widths[-1], 128), nn.BatchNorm1d(128), nn.ReLU(),
+                                      nn.Linear(128, outputs))
 
         def forward(self, x):                       # x: (b, n, 4)
-            features = self.points(x.transpose(1, 2))  # (b, 256, n)
-            return self.head(features.max(dim=2).values)  # (b, 3), in the principal frame
+            features = self.points(x.transpose(1, 2))  # (b, width, n)
+            return self.head(features.max(dim=2).values)
 
     class FacingViT(nn.Module):
         """Per slice: patches -> tokens -> Transformer -> a facing vector (x, z);
@@ -259,7 +278,7 @@ def build_models(config: OrientConfig):
             merged = self.merge(torch.cat([per_slice, encoded], dim=2).reshape(b, -1))
             return merged, per_slice
 
-    return UpNet(), FacingViT(), UpNet()
+    return UpNet(), FacingViT(), UpNet(), UpNet(len(HALF_TURNS))
 
 
 # ---------------------------------------------------------------- inference
@@ -271,13 +290,18 @@ class OrientationModel:
         torch = _torch()
         state = torch.load(path, map_location="cpu", weights_only=False)
         self.config = OrientConfig(**state["config"])
-        self.up_net, self.facing_net, self.refine_net = build_models(self.config)
+        self.up_net, self.facing_net, self.refine_net, self.flip_net = build_models(self.config)
         self.up_net.load_state_dict(state["up"])
         if "refine" in state:
             self.refine_net.load_state_dict(state["refine"])
             self.refine_net.eval()
         else:
             self.refine_net = None
+        if "flip" in state:
+            self.flip_net.load_state_dict(state["flip"])
+            self.flip_net.eval()
+        else:
+            self.flip_net = None
         self.facing_net.load_state_dict(state["facing"])
         self.up_net.eval()
         self.facing_net.eval()
@@ -326,6 +350,28 @@ class OrientationModel:
         return _unit(facing), confidence
 
 
+    def half_turn(self, centers, radii, up, facing, hypotheses: int = 4) -> tuple[int, float]:
+        """Which half turn (an index into HALF_TURNS, among the first `hypotheses`) puts
+        the frame (up, facing) right, and its posterior probability.
+
+        The cloud goes through the flip network in all four half-turned frames, in one
+        batch; were the truth the frame turned by h, the frame turned by j would be the
+        truth turned by j ^ h, so each hypothesis h scores the sum over j of
+        log p_j(j ^ h)."""
+        torch = _torch()
+        rows = CanonicalFrame.from_orientation(up, facing, np.zeros(3)).rotation
+        x = np.stack([flip_input(centers, radii, turn[:, None] * rows, self.config.flip_points)
+                      for turn in HALF_TURNS])
+        with torch.no_grad():
+            log_p = torch.log_softmax(self.flip_net(torch.from_numpy(x)), dim=1).numpy()
+        j = np.arange(len(HALF_TURNS))
+        score = np.array([log_p[j, j ^ h].sum() for h in range(hypotheses)])
+        posterior = np.exp(score - score.max())
+        posterior /= posterior.sum()
+        best = int(np.argmax(posterior))
+        return best, float(posterior[best])
+
+
 _MODEL = None
 
 
@@ -343,6 +389,12 @@ def estimate_orientation(cloud, *, up=None, model: OrientationModel | None = Non
     cloud : InteriorCloud; up : (3,) known up vector (the `--up` option), or None
     """
     model = model or shipped_model()
+    known_up = up is not None
     up = model.predict_up(cloud.centers, cloud.radii) if up is None else _unit(np.asarray(up, float))
     facing, confidence = model.predict_facing(cloud.centers, cloud.radii, up)
+    if model.flip_net is not None:
+        # a given up stands; then only the facing may turn round
+        turn, posterior = model.half_turn(cloud.centers, cloud.radii, up, facing, hypotheses=2 if known_up else 4)
+        if posterior >= FLIP_MIN_POSTERIOR:
+            up, facing = HALF_TURNS[turn][1] * up, HALF_TURNS[turn][2] * facing
     return Orientation(up=up, facing=facing, confidence=confidence)

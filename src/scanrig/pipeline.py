@@ -39,11 +39,6 @@ class RigOptions:
     up: str | np.ndarray | None = None   # 'auto'/None, an axis name ('y', '-z', ...) or a vector
     orient: bool = True                  # False: the input frame is taken as canonical
     refine_facing: bool = True           # re-run segmentation facing the joints' own front
-    # also try the facing turned round (toes forward wins): it helped segmentation run 1,
-    # but since run 2 it flips more than it fixes (run 4: PCK 86.2 % without it against
-    # 83.6 % with, 6 against 11 swaps on 150 synthetic scans; 67.9 % against 61.4 % on
-    # 20 realval ones; docs/RESULTS.md)
-    check_facing: bool = False
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
@@ -278,42 +273,20 @@ def load_models() -> None:
 
 
 def _segment_and_extract(cloud, frame, options, clock):
-    """Segment in the frame (and, checking the facing, in the frame turned about up by
-    a half turn: the answer whose toes point forward wins, the surer one if both or
-    neither), extract the joints, and once more facing the joints' own front when that
-    differs."""
-    tries = [frame]
-    if options.orient and options.check_facing:
-        tries.append(CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin))
-    results = []
-    for candidate in tries:
-        canonical = candidate.to_canonical(cloud.centers)
-        parts = segment(canonical, cloud.radii)
-        clock.lap("segment")
-        joints, confidence = extract_joints(canonical, cloud.radii, parts.labels, parts.attention, parts.votes,
-                                            options.joints)
-        clock.lap("joints")
-        results.append((_toes_forward(joints), _certainty(parts), candidate, joints, confidence, parts))
-    best = max(results, key=lambda r: (r[0], r[1]))
-    _, _, frame, joints, confidence, parts = best
+    """Segment in the frame, extract the joints, and once more facing the joints' own
+    front when that differs."""
+    canonical = frame.to_canonical(cloud.centers)
+    parts = segment(canonical, cloud.radii)
+    clock.lap("segment")
+    joints, confidence = extract_joints(canonical, cloud.radii, parts.labels, parts.attention, parts.votes,
+                                        options.joints)
+    clock.lap("joints")
     if options.orient and options.refine_facing:
         turn = _facing_correction(joints)
         if turn is not None:
             frame = CanonicalFrame.from_orientation(frame.rotation[1], frame.rotation.T @ turn, frame.origin)
-            again = dataclasses.replace(options, refine_facing=False, check_facing=False)
-            return _segment_and_extract(cloud, frame, again, clock)
+            return _segment_and_extract(cloud, frame, dataclasses.replace(options, refine_facing=False), clock)
     return frame, joints, confidence, parts.labels
-
-
-def _toes_forward(joints) -> bool:
-    """Whether both feet point to the front (+Z) of a canonical skeleton."""
-    j = JOINT_INDEX
-    return bool(joints[j["l_toe"], 2] > joints[j["l_ankle"], 2] and joints[j["r_toe"], 2] > joints[j["r_ankle"], 2])
-
-
-def _certainty(parts) -> float:
-    """How sure the segmentation is: the mean probability of the chosen labels."""
-    return float(parts.probabilities.max(axis=1).mean())
 
 
 def template_joints(canonical, radii):
@@ -328,20 +301,20 @@ def template_joints(canonical, radii):
 
 def _facing_correction(joints, min_turn_deg: float = 5.0):
     """The body's front from its own joints (canonical frame): perpendicular to the
-    hip and shoulder lines, on the side the toes point to. Returns it as a canonical
-    direction when it differs from +Z by more than `min_turn_deg`, else None.
+    hip and shoulder lines, on the side of +Z. Returns it as a canonical direction when
+    it differs from +Z by more than `min_turn_deg`, else None.
 
-    The toes settle front and back: a body seen from behind and taken for one seen
-    from the front has its left and right labels swapped, so its hip line points the
-    wrong way, but its toes still point to its real front."""
+    It only refines the facing, by less than a quarter turn: front and back are the
+    orientation's half-turn check's to settle. (Turning to where the toes point, as
+    before it, flipped more scans than it fixed: orientation run 5 on 150 test scans,
+    PCK 86.0 % with the toes, 88.8 % without; 8 swaps against 3.)"""
     j = JOINT_INDEX
     left = (joints[j["l_hip"]] - joints[j["r_hip"]]) + (joints[j["l_shoulder"]] - joints[j["r_shoulder"]])
     left[1] = 0.0
     if np.linalg.norm(left) < 1e-6:
         return None
     front = np.cross(unit(left), [0.0, 1.0, 0.0])
-    toes = (joints[j["l_toe"]] - joints[j["l_ankle"]]) + (joints[j["r_toe"]] - joints[j["r_ankle"]])
-    if toes[[0, 2]] @ front[[0, 2]] < 0:
+    if front[2] < 0:
         front = -front
     angle = np.degrees(np.arctan2(front[0], front[2]))
     return front if abs(angle) > min_turn_deg else None

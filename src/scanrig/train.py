@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import random_rotation, rotate, volume_centroid
-from .orient import OrientConfig, build_models, refine_input, slice_images, turn_slices, up_input, yaw_of
+from .orient import (HALF_TURNS, CanonicalFrame, OrientConfig, build_models, flip_input, refine_input,
+                     slice_images, turn_slices, up_input, yaw_of)
 from .synth.dataset import load_sample, split_of
 
 
@@ -38,11 +39,11 @@ def _perturb(up, rng, degrees):
 
 
 def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, epochs_refine: int = 100,
-                 seed: int = 0, batch: int = 32, lr_facing: float = 5e-4, init=None,
+                 epochs_flip: int = 80, seed: int = 0, batch: int = 32, lr_facing: float = 5e-4, init=None,
                  progress: bool = True) -> dict:
-    """Train the up network, the facing ViT and the up refinement on a synthetic
-    dataset; write `out`. `init`: start all three from these weights (a fine-tuning
-    run; a stage given 0 epochs keeps them as they are).
+    """Train the up network, the facing ViT, the up refinement and the half-turn check
+    on a synthetic dataset; write `out`. `init`: start from these weights (a
+    fine-tuning run; a stage given 0 epochs keeps its network as it is).
 
     Returns the validation metrics (median and p95 angle errors, degrees).
     """
@@ -52,14 +53,16 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     config = OrientConfig()
-    up_net, facing_net, refine_net = build_models(config)
+    up_net, facing_net, refine_net, flip_net = build_models(config)
     train, val = load_clouds(data, "train"), load_clouds(data, "val")
     if not train or not val:
         raise ValueError(f"{data} has no train or val samples")
     if init is not None:
         start = torch.load(init, map_location="cpu", weights_only=False)
-        for net, key in ((up_net, "up"), (facing_net, "facing"), (refine_net, "refine")):
-            net.load_state_dict(start[key])
+        for net, key in ((up_net, "up"), (facing_net, "facing"), (refine_net, "refine"), (flip_net, "flip")):
+            if key in start:  # (weights from before the half-turn check lack it)
+                net.load_state_dict(start[key])
+    trained_flip = epochs_flip > 0 or (init is not None and "flip" in start)
     out = Path(out)
     checkpoint = out.with_suffix(".ckpt")
     optim_up = torch.optim.Adam(up_net.parameters(), lr=1e-3)
@@ -70,7 +73,9 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
     sched_facing = torch.optim.lr_scheduler.CosineAnnealingLR(optim_facing, T_max=epochs_facing)
     optim_refine = torch.optim.Adam(refine_net.parameters(), lr=1e-3)
     sched_refine = torch.optim.lr_scheduler.CosineAnnealingLR(optim_refine, T_max=epochs_refine)
-    state = {"epoch_up": 0, "epoch_facing": 0, "epoch_refine": 0, "wall_s": 0.0}
+    optim_flip = torch.optim.Adam(flip_net.parameters(), lr=1e-3)
+    sched_flip = torch.optim.lr_scheduler.CosineAnnealingLR(optim_flip, T_max=max(epochs_flip, 1))
+    state = {"epoch_up": 0, "epoch_facing": 0, "epoch_refine": 0, "epoch_flip": 0, "wall_s": 0.0}
     if checkpoint.exists():  # resume
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
         up_net.load_state_dict(saved["up"])
@@ -83,13 +88,20 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
             refine_net.load_state_dict(saved["refine"])
             optim_refine.load_state_dict(saved["optim_refine"])
             sched_refine.load_state_dict(saved["sched_refine"])
-        state = {"epoch_refine": 0, **saved["state"]}
-        rng = np.random.default_rng([seed, state["epoch_up"], state["epoch_facing"], state["epoch_refine"]])
-        torch.manual_seed(seed + state["epoch_up"] * 1000 + state["epoch_facing"] + 7 * state["epoch_refine"])
+        if "flip" in saved:
+            flip_net.load_state_dict(saved["flip"])
+            optim_flip.load_state_dict(saved["optim_flip"])
+            sched_flip.load_state_dict(saved["sched_flip"])
+        state = {"epoch_refine": 0, "epoch_flip": 0, **saved["state"]}
+        rng = np.random.default_rng([seed, state["epoch_up"], state["epoch_facing"], state["epoch_refine"],
+                                     state["epoch_flip"]])
+        torch.manual_seed(seed + state["epoch_up"] * 1000 + state["epoch_facing"] + 7 * state["epoch_refine"]
+                          + 13 * state["epoch_flip"])
 
     def save_checkpoint():
         torch.save({"up": up_net.state_dict(), "facing": facing_net.state_dict(),
-                    "refine": refine_net.state_dict(),
+                    "refine": refine_net.state_dict(), "flip": flip_net.state_dict(),
+                    "optim_flip": optim_flip.state_dict(), "sched_flip": sched_flip.state_dict(),
                     "optim_up": optim_up.state_dict(), "optim_facing": optim_facing.state_dict(),
                     "optim_refine": optim_refine.state_dict(),
                     "sched_up": sched_up.state_dict(), "sched_facing": sched_facing.state_dict(),
@@ -133,9 +145,10 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
 
     # ---- facing: slice images from the true up (turned by a few degrees, as the up
     # network errs), precomputed once; every batch turns them by a random yaw
-    images = np.stack([slice_images(c, r, _perturb(u, rng, 4.0), config.slices, config.image)
-                       for c, r, u, _ in train])
-    yaws = np.stack([yaw_of(f, u) for _, _, u, f in train]).astype(np.float32)
+    if state["epoch_facing"] < epochs_facing:  # (only then: they take a minute)
+        images = np.stack([slice_images(c, r, _perturb(u, rng, 4.0), config.slices, config.image)
+                           for c, r, u, _ in train])
+        yaws = np.stack([yaw_of(f, u) for _, _, u, f in train]).astype(np.float32)
 
     def facing_loss(chunk):
         angle = torch.from_numpy(rng.uniform(0, 2 * np.pi, len(chunk)).astype(np.float32))
@@ -171,35 +184,57 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
 
     run_stage("refine", refine_net, optim_refine, sched_refine, epochs_refine, batch, refine_loss)
 
-    metrics = evaluate_orient(up_net, facing_net, config, val, seed=seed, refine_net=refine_net)
+    # ---- half-turn check: the cloud in its true frame, tilted and turned by about the
+    # networks' errors, then turned by one of the four half turns, which it names
+    def flip_loss(chunk):
+        xs, labels = [], []
+        for i in chunk:
+            centers, radii, up, facing = train[i]
+            tilted = _perturb(up, rng, 6.0 if rng.random() < 0.8 else 20.0)
+            facing = rotate(facing, tilted, np.radians(rng.normal(0, 15.0)))
+            rows = CanonicalFrame.from_orientation(tilted, facing, np.zeros(3)).rotation
+            if rng.random() < 0.5:  # a mirrored person: the same half turns, the same names
+                rows[0] *= -1
+            label = int(rng.integers(len(HALF_TURNS)))
+            xs.append(flip_input(centers, radii, HALF_TURNS[label][:, None] * rows, config.flip_points, rng))
+            labels.append(label)
+        logits = flip_net(torch.from_numpy(np.stack(xs)))
+        return torch.nn.functional.cross_entropy(logits, torch.tensor(labels))
+
+    run_stage("flip", flip_net, optim_flip, sched_flip, epochs_flip, batch, flip_loss)
+
+    metrics = evaluate_orient(up_net, facing_net, config, val, seed=seed, refine_net=refine_net,
+                              flip_net=flip_net if trained_flip else None)
     torch.save({"config": dataclasses.asdict(config), "up": up_net.state_dict(),
                 "facing": facing_net.state_dict(), "refine": refine_net.state_dict(),
+                **({"flip": flip_net.state_dict()} if trained_flip else {}),
                 "meta": {"data": str(data), "train": len(train), "val_n": len(val), "seed": seed,
                          "epochs_up": epochs_up, "epochs_facing": epochs_facing, "epochs_refine": epochs_refine,
+                         "epochs_flip": epochs_flip,
                          "init": None if init is None else str(init), "lr_facing": lr_facing,
                          "wall_s": round(state["wall_s"], 1), "val_metrics": metrics}}, out)
     return metrics
 
 
 def evaluate_orient(up_net, facing_net, config, clouds, *, seed: int = 0, rotations: int = 1,
-                    refine_net=None) -> dict:
+                    refine_net=None, flip_net=None) -> dict:
     """Up and facing angle errors (degrees) on clouds, each under random SO(3) rotations."""
+    from .interior import InteriorCloud
     from .metrics import angle_deg
-    from .orient import OrientationModel
+    from .orient import OrientationModel, estimate_orientation
 
     model = OrientationModel.__new__(OrientationModel)
     model.config, model.up_net, model.facing_net = config, up_net.eval(), facing_net.eval()
     model.refine_net = refine_net.eval() if refine_net is not None else None
+    model.flip_net = flip_net.eval() if flip_net is not None else None
     rng = np.random.default_rng(seed + 1)
     up_errors, facing_errors = [], []
     for centers, radii, up, facing in clouds:
         for _ in range(rotations):
             rotation = random_rotation(rng)
-            c = centers @ rotation.T
-            predicted_up = model.predict_up(c, radii)
-            predicted_facing, _ = model.predict_facing(c, radii, predicted_up)
-            up_errors.append(angle_deg(predicted_up, rotation @ up))
-            facing_errors.append(angle_deg(predicted_facing, rotation @ facing))
+            predicted = estimate_orientation(InteriorCloud(centers @ rotation.T, radii), model=model)
+            up_errors.append(angle_deg(predicted.up, rotation @ up))
+            facing_errors.append(angle_deg(predicted.facing, rotation @ facing))
     up_errors, facing_errors = np.array(up_errors), np.array(facing_errors)
     return {"n": len(up_errors),
             "up_median_deg": float(np.median(up_errors)), "up_p99_deg": float(np.percentile(up_errors, 99)),
