@@ -13,6 +13,11 @@ Facing, as the paper: the up-aligned cloud is cut into K horizontal slices, each
 becomes a 64x64 binary image, a Vision Transformer predicts one facing vector per
 slice and an MLP merges the slice vectors into one.
 
+Half turns: both networks now and then err by half a turn (upside down, or seen from
+behind). A third PointNet, on the cloud in the frame so found, names which of the
+four half turns that frame is off by; it sees the frame's four half-turned copies
+at once and their answers vote.
+
 Canonical frame: up = +Y, facing = +Z, the character's left = +X, hips at the origin,
 metres. `CanonicalFrame` maps the input frame there and back exactly.
 """
@@ -27,9 +32,9 @@ from .geometry import Y, rotation_between, volume_centroid
 from .geometry import unit as _unit
 
 WEIGHTS = Path(__file__).parent / "weights" / "orient.pt"
-# the half-turn check overrules the networks only when this sure (orientation run 5 on
-# the 150 test scans: facing flips 8 -> 4 at any posterior, 8 -> 3 from 0.8; on 60
-# realval cases it made one flip below 0.8 and none above)
+# the half-turn check overrules the networks only when this sure (on the 150 test
+# scans run 5 cut facing flips 8 -> 4 at any posterior, 8 -> 3 from 0.8; on 60 realval
+# cases it made one flip, below 0.8; run 6, shipped: 8 -> 2, none on realval)
 FLIP_MIN_POSTERIOR = 0.8
 
 
@@ -232,8 +237,9 @@ def build_models(config: OrientConfig):
         """PointNet: a shared MLP per point, max pooling, an MLP to the up vector (or,
         as the flip network, to the scores of the four half turns)."""
 
-        def __init__(self, outputs=3, widths=(4, 64, 128, 256)):
+        def __init__(self, outputs=3):
             super().__init__()
+            widths = [4, 64, 128, 256]
             layers = []
             for a, b in zip(widths[:-1], widths[1:]):
                 layers += [nn.Conv1d(a, b, 1), nn.BatchNorm1d(b), nn.ReLU()]
@@ -348,7 +354,6 @@ class OrientationModel:
         xz = _unit(mean)
         facing = align_up(up).T @ np.array([xz[0], 0.0, xz[1]])
         return _unit(facing), confidence
-
 
     def half_turn(self, centers, radii, up, facing, hypotheses: int = 4) -> tuple[int, float]:
         """Which half turn (an index into HALF_TURNS, among the first `hypotheses`) puts
