@@ -138,8 +138,8 @@ def _choose(n, k, rng):
 
 
 # The four half turns that keep the canonical axes on their lines: none, about up
-# (facing backwards), about left (upside down) and about facing (upside down, facing
-# right). Each is its own inverse and composing two gives the third: turn i then turn
+# (facing backwards), about left (upside down) and about facing (upside down, still
+# facing the same way). Each is its own inverse and composing two gives the third: turn i then turn
 # j is turn i ^ j (the Klein group on two bits).
 HALF_TURNS = np.array([[1.0, 1.0, 1.0], [-1.0, 1.0, -1.0], [1.0, -1.0, -1.0], [-1.0, -1.0, 1.0]])
 
@@ -365,8 +365,10 @@ class OrientationModel:
         log p_j(j ^ h)."""
         torch = _torch()
         rows = CanonicalFrame.from_orientation(up, facing, np.zeros(3)).rotation
-        x = np.stack([flip_input(centers, radii, turn[:, None] * rows, self.config.flip_points)
-                      for turn in HALF_TURNS])
+        found = flip_input(centers, radii, rows, self.config.flip_points)
+        # a half turn only flips the signs of axes: the copies are the found input's
+        # columns negated (exactly), not three more passes over the cloud
+        x = np.stack([found * np.append(turn, 1.0).astype(np.float32) for turn in HALF_TURNS])
         with torch.no_grad():
             log_p = torch.log_softmax(self.flip_net(torch.from_numpy(x)), dim=1).numpy()
         j = np.arange(len(HALF_TURNS))
