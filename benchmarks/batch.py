@@ -6,7 +6,7 @@ The scans: the committed test body (subdivided to ~107k faces by default) under 
 seeded SO(3) rotations, in millimetres, as PLY. Each way writes the GLB and JSON of
 every scan:
 - in process: a loop of rig() + save, as a user would write it, models loaded; and
-  the same on one thread (torch, OpenMP, BLAS), as a batch worker runs;
+  the same on one thread (OpenMP, BLAS), as a batch worker runs;
 - batch with 1 and 2 workers (wall time of run_batch, cluster start and model loading
   included, and the steady rate between the first and last finished scan).
 - two plain Python processes, each rigging half the scans in a loop: what two
@@ -38,8 +38,9 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 
 # one process's loop: start-up and model loading, then rig + save of every scan given
 PLAIN_LOOP = """
-import sys, torch
-torch.set_num_threads(1)
+import sys
+from scanrig.cluster import limit_threads
+limit_threads(1)
 from scanrig.pipeline import load_models, rig
 load_models()
 for path in sys.argv[2:]:
@@ -73,7 +74,7 @@ def main():
     parser.add_argument("--scans", type=int, default=40)
     parser.add_argument("--subdivisions", type=int, default=1)
     args = parser.parse_args()
-    import torch
+    from threadpoolctl import threadpool_info
 
     from scanrig.batch import run_batch
     from scanrig.pipeline import load_models, rig
@@ -96,12 +97,10 @@ def main():
             return time.perf_counter() - start
 
         in_process = loop("inproc")
-        rows = [(f"in process, {torch.get_num_threads()} threads", in_process, args.scans / in_process)]
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        with threadpool_limits(1):  # OpenMP and BLAS too: as one batch worker
+        threads = max(pool["num_threads"] for pool in threadpool_info())
+        rows = [(f"in process, {threads} threads", in_process, args.scans / in_process)]
+        with threadpool_limits(1):  # OpenMP and BLAS: as one batch worker
             one_thread = loop("inproc1")
-        torch.set_num_threads(threads)
         rows.append(("in process, 1 thread (as a worker)", one_thread, args.scans / one_thread))
         # the machine's own ceiling: two plain processes, each rigging half in a loop
         plain = [sys.executable, "-c", PLAIN_LOOP]

@@ -85,10 +85,7 @@ def main():
     parser.add_argument("--realval-rotations", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    import torch
-
-    torch.set_num_threads(2)
-    model = OrientationModel(args.weights)
+    model = OrientationModel.load(args.weights)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores; weights {args.weights}; data {args.data}")
     rows = [("synthetic test split x SO(3)", synthetic(model, args.data, args.rotations, args.seed))]
     if REALVAL.is_dir():

@@ -1,6 +1,6 @@
 """Speed of the whole chain: `scanrig.rig()` on the test body subdivided to ~107k faces
 (every stage, in process, models loaded), and the `scanrig rig` command's wall time
-including start-up (Python, torch, the weights).
+including start-up (Python, the libraries, the weights).
 
     python benchmarks/speed.py [--repeats 5]
 """
@@ -28,9 +28,7 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    import torch
-
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, torch threads {torch.get_num_threads()}")
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores")
     mesh = body(subdivisions=1)
     rotation = Rotation.from_euler("xyz", [70, -20, 130], degrees=True).as_matrix()
     vertices = np.asarray(mesh.vertices) @ rotation.T * 1000.0  # a raw scan: turned, in mm

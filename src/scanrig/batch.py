@@ -136,14 +136,12 @@ def rig_job(job: Job, options) -> dict:
 
 
 def _worker_setup():
-    """Once per worker process: torch on cluster.WORKER_THREADS, the networks loaded
+    """Once per worker process: BLAS on cluster.WORKER_THREADS, the networks loaded
     before the first scan."""
-    import torch
-
-    from .cluster import WORKER_THREADS
+    from .cluster import limit_threads
     from .pipeline import load_models
 
-    torch.set_num_threads(WORKER_THREADS)
+    limit_threads()
     load_models()
 
 

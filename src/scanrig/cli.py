@@ -209,6 +209,11 @@ def _synth(args) -> int:
 
 
 def _train(args) -> int:
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is None:
+        print("scanrig: error: train needs torch: pip install 'scanrig[train]'", file=sys.stderr)
+        return EXIT_USAGE
     from .train import train_orient, train_segment, train_skin
 
     if not (Path(args.data) / "manifest.json").exists():

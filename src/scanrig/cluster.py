@@ -11,10 +11,18 @@ import warnings
 from collections.abc import Callable, Iterable, Iterator
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-# threads in each worker process (OpenMP, BLAS, torch): the processes are the
+# threads in each worker process (OpenMP, BLAS): the processes are the
 # parallelism, and rig() on 2 threads is no faster than on 1 (0.734 against 0.720 s a
 # scan, benchmarks/batch.py's body), while a second thread per worker fights the others
 WORKER_THREADS = 1
+
+
+def limit_threads(threads: int = WORKER_THREADS) -> None:
+    """This process's BLAS and OpenMP thread pools (numpy's, scipy's) to `threads`,
+    from now on (the environment variables act only on pools not yet started)."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(threads)
 
 
 @contextlib.contextmanager

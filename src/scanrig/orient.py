@@ -20,10 +20,14 @@ at once and their answers vote.
 
 Canonical frame: up = +Y, facing = +Z, the character's left = +X, hips at the origin,
 metres. `CanonicalFrame` maps the input frame there and back exactly.
+
+The networks are written in torch, for training; at inference `runtime` runs the same
+forward passes in numpy, from the same weights.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -172,16 +176,20 @@ def slice_images(centers, radii, up, slices: int, size: int) -> np.ndarray:
     per_pixel = size / (2 * half)
     centre = (flat + half) * per_pixel - 0.5           # pixel coordinates (col = x, row = z)
     reach = np.maximum(radii * per_pixel, 0.5)          # disc radius in pixels
-    r = int(np.ceil(reach.max()))
-    offsets = np.stack(np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)), -1).reshape(-1, 2)
-    # stamp every disc at once: each centre's nearest pixel plus every offset that fits
-    pixel = np.rint(centre)[:, None, :] + offsets[None]
-    inside = ((pixel - centre[:, None, :]) ** 2).sum(-1) <= reach[:, None] ** 2
-    inside &= ((pixel >= 0) & (pixel < size)).all(-1)
-    which, _ = np.nonzero(inside)
-    col, row = pixel[inside].astype(np.int64).T
     images = np.zeros((slices, size, size), np.float32)
-    images[band[which], row, col] = 1.0
+    # stamp the discs of each size at once: each centre's nearest pixel plus every
+    # offset that fits (by size, as most spheres are small: a few pixels, not the
+    # largest one's square)
+    span = np.ceil(reach).astype(int)
+    for r in np.unique(span):
+        group = np.flatnonzero(span == r)
+        offsets = np.stack(np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)), -1).reshape(-1, 2)
+        pixel = np.rint(centre[group])[:, None, :] + offsets[None]
+        inside = ((pixel - centre[group, None, :]) ** 2).sum(-1) <= reach[group, None] ** 2
+        inside &= ((pixel >= 0) & (pixel < size)).all(-1)
+        which, _ = np.nonzero(inside)
+        col, row = pixel[inside].astype(np.int64).T
+        images[band[group[which]], row, col] = 1.0
     return images
 
 
@@ -192,18 +200,39 @@ def yaw_of(direction, up) -> np.ndarray:
 
 
 def turn_slices(images, yaws, angle):
-    """Turn slice images (b, k, h, w) and their facing (b, 2) by `angle` (b,) about up."""
-    torch = _torch()
-
-    c, s = torch.cos(angle), torch.sin(angle)
-    # points turn by [[c, s], [-s, c]] on (x, z); the image samples at the inverse
-    theta = torch.zeros(len(angle), 2, 3)
-    theta[:, 0, 0], theta[:, 0, 1], theta[:, 1, 0], theta[:, 1, 1] = c, -s, s, c
+    """Turn slice images (b, k, h, w) float32 and their facing (b, 2) as (x, z) by
+    `angle` (b,) radians about up: (turned images, binary; turned facing)."""
     b, k, h, w = images.shape
-    grid = torch.nn.functional.affine_grid(theta, (b, k, h, w), align_corners=False)
-    turned = (torch.nn.functional.grid_sample(images, grid, align_corners=False) > 0.5).float()
-    target = torch.stack([c * yaws[:, 0] + s * yaws[:, 1], -s * yaws[:, 0] + c * yaws[:, 1]], dim=1)
-    return turned, target
+    turned = np.stack([(_turn_matrix(float(a), h, w) @ image.reshape(k, h * w).T).T
+                       for a, image in zip(angle, images)])
+    turned = (turned > 0.5).astype(np.float32).reshape(b, k, h, w)
+    c, s = np.cos(angle), np.sin(angle)
+    x, z = yaws[:, 0], yaws[:, 1]
+    return turned, np.stack([c * x + s * z, -s * x + c * z], axis=1).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=64)  # inference turns by the same few angles every time
+def _turn_matrix(angle: float, h: int, w: int):
+    """(h w, h w) sparse: an image's pixels turned by `angle` about its centre, each
+    resampled bilinearly at the inverse turn of its centre, zeros outside (what
+    torch's affine_grid and grid_sample do); 4 weights a row."""
+    import scipy.sparse as sp
+
+    c, s = np.cos(angle), np.sin(angle)
+    # pixel centres in [-1, 1]; points turn by [[c, s], [-s, c]] on (x, z)
+    gx, gy = np.meshgrid((2 * np.arange(w) + 1) / w - 1, (2 * np.arange(h) + 1) / h - 1)
+    col = (((c * gx - s * gy + 1) * w - 1) / 2).ravel()
+    row = (((s * gx + c * gy + 1) * h - 1) / 2).ravel()
+    col0, row0 = np.floor(col).astype(np.int64), np.floor(row).astype(np.int64)
+    rows, cols, weights = [], [], []
+    for r in (row0, row0 + 1):
+        for q in (col0, col0 + 1):
+            inside = (r >= 0) & (r < h) & (q >= 0) & (q < w)
+            rows.append(np.flatnonzero(inside))
+            cols.append((r * w + q)[inside])
+            weights.append(((1 - np.abs(row - r)) * (1 - np.abs(col - q)))[inside])
+    return sp.csr_matrix((np.concatenate(weights).astype(np.float32), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(h * w, h * w))
 
 
 # ---------------------------------------------------------------- the networks
@@ -223,15 +252,11 @@ class OrientConfig:
     flip_points: int = 1024
 
 
-def _torch():
-    import torch
-    return torch
-
-
 def build_models(config: OrientConfig):
-    """(UpNet, FacingViT, UpNet for the refinement, UpNet for the half-turn check)."""
-    torch = _torch()
-    nn = torch.nn
+    """(UpNet, FacingViT, UpNet for the refinement, UpNet for the half-turn check), in
+    torch, for training (`runtime` runs them at inference)."""
+    import torch
+    from torch import nn
 
     class UpNet(nn.Module):
         """PointNet: a shared MLP per point, max pooling, an MLP to the up vector (or,
@@ -290,34 +315,29 @@ def build_models(config: OrientConfig):
 # ---------------------------------------------------------------- inference
 
 class OrientationModel:
-    """The trained networks, loaded once."""
+    """The trained networks, loaded once, run in numpy (`runtime`).
 
-    def __init__(self, path=WEIGHTS):
-        torch = _torch()
-        state = torch.load(path, map_location="cpu", weights_only=False)
+    state: a checkpoint's dict, `config` and the state dicts `up`, `facing` and
+    optionally `refine` and `flip`, as numpy arrays (`runtime.read_checkpoint`)."""
+
+    def __init__(self, state: dict):
+        from .runtime import FacingViT, PointNet
+
         self.config = OrientConfig(**state["config"])
-        self.up_net, self.facing_net, self.refine_net, self.flip_net = build_models(self.config)
-        self.up_net.load_state_dict(state["up"])
-        if "refine" in state:
-            self.refine_net.load_state_dict(state["refine"])
-            self.refine_net.eval()
-        else:
-            self.refine_net = None
-        if "flip" in state:
-            self.flip_net.load_state_dict(state["flip"])
-            self.flip_net.eval()
-        else:
-            self.flip_net = None
-        self.facing_net.load_state_dict(state["facing"])
-        self.up_net.eval()
-        self.facing_net.eval()
+        self.up_net = PointNet(state["up"])
+        self.facing_net = FacingViT(state["facing"], self.config)
+        self.refine_net = PointNet(state["refine"]) if "refine" in state else None
+        self.flip_net = PointNet(state["flip"]) if "flip" in state else None
+
+    @classmethod
+    def load(cls, path=WEIGHTS) -> "OrientationModel":
+        from .runtime import read_checkpoint
+
+        return cls(read_checkpoint(path))
 
     def predict_up(self, centers, radii) -> np.ndarray:
-        torch = _torch()
         x, axes = up_input(centers, radii, self.config.up_points)
-        with torch.no_grad():
-            local = self.up_net(torch.from_numpy(x)[None])[0].numpy()
-        up = _unit(local @ axes)
+        up = _unit(self.up_net(x[None])[0] @ axes)
         if self.refine_net is not None:
             for _ in range(2):
                 up = self.refine_up(centers, radii, up)
@@ -326,11 +346,8 @@ class OrientationModel:
     def refine_up(self, centers, radii, up) -> np.ndarray:
         """One refinement step: the cloud turned upright by `up`, the residual tilt
         regressed there."""
-        torch = _torch()
         x, turn = refine_input(centers, radii, up, self.config.up_points)
-        with torch.no_grad():
-            local = self.refine_net(torch.from_numpy(x)[None])[0].numpy()
-        return _unit(local @ turn)
+        return _unit(self.refine_net(x[None])[0] @ turn)
 
     def predict_facing(self, centers, radii, up):
         """(facing (3,) unit, orthogonal to up; confidence in [0, 1]).
@@ -338,16 +355,14 @@ class OrientationModel:
         The slice images are turned to `facing_turns` yaws and each answer turned back
         before averaging: the ViT's errors at different yaws are nearly independent
         (16 turns: median 10.0 -> 7.3 deg, flips 4 -> 2 of 53 scans with the true up)."""
-        torch = _torch()
-        images = torch.from_numpy(slice_images(centers, radii, up, self.config.slices, self.config.image))
+        images = slice_images(centers, radii, up, self.config.slices, self.config.image)
         n = self.config.facing_turns
-        angle = torch.arange(n, dtype=torch.float32) * (2 * np.pi / n)
-        turned, _ = turn_slices(images[None].expand(n, -1, -1, -1), torch.zeros(n, 2), angle)
-        with torch.no_grad():
-            merged, _ = self.facing_net(turned)
+        angle = np.arange(n) * (2 * np.pi / n)
+        turned, _ = turn_slices(np.broadcast_to(images, (n, *images.shape)), np.zeros((n, 2)), angle)
+        merged, _ = self.facing_net(turned)
         x, z = merged[:, 0], merged[:, 1]
-        c, s = torch.cos(angle), torch.sin(angle)
-        back = torch.stack([c * x - s * z, s * x + c * z], dim=1).numpy()
+        c, s = np.cos(angle), np.sin(angle)
+        back = np.stack([c * x - s * z, s * x + c * z], axis=1)
         back /= np.maximum(np.linalg.norm(back, axis=1, keepdims=True), 1e-9)
         mean = back.mean(axis=0)
         confidence = float(np.clip(np.linalg.norm(mean), 0, 1))  # agreement of the turns
@@ -363,14 +378,14 @@ class OrientationModel:
         batch; were the truth the frame turned by h, the frame turned by j would be the
         truth turned by j ^ h, so each hypothesis h scores the sum over j of
         log p_j(j ^ h)."""
-        torch = _torch()
         rows = CanonicalFrame.from_orientation(up, facing, np.zeros(3)).rotation
         found = flip_input(centers, radii, rows, self.config.flip_points)
         # a half turn only flips the signs of axes: the copies are the found input's
         # columns negated (exactly), not three more passes over the cloud
         x = np.stack([found * np.append(turn, 1.0).astype(np.float32) for turn in HALF_TURNS])
-        with torch.no_grad():
-            log_p = torch.log_softmax(self.flip_net(torch.from_numpy(x)), dim=1).numpy()
+        scores = self.flip_net(x).astype(np.float64)
+        log_p = scores - scores.max(1, keepdims=True)
+        log_p -= np.log(np.exp(log_p).sum(1, keepdims=True))
         j = np.arange(len(HALF_TURNS))
         score = np.array([log_p[j, j ^ h].sum() for h in range(hypotheses)])
         posterior = np.exp(score - score.max())
@@ -386,7 +401,7 @@ def shipped_model() -> OrientationModel:
     """The shipped networks, loaded on first use."""
     global _MODEL
     if _MODEL is None:
-        _MODEL = OrientationModel()
+        _MODEL = OrientationModel.load()
     return _MODEL
 
 

@@ -8,6 +8,9 @@ never shares a group with it.
 The sampling and grouping indices (`Graph`) depend only on distances and radii, so they
 are computed once per cloud, in numpy, before the network runs: training precomputes
 them for every sample, and rotating or mirroring a cloud leaves them valid.
+
+The network is written in torch, for training; at inference `runtime.PointMLP` runs
+the same forward pass in numpy, from the same weights.
 """
 from __future__ import annotations
 
@@ -136,7 +139,7 @@ def normalise(canonical, radii, return_height: bool = False):
     return (x, height) if return_height else x
 
 
-# ---------------------------------------------------------------- the network (torch)
+# ---------------------------------------------------------------- the network (torch, for training)
 
 def build_model(config: SegmentConfig):
     import torch
@@ -281,18 +284,24 @@ class Segmentation:
 
 
 class SegmentModel:
-    """The trained network, loaded once."""
+    """The trained network, loaded once, run in numpy (`runtime`).
 
-    def __init__(self, path=WEIGHTS):
-        import torch
+    state: a checkpoint's dict (`config`, `net`, optionally `template`), its tensors
+    as numpy arrays (`runtime.read_checkpoint`)."""
 
-        state = torch.load(path, map_location="cpu", weights_only=False)
+    def __init__(self, state: dict):
+        from .runtime import PointMLP
+
         config = state["config"]
         self.config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
-        self.net = build_model(self.config)
-        self.net.load_state_dict(state["net"])
-        self.net.eval()
+        self.net = PointMLP(state["net"], self.config)
         self.template = np.array(state["template"]) if "template" in state else None
+
+    @classmethod
+    def load(cls, path=WEIGHTS) -> "SegmentModel":
+        from .runtime import read_checkpoint
+
+        return cls(read_checkpoint(path))
 
     def predict(self, canonical, radii, mirror: bool = True) -> Segmentation:
         """Labels and attention for a canonical cloud (n, 3) metres, radii (n,).
@@ -300,17 +309,16 @@ class SegmentModel:
         With `mirror`, the cloud's mirror image (x -> -x) goes through the network in
         the same batch, and its answers, mirrored back (left and right labels
         swapped), are averaged in: the mirror is a body too, and has the same graph."""
-        import torch
+        from .runtime import softmax
 
         graph = build_graph(canonical, radii, self.config)
         x, height = normalise(canonical, radii, return_height=True)
         flip = np.array([-1.0, 1.0, 1.0, 1.0], np.float32)
         batch = np.stack([x, x * flip]) if mirror else x[None]
-        with torch.no_grad():
-            logits, attention, offset = self.net(torch.from_numpy(batch), graph_tensors([graph] * len(batch)))
-        probabilities = torch.softmax(logits, dim=1).transpose(1, 2).numpy()   # (b, n, 21)
-        offset = offset.transpose(1, 2).numpy().astype(np.float64)              # (b, n, 3)
-        attention = attention.numpy()
+        graphs = {key: np.stack([value] * len(batch)) for key, value in graph.arrays().items()}
+        logits, attention, offset = self.net(batch, graphs)
+        probabilities = softmax(logits.astype(np.float64), axis=2)            # (b, n, 21)
+        offset = offset.astype(np.float64)                                    # (b, n, 3)
         if mirror:
             probabilities = 0.5 * (probabilities[0] + probabilities[1][:, list(MIRROR)])
             offset = 0.5 * (offset[0] + offset[1] * flip[:3])
@@ -330,7 +338,7 @@ def shipped_model() -> SegmentModel:
     """The shipped network, loaded on first use."""
     global _MODEL
     if _MODEL is None:
-        _MODEL = SegmentModel()
+        _MODEL = SegmentModel.load()
     return _MODEL
 
 

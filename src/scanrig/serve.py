@@ -32,7 +32,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
-from .cluster import WORKER_THREADS
+from .cluster import limit_threads
 from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError, atomic_write
 
 WEB = Path(__file__).parent / "web"
@@ -114,11 +114,9 @@ def _set_status(job: Path, **fields) -> dict:
 
 
 def _worker_init():
-    import torch
-
     from .pipeline import load_models
 
-    torch.set_num_threads(WORKER_THREADS)  # the processes are the parallelism
+    limit_threads()  # the processes are the parallelism
     load_models()
 
 

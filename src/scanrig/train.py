@@ -151,14 +151,14 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
         yaws = np.stack([yaw_of(f, u) for _, _, u, f in train]).astype(np.float32)
 
     def facing_loss(chunk):
-        angle = torch.from_numpy(rng.uniform(0, 2 * np.pi, len(chunk)).astype(np.float32))
-        batch_images, batch_yaws = torch.from_numpy(images[chunk]), torch.from_numpy(yaws[chunk])
+        angle = rng.uniform(0, 2 * np.pi, len(chunk))
+        batch_images, batch_yaws = images[chunk], yaws[chunk]
         # half of them mirrored (x -> -x: image columns, the yaw's x): mirrored people
         # face the same way, so that doubles the bodies without new left/right cues
-        mirror = torch.from_numpy(rng.random(len(chunk)) < 0.5)
-        batch_images = torch.where(mirror[:, None, None, None], batch_images.flip(-1), batch_images)
-        batch_yaws = torch.where(mirror[:, None], batch_yaws * torch.tensor([-1.0, 1.0]), batch_yaws)
-        turned, target = turn_slices(batch_images, batch_yaws, angle)
+        mirror = rng.random(len(chunk)) < 0.5
+        batch_images = np.where(mirror[:, None, None, None], batch_images[..., ::-1], batch_images)
+        batch_yaws = np.where(mirror[:, None], batch_yaws * np.array([-1.0, 1.0], np.float32), batch_yaws)
+        turned, target = (torch.from_numpy(a) for a in turn_slices(batch_images, batch_yaws, angle))
         merged, per_slice = facing_net(turned)
         unit = merged / merged.norm(dim=1, keepdim=True).clamp_min(1e-6)
         return ((unit - target) ** 2).sum(1).mean() + 0.2 * ((per_slice - target[:, None]) ** 2).sum(2).mean()
@@ -222,11 +222,11 @@ def evaluate_orient(up_net, facing_net, config, clouds, *, seed: int = 0, rotati
     from .interior import InteriorCloud
     from .metrics import angle_deg
     from .orient import OrientationModel, estimate_orientation
+    from .runtime import as_numpy
 
-    model = OrientationModel.__new__(OrientationModel)
-    model.config, model.up_net, model.facing_net = config, up_net.eval(), facing_net.eval()
-    model.refine_net = refine_net.eval() if refine_net is not None else None
-    model.flip_net = flip_net.eval() if flip_net is not None else None
+    nets = {"up": up_net, "facing": facing_net, "refine": refine_net, "flip": flip_net}
+    model = OrientationModel({"config": dataclasses.asdict(config),
+                              **{key: as_numpy(net.state_dict()) for key, net in nets.items() if net is not None}})
     rng = np.random.default_rng(seed + 1)
     up_errors, facing_errors = [], []
     for centers, radii, up, facing in clouds:
