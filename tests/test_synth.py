@@ -229,3 +229,15 @@ def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path):
                            sample["joints"].astype(float) * scale, model=runs[0])
     assert np.allclose(weights.sum(1), 1, atol=1e-5) and ((weights > 0).sum(1) <= 4).all()
     assert predict_logits(runs[0], np.zeros((1, len(runs[0]["mean"])), np.float32)).shape == (1, 21)
+    # --predicted: rows from the pipeline's own labels and joints, in its canonical frame
+    assert main(["train", "skin", "--data", str(data), "--out", str(tmp_path / "p.npz"),
+                 "--epochs", "1", "--quiet", "--predicted"]) == 0
+    with np.load(tmp_path / "p.npz") as model:
+        meta = json.loads(str(model["meta"]))
+    assert meta["predicted"] and meta["train_rows"] == 600
+    from scanrig.train import load_skin_rows
+
+    features, allowed, truth = load_skin_rows(data, "train", np.random.default_rng(0), per_scan=300,
+                                              predicted=True)
+    assert features.shape == (300, 71) and np.isfinite(features).all()
+    assert (truth * allowed).sum() / truth.sum() > 0.8  # the rigged labels let most true weight through

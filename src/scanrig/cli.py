@@ -230,7 +230,7 @@ def _train(args) -> int:
                                 init=args.init, progress=not args.quiet)
     else:
         metrics = train_skin(args.data, args.out, epochs=args.epochs or 40, seed=args.seed,
-                             progress=not args.quiet)
+                             predicted=args.predicted, progress=not args.quiet)
     print(f"{args.out}: validation {metrics}")
     return EXIT_OK
 
@@ -317,6 +317,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--epochs-refine", type=int, default=100, help="orient: up refinement epochs")
     train.add_argument("--epochs-flip", type=int, default=80, help="orient: half-turn check epochs")
     train.add_argument("--epochs", type=int, help="segment (default 20) and skin (default 40): epochs")
+    train.add_argument("--predicted", action="store_true",
+                       help="skin: train on the pipeline's own sphere labels and joints, not the true ones")
     train.add_argument("--lr", type=float, help="peak learning rate, cosine decay (segment: default 1e-3; "
                        "orient: of the facing stage, default 5e-4)")
     train.add_argument("--init", help="orient, segment: start from these weights (fine-tuning)")

@@ -437,27 +437,47 @@ def evaluate_segment(net, config, samples) -> dict:
 # ---------------------------------------------------------------- skinning
 
 def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | None = None,
-                   joint_noise_m: float = 0.015):
+                   joint_noise_m: float = 0.015, predicted: bool = False, progress: bool = False):
     """Features, allowed joints and true weights of `per_scan` random body vertices of
-    each scan of a split. The joints get N(0, joint_noise_m) noise, as predicted joints
-    would; the sphere labels are the true ones."""
+    each scan of a split.
+
+    The sphere labels and joints are the true ones, the joints with N(0, joint_noise_m)
+    noise, as predicted joints would have; or, with `predicted`, the pipeline's own
+    (orientation, segmentation and joints on the scan's interior cloud), errors and all,
+    as the model meets them when rigging."""
+    from tqdm import tqdm
+
+    from .interior import InteriorCloud
+    from .io import Scan, ScanError
+    from .pipeline import RigOptions, rig_cloud
     from .skin import vertex_features
     from .synth.sample import dense_weights
     from .units import UNIT_SCALE
 
-    keys = ("vertices", "is_body", "units", "joints", "interior_centers_m", "labels",
+    keys = ("vertices", "faces", "is_body", "units", "joints", "interior_centers_m", "interior_radii_m", "labels",
             "skin_index", "skin_weight")
     paths = [p for p in sorted((Path(folder) / "samples").glob("*.npz")) if split_of(int(p.stem)) == split]
     features, allowed, truth = [], [], []
-    for path in paths[:max_scans]:
+    for path in tqdm(paths[:max_scans], desc=f"skin rows ({split})", disable=not progress):
         s = load_sample(path, keys)
         scale = UNIT_SCALE[s["units"]]
         body = np.flatnonzero(s["is_body"])
         pick = rng.choice(body, min(per_scan, len(body)), replace=False)
-        joints = s["joints"].astype(np.float64) * scale
-        joints = joints + rng.normal(0, joint_noise_m, joints.shape)
-        f, a = vertex_features(s["vertices"][pick].astype(np.float64) * scale,
-                               s["interior_centers_m"].astype(np.float64), s["labels"].astype(np.int64), joints)
+        vertices = s["vertices"].astype(np.float64) * scale
+        centers, labels = s["interior_centers_m"].astype(np.float64), s["labels"].astype(np.int64)
+        if predicted:
+            scan = Scan(vertices, s["faces"], units="m")  # (only its units are read: no skinning)
+            cloud = InteriorCloud(centers, s["interior_radii_m"].astype(np.float64))
+            try:
+                rig = rig_cloud(scan, cloud, RigOptions(skin=False))
+            except ScanError:
+                continue
+            vertices, centers, labels = rig.frame.to_canonical(vertices), rig.centers, rig.labels
+            joints = rig.frame.to_canonical(rig.joints)
+        else:
+            joints = s["joints"].astype(np.float64) * scale
+            joints = joints + rng.normal(0, joint_noise_m, joints.shape)
+        f, a = vertex_features(vertices[pick], centers, labels, joints)
         features.append(f)
         allowed.append(a)
         truth.append(dense_weights({k: s[k][pick] for k in ("skin_index", "skin_weight")}))
@@ -465,13 +485,14 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
 
 
 def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 600, max_scans: int | None = None,
-               hidden: int = 128, batch: int = 4096, progress: bool = True) -> dict:
+               hidden: int = 128, batch: int = 4096, predicted: bool = False, progress: bool = True) -> dict:
     """Train the skin model (skin.py, step 3) on a synthetic dataset's true weights;
     write `out` (.npz, numpy arrays, run by skin.predict_logits). The loss is the L1
     between weight vectors (the benchmark's metric) plus the cross-entropy to the true
     weights within the allowed joints: alone, the L1 lets a joint's score sink where
     the softmax gives it no gradient (one run never chose r_ankle). Returns the
-    validation metrics."""
+    validation metrics. `predicted`: the training rows take the pipeline's own labels
+    and joints (load_skin_rows); validation keeps the true ones."""
     import torch
     from tqdm import tqdm
 
@@ -480,7 +501,8 @@ def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 60
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     start = time.time()
-    x, allowed, y = load_skin_rows(data, "train", rng, per_scan=per_scan, max_scans=max_scans)
+    x, allowed, y = load_skin_rows(data, "train", rng, per_scan=per_scan, max_scans=max_scans,
+                                   predicted=predicted, progress=progress)
     vx, vallowed, vy = load_skin_rows(data, "val", rng, per_scan=per_scan)
     mean, std = x.mean(0), x.std(0) + 1e-6
     net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], hidden), torch.nn.ReLU(),
@@ -524,6 +546,7 @@ def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 60
         arrays[f"w{i}"] = layer.weight.detach().numpy().T.astype(np.float32)
         arrays[f"b{i}"] = layer.bias.detach().numpy().astype(np.float32)
     meta = {"data": str(data), "train_rows": len(x), "per_scan": per_scan, "seed": seed, "epochs": epochs,
+            "predicted": predicted,
             "hidden": hidden, "wall_s": round(time.time() - start, 1), "history": history}
     with atomic_write(Path(out)) as file:
         np.savez(file, meta=np.array(json.dumps(meta)), **arrays)
