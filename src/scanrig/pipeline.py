@@ -166,7 +166,6 @@ def rig(source, options: RigOptions | None = None, *, progress=None, **overrides
     options = dataclasses.replace(options or RigOptions(), **overrides)
     parse_up(options.up)  # a bad option fails before any work
     clock = _Clock(progress=progress)
-    loading = _load_models_meanwhile() if options.method == "network" else None
     scan = load_scan(source, units=options.units)
     clock.lap("load")
     cloud = interior_cloud(scan)
@@ -177,8 +176,6 @@ def rig(source, options: RigOptions | None = None, *, progress=None, **overrides
         raise ScanError(f"does not look like a human body (a solid blob: it fills {solid:.0%} of its hull "
                         "with no room for limbs)")
     clock.lap("interior")
-    if loading is not None:
-        loading.join()
     return rig_cloud(scan, cloud, options, clock.timings, progress=progress)
 
 
@@ -241,31 +238,9 @@ def skin_scan(scan: Scan, frame: CanonicalFrame, centers, labels, joints):
     return weights, original_weights
 
 
-def _load_models_meanwhile():
-    """On a first scan, import torch and load the networks in a thread while the scan
-    loads and its interior is built (the GIL lets the two overlap only in part). A
-    failure there is left for the networks' first use to report."""
-    import threading
-
-    from . import orient, segment as segment_module
-
-    if orient._MODEL is not None and segment_module._MODEL is not None:
-        return None
-
-    def load():
-        try:
-            load_models()
-        except Exception:
-            pass
-
-    thread = threading.Thread(target=load, daemon=True)
-    thread.start()
-    return thread
-
-
 def load_models() -> None:
     """Load the shipped networks now rather than on the first scan (a batch worker or
-    a server process does it once, at start)."""
+    a server process does it once, at start; it takes some 20 ms)."""
     from . import orient, segment as segment_module
 
     orient.shipped_model()

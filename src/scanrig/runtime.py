@@ -35,7 +35,9 @@ def read_checkpoint(path) -> dict:
     Only dicts, lists, numbers, strings and tensors are allowed in: unlike
     `torch.load(weights_only=False)` nothing in the file can run code."""
     with zipfile.ZipFile(path) as archive:
-        pickled = next(name for name in archive.namelist() if name.endswith("/data.pkl"))
+        pickled = next((name for name in archive.namelist() if name.rsplit("/", 1)[-1] == "data.pkl"), None)
+        if pickled is None:
+            raise ValueError(f"{path}: not a torch checkpoint (no data.pkl)")
         root = pickled[: -len("data.pkl")]
         if archive.read(root + "byteorder").decode().strip() != "little":
             raise ValueError(f"{path}: a big-endian checkpoint")
