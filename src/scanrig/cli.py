@@ -180,13 +180,20 @@ def _animate(args) -> int:
     return EXIT_OK
 
 
-def _synth(args) -> int:
+def _lacks_extra(command: str, modules) -> bool:
+    """True, after one error line naming what to install, when a module of the
+    command's extra (pyproject's optional dependencies of that name) is missing."""
     import importlib.util
 
-    missing = [m for m in ("anny", "skimage", "fast_simplification") if importlib.util.find_spec(m) is None]
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
     if missing:
-        print(f"scanrig: error: synth needs {', '.join(missing)}: pip install 'scanrig[synth]'",
+        print(f"scanrig: error: {command} needs {', '.join(missing)}: pip install 'scanrig[{command}]'",
               file=sys.stderr)
+    return bool(missing)
+
+
+def _synth(args) -> int:
+    if _lacks_extra("synth", ("anny", "skimage", "fast_simplification")):
         return EXIT_USAGE
     from .synth.dataset import DatasetError, synthesize
     from .synth.sample import MOTIONS
@@ -209,10 +216,7 @@ def _synth(args) -> int:
 
 
 def _train(args) -> int:
-    import importlib.util
-
-    if importlib.util.find_spec("torch") is None:
-        print("scanrig: error: train needs torch: pip install 'scanrig[train]'", file=sys.stderr)
+    if _lacks_extra("train", ("torch",)):
         return EXIT_USAGE
     from .train import train_orient, train_segment, train_skin
 

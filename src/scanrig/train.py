@@ -454,8 +454,8 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
     from .synth.sample import dense_weights
     from .units import UNIT_SCALE
 
-    keys = ("vertices", "faces", "is_body", "units", "joints", "interior_centers_m", "interior_radii_m", "labels",
-            "skin_index", "skin_weight")
+    keys = ("vertices", "is_body", "units", "joints", "interior_centers_m", "labels", "skin_index", "skin_weight",
+            *(("interior_radii_m",) if predicted else ()))
     paths = [p for p in sorted((Path(folder) / "samples").glob("*.npz")) if split_of(int(p.stem)) == split]
     features, allowed, truth = [], [], []
     for path in tqdm(paths[:max_scans], desc=f"skin rows ({split})", disable=not progress):
@@ -463,10 +463,10 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
         scale = UNIT_SCALE[s["units"]]
         body = np.flatnonzero(s["is_body"])
         pick = rng.choice(body, min(per_scan, len(body)), replace=False)
-        vertices = s["vertices"].astype(np.float64) * scale
+        vertices = s["vertices"][pick].astype(np.float64) * scale
         centers, labels = s["interior_centers_m"].astype(np.float64), s["labels"].astype(np.int64)
         if predicted:
-            scan = Scan(vertices, s["faces"], units="m")  # (only its units are read: no skinning)
+            scan = Scan(vertices, None, units="m")  # (only its units are read: no skinning)
             cloud = InteriorCloud(centers, s["interior_radii_m"].astype(np.float64))
             try:
                 rig = rig_cloud(scan, cloud, RigOptions(skin=False))
@@ -477,7 +477,7 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
         else:
             joints = s["joints"].astype(np.float64) * scale
             joints = joints + rng.normal(0, joint_noise_m, joints.shape)
-        f, a = vertex_features(vertices[pick], centers, labels, joints)
+        f, a = vertex_features(vertices, centers, labels, joints)
         features.append(f)
         allowed.append(a)
         truth.append(dense_weights({k: s[k][pick] for k in ("skin_index", "skin_weight")}))
