@@ -7,7 +7,8 @@ import pytest
 from conftest import ROOT
 
 from scanrig.orient import WEIGHTS as ORIENT_WEIGHTS, OrientConfig, turn_slices
-from scanrig.runtime import FacingViT, PointMLP, PointNet, read_checkpoint
+from scanrig.refine import WEIGHTS as REFINE_WEIGHTS
+from scanrig.runtime import FacingViT, JointRefiner, PointMLP, PointNet, read_checkpoint
 from scanrig.segment import WEIGHTS as SEGMENT_WEIGHTS, SegmentConfig, build_graph, normalise
 
 torch = pytest.importorskip("torch")
@@ -25,7 +26,7 @@ def _same_checkpoint(ours, theirs):
         assert ours == theirs
 
 
-@pytest.mark.parametrize("path", [ORIENT_WEIGHTS, SEGMENT_WEIGHTS])
+@pytest.mark.parametrize("path", [ORIENT_WEIGHTS, SEGMENT_WEIGHTS, REFINE_WEIGHTS])
 def test_read_checkpoint_reads_what_torch_load_reads(path):
     _same_checkpoint(read_checkpoint(path), torch.load(path, map_location="cpu", weights_only=False))
 
@@ -80,6 +81,20 @@ def test_segmentation_network_matches_torch():
     assert np.allclose(our_logits, logits.numpy().transpose(0, 2, 1), atol=1e-3)
     assert np.allclose(our_attention, attention.numpy(), atol=1e-5)
     assert np.allclose(our_offset, offset.numpy().transpose(0, 2, 1), atol=1e-4)
+
+
+def test_refinement_network_matches_torch():
+    from scanrig.refine import CONTEXT_FEATURES, NEIGHBOURS, POINT_FEATURES, build_net
+
+    net = build_net()
+    net.load_state_dict(torch.load(REFINE_WEIGHTS, map_location="cpu", weights_only=False)["net"])
+    net.eval()
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(42, NEIGHBOURS, POINT_FEATURES)).astype(np.float32)
+    context = rng.normal(size=(42, CONTEXT_FEATURES)).astype(np.float32)
+    with torch.no_grad():
+        expected = net(torch.from_numpy(points), torch.from_numpy(context)).numpy()
+    assert np.allclose(JointRefiner(read_checkpoint(REFINE_WEIGHTS)["net"])(points, context), expected, atol=1e-4)
 
 
 def test_turn_slices_samples_as_torch_grid_sample():

@@ -207,12 +207,19 @@ def test_dask_path_on_a_local_cluster(tmp_path):
     assert np.array_equal(local["joints"], remote["joints"])
 
 
-def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """A 3-scan dataset: 0 test, 1 val, 2 train."""
+    data = tmp_path_factory.mktemp("tiny") / "ds"
+    synthesize(data, 3, seed=9, workers=0, progress=False)
+    return data
+
+
+def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
     from scanrig.cli import main
     from scanrig.skin import predict_logits
 
-    data = tmp_path / "ds"
-    synthesize(data, 3, seed=9, workers=0, progress=False)  # 0 test, 1 val, 2 train
+    data = tiny_data
     runs = []
     for name in ("a.npz", "b.npz"):
         assert main(["train", "skin", "--data", str(data), "--out", str(tmp_path / name),
@@ -241,3 +248,26 @@ def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path):
                                               predicted=True)
     assert features.shape == (300, 71) and np.isfinite(features).all()
     assert (truth * allowed).sum() / truth.sum() > 0.8  # the rigged labels let most true weight through
+
+
+def test_train_refine_is_seeded_resumable_and_usable(tmp_path, tiny_data):
+    from scanrig.cli import main
+    from scanrig.refine import RefineModel
+    from scanrig.runtime import read_checkpoint
+    from scanrig.train import evaluate_refine, load_refine_samples
+
+    for name in ("a.pt", "b.pt"):
+        assert main(["train", "refine", "--data", str(tiny_data), "--out", str(tmp_path / name),
+                     "--epochs", "1", "--quiet"]) == 0
+    a, b = (read_checkpoint(tmp_path / name) for name in ("a.pt", "b.pt"))
+    assert all(np.array_equal(a["net"][k], b["net"][k]) for k in a["net"])
+    # a second run to 2 epochs picks up the first's checkpoint
+    assert main(["train", "refine", "--data", str(tiny_data), "--out", str(tmp_path / "a.pt"),
+                 "--epochs", "2", "--quiet"]) == 0
+    resumed = read_checkpoint(tmp_path / "a.pt")
+    assert resumed["meta"]["epochs"] == 2 and len(resumed["meta"]["history"]) == 2
+    assert not np.array_equal(resumed["net"]["head.6.weight"], a["net"]["head.6.weight"])
+    samples = load_refine_samples(tiny_data, "val")
+    assert len(samples) == 1 and samples[0]["probabilities"].shape[1] == 21
+    metrics = evaluate_refine(RefineModel(resumed), samples)
+    assert 0 <= metrics["pck5"] <= 1 and np.isfinite(metrics["joint_error_cm"])

@@ -15,6 +15,7 @@ from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
 from .joints import JointOptions, extract_joints
 from .orient import CanonicalFrame, Orientation, estimate_orientation
+from .refine import refine_joints
 from .segment import segment
 from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, part_labels
 from .skin import skin_weights
@@ -39,6 +40,7 @@ class RigOptions:
     up: str | np.ndarray | None = None   # 'auto'/None, an axis name ('y', '-z', ...) or a vector
     orient: bool = True                  # False: the input frame is taken as canonical
     refine_facing: bool = True           # re-run segmentation facing the joints' own front
+    refine_joints: bool = True           # the refinement network's second look at each joint
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
@@ -209,7 +211,11 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
         labels = part_labels(frame.to_canonical(cloud.centers), joints)
         clock.lap("joints")
     else:
-        frame, joints, confidence, labels = _segment_and_extract(cloud, frame, options, clock)
+        frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
+        labels = parts.labels
+        if options.refine_joints:
+            joints = refine_joints(frame.to_canonical(cloud.centers), cloud.radii, parts, joints)
+            clock.lap("joints")
         if float(np.mean(confidence)) < MIN_CONFIDENCE:
             raise ScanError(f"does not look like a human body (joint confidence {np.mean(confidence):.2f})")
     # so far the frame took metres in the scan's axes; the rig's frame takes input units
@@ -241,10 +247,11 @@ def skin_scan(scan: Scan, frame: CanonicalFrame, centers, labels, joints):
 def load_models() -> None:
     """Load the shipped networks now rather than on the first scan (a batch worker or
     a server process does it once, at start; it takes some 20 ms)."""
-    from . import orient, segment as segment_module
+    from . import orient, refine, segment as segment_module
 
     orient.shipped_model()
     segment_module.shipped_model()
+    refine.shipped_model()
 
 
 def _segment_and_extract(cloud, frame, options, clock):
@@ -261,7 +268,7 @@ def _segment_and_extract(cloud, frame, options, clock):
         if turn is not None:
             frame = CanonicalFrame.from_orientation(frame.rotation[1], frame.rotation.T @ turn, frame.origin)
             return _segment_and_extract(cloud, frame, dataclasses.replace(options, refine_facing=False), clock)
-    return frame, joints, confidence, parts.labels
+    return frame, joints, confidence, parts
 
 
 def template_joints(canonical, radii):

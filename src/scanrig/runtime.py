@@ -180,6 +180,28 @@ class PointNet:
         return apply(self.out, apply(self.hidden, x.max(axis=1), relu=True))
 
 
+class JointRefiner:
+    """`refine.build_net`: a shared MLP per point, max pooling, the joint's context
+    appended, an MLP to the joint's offset."""
+
+    def __init__(self, state):
+        self.points = [dense(state, f"points.{i}", f"points.{i + 1}") for i in (0, 3, 6)]
+        self.head = [dense(state, "head.0", "head.1"), dense(state, "head.3", "head.4")]
+        self.out = dense(state, "head.6")
+
+    def __call__(self, points, context):
+        """points (b, m, f), context (b, c) float32 -> (b, 3)."""
+        return in_parallel(self._forward, points, context)
+
+    def _forward(self, x, context):
+        for layer in self.points:
+            x = apply(layer, x, relu=True)
+        x = np.concatenate([x.max(axis=1), context], axis=1)
+        for layer in self.head:
+            x = apply(layer, x, relu=True)
+        return apply(self.out, x)
+
+
 class FacingViT:
     """`orient.build_models`' FacingViT: per slice, patches -> tokens -> a pre-norm
     Transformer encoder -> a facing vector (x, z); an MLP merges the slices'."""

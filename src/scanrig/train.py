@@ -1,6 +1,6 @@
-"""Training: `scanrig train orient`, `segment` and `skin`.
+"""Training: `scanrig train orient`, `segment`, `refine` and `skin`.
 
-Seeded, with a progress bar; orient and segment are resumable (a checkpoint after
+Seeded, with a progress bar; orient, segment and refine are resumable (a checkpoint after
 every epoch beside the output, picked up by the next run with the same output path);
 skin takes minutes and simply reruns. Training reads the geometry that the data
 engine precomputed (interior clouds) and never recomputes it.
@@ -567,3 +567,143 @@ def _skin_metrics(net, weights_of, features, allowed, truth) -> dict:
     tp = int(((truth >= 0.05) & (p >= 0.05)).sum())
     return {"l1": float(np.abs(p - truth).sum(1).mean()),
             "precision": tp / max(int((p >= 0.05).sum()), 1), "recall": tp / max(int((truth >= 0.05).sum()), 1)}
+
+
+# ---------------------------------------------------------------- joint refinement
+
+def load_refine_samples(folder, split: str, *, max_scans: int | None = None, progress: bool = False) -> list:
+    """Per scan of a split: its interior cloud through the pipeline without the joint
+    refinement (orientation, segmentation, joints), in the pipeline's canonical frame:
+    the cloud, the segmentation's outputs, the extracted joints and the true ones."""
+    from tqdm import tqdm
+
+    from .interior import InteriorCloud
+    from .io import Scan, ScanError
+    from .pipeline import RigOptions, rig_cloud
+    from .segment import segment
+    from .units import UNIT_SCALE
+
+    keys = ("interior_centers_m", "interior_radii_m", "joints", "units")
+    paths = [p for p in sorted((Path(folder) / "samples").glob("*.npz")) if split_of(int(p.stem)) == split]
+    out = []
+    for path in tqdm(paths[:max_scans], desc=f"refine inputs ({split})", disable=not progress):
+        s = load_sample(path, keys)
+        centers, radii = s["interior_centers_m"].astype(np.float64), s["interior_radii_m"].astype(np.float64)
+        try:
+            rig = rig_cloud(Scan(centers, None, units="m"), InteriorCloud(centers, radii),
+                            RigOptions(skin=False, refine_joints=False))
+        except ScanError:
+            continue
+        parts = segment(rig.centers, radii)  # the pipeline's last segmentation, in its last frame
+        out.append({"canonical": rig.centers, "radii": radii,
+                    "probabilities": parts.probabilities.astype(np.float32),
+                    "attention": parts.attention.astype(np.float32), "votes": parts.votes,
+                    "joints": rig.frame.to_canonical(rig.joints),
+                    "truth": rig.frame.to_canonical(s["joints"].astype(np.float64) * UNIT_SCALE[str(s["units"])])})
+    return out
+
+
+def refine_batch(samples, rng, *, noise_m: float = 0.01, truth_share: float = 0.3, truth_noise_m: float = 0.025):
+    """(points, context, target) float32 for the refinement network: every joint of the
+    given samples. The starting joints are the extracted ones plus N(0, noise_m) noise,
+    or for a `truth_share` of the scans the true ones plus N(0, truth_noise_m), so the
+    network learns to correct errors larger than the training split's; half the scans
+    are mirrored. target: true joint - starting joint, in refine.UNIT_M."""
+    from .refine import UNIT_M, mirrored, refine_inputs
+    from .skeleton import MIRROR
+
+    points, context, target = [], [], []
+    for s in samples:
+        canonical, probabilities, votes, truth = s["canonical"], s["probabilities"], s["votes"], s["truth"]
+        if rng.random() < truth_share:
+            joints = truth + rng.normal(0, truth_noise_m, truth.shape)
+        else:
+            joints = s["joints"] + rng.normal(0, noise_m, truth.shape)
+        if rng.random() < 0.5:
+            canonical, probabilities, votes, joints = mirrored(canonical, probabilities, votes, joints)
+            truth = truth[list(MIRROR)] * [-1.0, 1.0, 1.0]
+        p, c = refine_inputs(canonical, s["radii"], probabilities, s["attention"], votes, joints)
+        points.append(p)
+        context.append(c)
+        target.append(((truth - joints) / UNIT_M).astype(np.float32))
+    return np.concatenate(points), np.concatenate(context), np.concatenate(target)
+
+
+def evaluate_refine(model, samples) -> dict:
+    """PCK@5cm and mean joint error of the extracted joints before and after `model`
+    (a refine.RefineModel), against the truth."""
+    from .segment import Segmentation
+
+    before, after = [], []
+    for s in samples:
+        parts = Segmentation(s["probabilities"].argmax(1), s["probabilities"], s["attention"], s["votes"])
+        moved = model.refine(s["canonical"], s["radii"], parts, s["joints"])
+        before.append(np.linalg.norm(s["joints"] - s["truth"], axis=1))
+        after.append(np.linalg.norm(moved - s["truth"], axis=1))
+    before, after = np.concatenate(before), np.concatenate(after)
+    return {"pck5_before": float(np.mean(before <= 0.05)), "pck5": float(np.mean(after <= 0.05)),
+            "joint_error_cm_before": float(100 * before.mean()), "joint_error_cm": float(100 * after.mean())}
+
+
+def train_refine(data, out, *, epochs: int = 40, seed: int = 0, batch: int = 16, lr: float = 1e-3,
+                 max_scans: int | None = None, progress: bool = True) -> dict:
+    """Train the joint refinement network (refine.py) on a synthetic dataset: the
+    pipeline's own joints on the train split, moved towards the true ones; write
+    `out` (.pt). Resumable: a checkpoint after every epoch beside the output (the
+    pipeline's joints are recomputed on a resume: minutes, not an epoch's work lost).
+    Returns the validation metrics."""
+    import torch
+    from tqdm import tqdm
+
+    from .refine import RefineModel, build_net
+    from .runtime import as_numpy
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    train = load_refine_samples(data, "train", max_scans=max_scans, progress=progress)
+    val = load_refine_samples(data, "val", max_scans=max_scans, progress=progress)
+    if not train or not val:
+        raise ValueError(f"{data} has no train or val samples")
+    net = build_net()
+    optimizer = torch.optim.Adam(net.parameters(), lr=lr)
+    out = Path(out)
+    checkpoint = out.with_suffix(".ckpt")
+    state = {"epoch": 0, "wall_s": 0.0, "history": []}
+    if checkpoint.exists():
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        net.load_state_dict(saved["net"])
+        optimizer.load_state_dict(saved["optimizer"])
+        state = saved["state"]
+        rng = np.random.default_rng([seed, state["epoch"]])
+        torch.manual_seed(seed + state["epoch"])
+    bar = tqdm(total=epochs, initial=state["epoch"], desc="refine", disable=not progress)
+    metrics = state["history"][-1] if state["history"] else {}
+    while state["epoch"] < epochs:
+        start = time.perf_counter()
+        for group in optimizer.param_groups:
+            group["lr"] = lr * 0.5 * (1 + np.cos(np.pi * state["epoch"] / epochs))
+        net.train()
+        losses = []
+        for chunk in np.array_split(rng.permutation(len(train)), max(1, len(train) // batch)):
+            points, context, target = (torch.from_numpy(a) for a in refine_batch([train[i] for i in chunk], rng))
+            # the mean distance to the truth: every joint's error counts in proportion
+            loss = (net(points, context) - target).norm(dim=1).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+        state["epoch"] += 1
+        state["wall_s"] += time.perf_counter() - start
+        net.eval()
+        metrics = evaluate_refine(RefineModel({"net": as_numpy(net.state_dict())}), val)
+        state["history"].append({"epoch": state["epoch"], "loss": float(np.mean(losses)), **metrics})
+        torch.save({"net": net.state_dict(), "optimizer": optimizer.state_dict(), "state": state}, checkpoint)
+        torch.save({"net": net.state_dict(),
+                    "meta": {"data": str(data), "train": len(train), "seed": seed, "epochs": state["epoch"],
+                             "lr": lr, "wall_s": round(state["wall_s"], 1), "val_metrics": metrics,
+                             "history": state["history"]}}, out)
+        bar.update(1)
+        bar.set_postfix(loss=f"{np.mean(losses):.3f}", pck=f"{metrics['pck5']:.3f}",
+                        before=f"{metrics['pck5_before']:.3f}")
+    bar.close()
+    return metrics
