@@ -234,7 +234,7 @@ def _train(args) -> int:
                                 init=args.init, progress=not args.quiet)
     elif args.model == "refine":
         metrics = train_refine(args.data, args.out, epochs=args.epochs or 40, seed=args.seed, lr=args.lr or 1e-3,
-                               progress=not args.quiet)
+                               init=args.init, progress=not args.quiet)
     else:
         metrics = train_skin(args.data, args.out, epochs=args.epochs or 40, seed=args.seed,
                              predicted=args.predicted, progress=not args.quiet)
@@ -328,7 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="skin: train on the pipeline's own sphere labels and joints, not the true ones")
     train.add_argument("--lr", type=float, help="peak learning rate, cosine decay (segment, refine: default 1e-3; "
                        "orient: of the facing stage, default 5e-4)")
-    train.add_argument("--init", help="orient, segment: start from these weights (fine-tuning)")
+    train.add_argument("--init", help="orient, segment, refine: start from these weights (fine-tuning)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true")
     train.set_defaults(run=_train)

@@ -646,12 +646,12 @@ def evaluate_refine(model, samples) -> dict:
 
 
 def train_refine(data, out, *, epochs: int = 40, seed: int = 0, batch: int = 16, lr: float = 1e-3,
-                 max_scans: int | None = None, progress: bool = True) -> dict:
+                 init=None, max_scans: int | None = None, progress: bool = True) -> dict:
     """Train the joint refinement network (refine.py) on a synthetic dataset: the
     pipeline's own joints on the train split, moved towards the true ones; write
-    `out` (.pt). Resumable: a checkpoint after every epoch beside the output (the
-    pipeline's joints are recomputed on a resume: minutes, not an epoch's work lost).
-    Returns the validation metrics."""
+    `out` (.pt). `init`: start from these weights. Resumable: a checkpoint after every
+    epoch beside the output (the pipeline's joints are recomputed on a resume:
+    minutes, not an epoch's work lost). Returns the validation metrics."""
     import torch
     from tqdm import tqdm
 
@@ -665,10 +665,12 @@ def train_refine(data, out, *, epochs: int = 40, seed: int = 0, batch: int = 16,
     if not train or not val:
         raise ValueError(f"{data} has no train or val samples")
     net = build_net()
+    if init is not None:
+        net.load_state_dict(torch.load(init, map_location="cpu", weights_only=False)["net"])
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
     out = Path(out)
     checkpoint = out.with_suffix(".ckpt")
-    state = {"epoch": 0, "wall_s": 0.0, "history": []}
+    state = {"epoch": 0, "wall_s": 0.0, "history": [], "init": None if init is None else str(init)}
     if checkpoint.exists():
         saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
         net.load_state_dict(saved["net"])
@@ -700,7 +702,7 @@ def train_refine(data, out, *, epochs: int = 40, seed: int = 0, batch: int = 16,
         torch.save({"net": net.state_dict(), "optimizer": optimizer.state_dict(), "state": state}, checkpoint)
         torch.save({"net": net.state_dict(),
                     "meta": {"data": str(data), "train": len(train), "seed": seed, "epochs": state["epoch"],
-                             "lr": lr, "wall_s": round(state["wall_s"], 1), "val_metrics": metrics,
+                             "init": state.get("init"), "lr": lr, "wall_s": round(state["wall_s"], 1), "val_metrics": metrics,
                              "history": state["history"]}}, out)
         bar.update(1)
         bar.set_postfix(loss=f"{np.mean(losses):.3f}", pck=f"{metrics['pck5']:.3f}",
