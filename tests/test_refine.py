@@ -58,3 +58,24 @@ def test_refinement_brings_the_joints_nearer_on_fixed_scans(fixed_scans):
             rig = scanrig.rig((s["vertices"], s["faces"]), units=str(s["units"]), skin=False, refine_joints=refine)
             errors[refine].append(np.linalg.norm(rig.joints - s["joints"], axis=1) * rig.scan.scale)
     assert np.mean(errors[True]) < np.mean(errors[False])
+
+
+@pytest.mark.parametrize("facing", [1.0, -1.0])
+def test_the_turn_round_check_keeps_the_front(body, monkeypatch, facing):
+    """The orientation stage answers 'facing +Z' (right) or '-Z' (seen from behind)
+    for a body facing +Z: the check keeps the right frame and turns the wrong one
+    round. (This clean body's joints are only 0.005 more confident in the right frame,
+    below the margin the rule needs on scans, so the margin is 0 here.)"""
+    import scanrig
+    from scanrig import pipeline
+    from scanrig.metrics import angle_deg
+    from scanrig.orient import Orientation
+
+    monkeypatch.setattr(pipeline, "TURN_MIN_GAIN", 0.0)
+    monkeypatch.setattr(pipeline, "estimate_orientation",
+                        lambda cloud, up=None: Orientation(np.array([0.0, 1, 0]), np.array([0.0, 0, facing])))
+    checked = scanrig.rig(body, skin=False, refine_facing=False)
+    assert angle_deg(checked.facing, [0, 0, 1]) < 1
+    assert checked.joints[JOINT_INDEX["l_shoulder"], 0] > 0  # the body's left is +X
+    unchecked = scanrig.rig(body, skin=False, refine_facing=False, turn_round_check=False)
+    assert angle_deg(unchecked.facing, [0, 0, facing]) < 1

@@ -153,6 +153,7 @@ def variants(ablations: bool) -> dict:
             "no DBSCAN": RigOptions(joints=JointOptions(use_dbscan=False), skin=False),
             "no facing refinement": RigOptions(refine_facing=False, skin=False),
             "no joint refinement": RigOptions(refine_joints=False, skin=False),
+            "no turn-round check": RigOptions(turn_round_check=False, skin=False),
             "no orientation": RigOptions(orient=False, skin=False),
             "template baseline": RigOptions(method="template", skin=False),
         })

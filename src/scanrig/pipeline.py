@@ -25,6 +25,8 @@ AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1),
 # below this mean joint confidence the cloud is not taken for a human body (bodies in
 # the synthetic and real validation data: 0.59 and more)
 MIN_CONFIDENCE = 0.3
+# the turn-round check's margin in mean joint confidence (see _turn_round_check)
+TURN_MIN_GAIN = 0.01
 # a joint below this confidence is reported (and drawn) as a guess
 LOW_CONFIDENCE = 0.3
 # the spheres' volume over their convex hull's: up to 0.36 for synthetic bodies and
@@ -41,6 +43,7 @@ class RigOptions:
     orient: bool = True                  # False: the input frame is taken as canonical
     refine_facing: bool = True           # re-run segmentation facing the joints' own front
     refine_joints: bool = True           # the refinement network's second look at each joint
+    turn_round_check: bool = True        # try the frame turned round (needs refine_joints)
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
@@ -212,10 +215,14 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
         clock.lap("joints")
     else:
         frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
-        labels = parts.labels
         if options.refine_joints:
-            joints = refine_joints(frame.to_canonical(cloud.centers), cloud.radii, parts, joints)
+            refined = refine_joints(frame.to_canonical(cloud.centers), cloud.radii, parts, joints)
             clock.lap("joints")
+            if options.orient and options.turn_round_check:
+                frame, joints, confidence, parts, refined = _turn_round_check(
+                    cloud, frame, options, clock, (joints, confidence, parts, refined))
+            joints = refined
+        labels = parts.labels
         if float(np.mean(confidence)) < MIN_CONFIDENCE:
             raise ScanError(f"does not look like a human body (joint confidence {np.mean(confidence):.2f})")
     # so far the frame took metres in the scan's axes; the rig's frame takes input units
@@ -269,6 +276,32 @@ def _segment_and_extract(cloud, frame, options, clock):
             frame = CanonicalFrame.from_orientation(frame.rotation[1], frame.rotation.T @ turn, frame.origin)
             return _segment_and_extract(cloud, frame, dataclasses.replace(options, refine_facing=False), clock)
     return frame, joints, confidence, parts
+
+
+def _turn_round_check(cloud, frame, options, clock, found):
+    """The body seen from behind: segment the cloud in the frame turned half round about
+    up too, and take that frame when its joints are clearly the more confident (mean
+    confidence higher by TURN_MIN_GAIN) and the refinement moves them less.
+
+    Both networks of the orientation's half-turn check now and then agree on the
+    wrong answer with certainty; a body segmented from behind gives joints that its
+    own extractor trusts less and that the refinement moves more. The rule was chosen
+    on the synthetic val split (150 scans x 4 rotations: it turned 6 of the 11 swapped
+    scans round and none of the others)."""
+    joints, confidence, parts, refined = found
+    turned = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
+    canonical = turned.to_canonical(cloud.centers)
+    t_parts = segment(canonical, cloud.radii)
+    clock.lap("segment")
+    t_joints, t_confidence = extract_joints(canonical, cloud.radii, t_parts.labels, t_parts.attention,
+                                            t_parts.votes, options.joints)
+    t_refined = refine_joints(canonical, cloud.radii, t_parts, t_joints)
+    clock.lap("joints")
+    gain = float(np.mean(t_confidence) - np.mean(confidence))
+    moves = [np.linalg.norm(r - j, axis=1).mean() for r, j in ((refined, joints), (t_refined, t_joints))]
+    if gain > TURN_MIN_GAIN and moves[1] < moves[0]:
+        return turned, t_joints, t_confidence, t_parts, t_refined
+    return frame, joints, confidence, parts, refined
 
 
 def template_joints(canonical, radii):
