@@ -141,12 +141,11 @@ class RefineModel:
 
 
 @functools.lru_cache(maxsize=1)
-def shipped_model() -> RefineModel | None:
-    """The shipped refinement network, loaded on first use (None before one is trained)."""
-    return RefineModel.load() if WEIGHTS.exists() else None
+def shipped_model() -> RefineModel:
+    """The shipped refinement network, loaded on first use."""
+    return RefineModel.load()
 
 
 def refine_joints(canonical, radii, parts, joints, model: RefineModel | None = None) -> np.ndarray:
     """The joints (21, 3) after the shipped (or the given) refinement network."""
-    model = model or shipped_model()
-    return joints if model is None else model.refine(canonical, radii, parts, joints)
+    return (model or shipped_model()).refine(canonical, radii, parts, joints)
