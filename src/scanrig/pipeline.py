@@ -290,12 +290,9 @@ def _turn_round_check(cloud, frame, options, clock, found):
     scans round and none of the others)."""
     joints, confidence, parts, refined = found
     turned = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
-    canonical = turned.to_canonical(cloud.centers)
-    t_parts = segment(canonical, cloud.radii)
-    clock.lap("segment")
-    t_joints, t_confidence = extract_joints(canonical, cloud.radii, t_parts.labels, t_parts.attention,
-                                            t_parts.votes, options.joints)
-    t_refined = refine_joints(canonical, cloud.radii, t_parts, t_joints)
+    _, t_joints, t_confidence, t_parts = _segment_and_extract(
+        cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
+    t_refined = refine_joints(turned.to_canonical(cloud.centers), cloud.radii, t_parts, t_joints)
     clock.lap("joints")
     gain = float(np.mean(t_confidence) - np.mean(confidence))
     moves = [np.linalg.norm(r - j, axis=1).mean() for r, j in ((refined, joints), (t_refined, t_joints))]

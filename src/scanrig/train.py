@@ -321,13 +321,7 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
     checkpoint = out.with_suffix(".ckpt")
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
     state = {"epoch": 0, "wall_s": 0.0, "history": [], "init": None if init is None else str(init), "lr": lr}
-    if checkpoint.exists():
-        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        net.load_state_dict(saved["net"])
-        optimizer.load_state_dict(saved["optimizer"])
-        state = saved["state"]
-        rng = np.random.default_rng([seed, state["epoch"]])
-        torch.manual_seed(seed + state["epoch"])
+    state, rng = _resume(checkpoint, net, optimizer, state, seed, rng)
     mirror = np.array(MIRROR)
 
     def batch_tensors(chunk):
@@ -353,9 +347,7 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
     bar = tqdm(total=epochs, initial=state["epoch"], desc="segment", disable=not progress)
     while state["epoch"] < epochs:
         start = time.perf_counter()
-        # cosine decay from lr, computed from the epoch (a resumed run may change `epochs`)
-        for group in optimizer.param_groups:
-            group["lr"] = lr * 0.5 * (1 + np.cos(np.pi * state["epoch"] / epochs))
+        _cosine_lr(optimizer, lr, state["epoch"], epochs)
         net.train()
         losses = []
         for chunk in np.array_split(rng.permutation(len(train)), max(1, len(train) // batch)):
@@ -379,6 +371,28 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
     # (again: a finished run re-run writes the weights with what later versions add)
     _save_segment(out, net, config, data, train, seed, state, state["history"][-1])
     return state["history"][-1]
+
+
+def _resume(checkpoint, net, optimizer, state, seed, rng):
+    """(state, rng): a one-network run's saved state, net and optimizer loaded from
+    `checkpoint` when it exists, and the random streams reseeded from its epoch; else
+    the state and rng as given."""
+    import torch
+
+    if not checkpoint.exists():
+        return state, rng
+    saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    net.load_state_dict(saved["net"])
+    optimizer.load_state_dict(saved["optimizer"])
+    state = saved["state"]
+    torch.manual_seed(seed + state["epoch"])
+    return state, np.random.default_rng([seed, state["epoch"]])
+
+
+def _cosine_lr(optimizer, lr, epoch, epochs):
+    """Cosine decay from lr, computed from the epoch (a resumed run may change `epochs`)."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr * 0.5 * (1 + np.cos(np.pi * epoch / epochs))
 
 
 def skeleton_template(samples) -> np.ndarray:
@@ -671,19 +685,12 @@ def train_refine(data, out, *, epochs: int = 40, seed: int = 0, batch: int = 16,
     out = Path(out)
     checkpoint = out.with_suffix(".ckpt")
     state = {"epoch": 0, "wall_s": 0.0, "history": [], "init": None if init is None else str(init)}
-    if checkpoint.exists():
-        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        net.load_state_dict(saved["net"])
-        optimizer.load_state_dict(saved["optimizer"])
-        state = saved["state"]
-        rng = np.random.default_rng([seed, state["epoch"]])
-        torch.manual_seed(seed + state["epoch"])
+    state, rng = _resume(checkpoint, net, optimizer, state, seed, rng)
     bar = tqdm(total=epochs, initial=state["epoch"], desc="refine", disable=not progress)
     metrics = state["history"][-1] if state["history"] else {}
     while state["epoch"] < epochs:
         start = time.perf_counter()
-        for group in optimizer.param_groups:
-            group["lr"] = lr * 0.5 * (1 + np.cos(np.pi * state["epoch"] / epochs))
+        _cosine_lr(optimizer, lr, state["epoch"], epochs)
         net.train()
         losses = []
         for chunk in np.array_split(rng.permutation(len(train)), max(1, len(train) // batch)):
