@@ -79,3 +79,32 @@ def test_the_turn_round_check_keeps_the_front(body, monkeypatch, facing):
     assert checked.joints[JOINT_INDEX["l_shoulder"], 0] > 0  # the body's left is +X
     unchecked = scanrig.rig(body, skin=False, refine_facing=False, turn_round_check=False)
     assert angle_deg(unchecked.facing, [0, 0, facing]) < 1
+
+
+@pytest.mark.parametrize("facing", [1.0, -1.0])
+def test_the_upside_down_check_turns_the_body_back_up(body, monkeypatch, facing):
+    """The orientation stage answers 'up -Y' for a body standing up +Y and facing +Z,
+    either facing right (turned about the facing axis: its left becomes its right)
+    or facing back (turned about left): the check finds its lopsided skeleton and
+    puts it back on its feet; a body oriented right is left alone."""
+    import scanrig
+    from scanrig import pipeline
+    from scanrig.metrics import angle_deg
+    from scanrig.orient import Orientation
+    from scanrig.skeleton import limb_asymmetry
+
+    def answer(sign):
+        monkeypatch.setattr(pipeline, "estimate_orientation",
+                            lambda cloud, up=None: Orientation(np.array([0.0, sign, 0]), np.array([0.0, 0, facing])))
+
+    answer(-1.0)
+    unchecked = scanrig.rig(body, skin=False, refine_facing=False, turn_round_check=False, upside_down_check=False)
+    assert limb_asymmetry(unchecked.joints) > pipeline.UPSIDE_DOWN_ASYMMETRY or \
+        np.mean(unchecked.confidence) < pipeline.UPSIDE_DOWN_CONFIDENCE
+    checked = scanrig.rig(body, skin=False, refine_facing=False, turn_round_check=False)
+    assert angle_deg(checked.up, [0, 1, 0]) < 15 and angle_deg(checked.facing, [0, 0, 1]) < 30
+    assert checked.joints[JOINT_INDEX["l_shoulder"], 0] > 0  # the body's left is +X
+    answer(1.0)
+    if facing > 0:
+        right = scanrig.rig(body, skin=False, refine_facing=False, turn_round_check=False)
+        assert angle_deg(right.up, [0, 1, 0]) < 1 and limb_asymmetry(right.joints) < pipeline.UPSIDE_DOWN_ASYMMETRY

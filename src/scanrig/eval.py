@@ -154,6 +154,7 @@ def variants(ablations: bool) -> dict:
             "no facing refinement": RigOptions(refine_facing=False, skin=False),
             "no joint refinement": RigOptions(refine_joints=False, skin=False),
             "no turn-round check": RigOptions(turn_round_check=False, skin=False),
+            "no upside-down check": RigOptions(upside_down_check=False, skin=False),
             "no orientation": RigOptions(orient=False, skin=False),
             "template baseline": RigOptions(method="template", skin=False),
         })

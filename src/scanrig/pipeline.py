@@ -14,10 +14,10 @@ from .geometry import unit, volume_centroid
 from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
 from .joints import JointOptions, extract_joints
-from .orient import CanonicalFrame, Orientation, estimate_orientation
+from .orient import CanonicalFrame, Orientation, estimate_orientation, upside_down
 from .refine import refine_joints
 from .segment import segment
-from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, part_labels
+from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, limb_asymmetry, part_labels
 from .skin import skin_weights
 
 AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1),
@@ -27,6 +27,12 @@ AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1),
 MIN_CONFIDENCE = 0.3
 # the turn-round check's margin in mean joint confidence (see _turn_round_check)
 TURN_MIN_GAIN = 0.01
+# the upside-down check (see _upside_down_check) looks again at skeletons this lopsided
+# or this unsure, and takes a frame turned upside down when its joints are this much
+# more confident
+UPSIDE_DOWN_ASYMMETRY = 0.2
+UPSIDE_DOWN_CONFIDENCE = 0.7
+UPSIDE_DOWN_MIN_GAIN = 0.05
 # a joint below this confidence is reported (and drawn) as a guess
 LOW_CONFIDENCE = 0.3
 # the spheres' volume over their convex hull's: up to 0.36 for synthetic bodies and
@@ -44,6 +50,7 @@ class RigOptions:
     refine_facing: bool = True           # re-run segmentation facing the joints' own front
     refine_joints: bool = True           # the refinement network's second look at each joint
     turn_round_check: bool = True        # try the frame turned round (needs refine_joints)
+    upside_down_check: bool = True       # try the frame upside down when the skeleton is implausible
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
@@ -214,14 +221,15 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
         labels = part_labels(frame.to_canonical(cloud.centers), joints)
         clock.lap("joints")
     else:
-        frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
         if options.refine_joints:
-            refined = refine_joints(frame.to_canonical(cloud.centers), cloud.radii, parts, joints)
-            clock.lap("joints")
+            found = _segment_and_refine(cloud, frame, options, clock)
             if options.orient and options.turn_round_check:
-                frame, joints, confidence, parts, refined = _turn_round_check(
-                    cloud, frame, options, clock, (joints, confidence, parts, refined))
-            joints = refined
+                found = _turn_round_check(cloud, options, clock, found)
+            if options.orient and options.upside_down_check and up is None:
+                found = _upside_down_check(cloud, options, clock, found)
+            frame, _, confidence, parts, joints = found
+        else:
+            frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
         labels = parts.labels
         if float(np.mean(confidence)) < MIN_CONFIDENCE:
             raise ScanError(f"does not look like a human body (joint confidence {np.mean(confidence):.2f})")
@@ -278,7 +286,15 @@ def _segment_and_extract(cloud, frame, options, clock):
     return frame, joints, confidence, parts
 
 
-def _turn_round_check(cloud, frame, options, clock, found):
+def _segment_and_refine(cloud, frame, options, clock):
+    """_segment_and_extract, then the refinement: (frame, joints, confidence, parts, refined)."""
+    frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
+    refined = refine_joints(frame.to_canonical(cloud.centers), cloud.radii, parts, joints)
+    clock.lap("joints")
+    return frame, joints, confidence, parts, refined
+
+
+def _turn_round_check(cloud, options, clock, found):
     """The body seen from behind: segment the cloud in the frame turned half round about
     up too, and take that frame when its joints are clearly the more confident (mean
     confidence higher by TURN_MIN_GAIN) and the refinement moves them less.
@@ -288,17 +304,36 @@ def _turn_round_check(cloud, frame, options, clock, found):
     own extractor trusts less and that the refinement moves more. The rule was chosen
     on the synthetic val split (150 scans x 4 rotations: it turned 6 of the 11 swapped
     scans round and none of the others)."""
-    joints, confidence, parts, refined = found
+    frame = found[0]
     turned = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
-    _, t_joints, t_confidence, t_parts = _segment_and_extract(
-        cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
-    t_refined = refine_joints(turned.to_canonical(cloud.centers), cloud.radii, t_parts, t_joints)
-    clock.lap("joints")
-    gain = float(np.mean(t_confidence) - np.mean(confidence))
-    moves = [np.linalg.norm(r - j, axis=1).mean() for r, j in ((refined, joints), (t_refined, t_joints))]
-    if gain > TURN_MIN_GAIN and moves[1] < moves[0]:
-        return turned, t_joints, t_confidence, t_parts, t_refined
-    return frame, joints, confidence, parts, refined
+    other = _segment_and_refine(cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
+    gain = float(np.mean(other[2]) - np.mean(found[2]))
+    moves = [np.linalg.norm(f[4] - f[1], axis=1).mean() for f in (found, other)]
+    return other if gain > TURN_MIN_GAIN and moves[1] < moves[0] else found
+
+
+def _upside_down_check(cloud, options, clock, found):
+    """The body found upside down: when the refined skeleton is lopsided (limb
+    asymmetry above UPSIDE_DOWN_ASYMMETRY) or unsure (mean confidence below
+    UPSIDE_DOWN_CONFIDENCE), segment the cloud in the two frames turned upside down
+    too (about left and about facing, up refined again) and take the more confident
+    of them when it gains UPSIDE_DOWN_MIN_GAIN.
+
+    A cloud segmented upside down gives a skeleton with one long and one short leg
+    that its extractor trusts less. Chosen on the synthetic val split (150 scans x 4
+    rotations): 26 of 600 skeletons looked again at, all 4 found upside down among
+    them; the right frame gained 0.15 to 0.23 in confidence, the wrong ones lost."""
+    frame, _, confidence, _, refined = found
+    if limb_asymmetry(refined) <= UPSIDE_DOWN_ASYMMETRY and float(np.mean(confidence)) >= UPSIDE_DOWN_CONFIDENCE:
+        return found
+    up = upside_down(cloud, frame.rotation[1])
+    best = found
+    for facing in (-frame.rotation[2], frame.rotation[2]):  # about left, about facing
+        turned = CanonicalFrame.from_orientation(up, facing - (facing @ up) * up, frame.origin)
+        other = _segment_and_refine(cloud, turned, options, clock)
+        if np.mean(other[2]) > np.mean(best[2]):
+            best = other
+    return best if np.mean(best[2]) > np.mean(confidence) + UPSIDE_DOWN_MIN_GAIN else found
 
 
 def template_joints(canonical, radii):

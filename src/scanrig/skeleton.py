@@ -103,6 +103,15 @@ def nearest_bone(points, joints):
     return first[best], last[best], t[np.arange(len(points)), best]
 
 
+def limb_asymmetry(joints) -> float:
+    """Mean |log(left bone / right bone)| over the limbs' bones: about 0.05 for a right
+    skeleton, 0.4 and more for one found in a cloud that was upside down."""
+    left = [k for k, name in enumerate(JOINT_NAMES) if name.startswith("l_")]
+    length = np.linalg.norm(joints - joints[[max(p, 0) for p in PARENTS]], axis=1)
+    mirrored = length[list(MIRROR)]
+    return float(np.mean(np.abs(np.log(np.maximum(length[left], 1e-9) / np.maximum(mirrored[left], 1e-9)))))
+
+
 def part_labels(points, joints):
     """(n,) int: the body part (0..20) of each point, the region around joint k.
 
