@@ -27,10 +27,17 @@ def test_weight_invariants(example):
     assert w.shape == (len(example.scan.vertices), 21)
     assert (w >= 0).all() and np.allclose(w.sum(1), 1, atol=1e-5)
     assert ((w > 0).sum(1) <= 4).all()
-    # every vertex's joints lie within one skeleton hop of one joint: never two limbs
+    # every vertex's joints lie in one joint's neighbourhood (itself, parent, children,
+    # grandparent) ...
     used = w > 0
     fits = np.stack([~(used & ~NEIGHBOURHOOD[j]).any(1) for j in range(21)], axis=1)
     assert fits.any(1).all()
+    # ... so no vertex follows two limbs (the pelvis may blend in both thighs a little,
+    # the upper chest both clavicles)
+    limbs = [[k for k in range(21) if JOINT_NAMES[k].startswith(side) and JOINT_NAMES[k][2:] in part]
+             for side in ("l_", "r_") for part in (("knee", "ankle", "toe"), ("shoulder", "elbow", "hand"))]
+    on = np.stack([used[:, limb].any(1) for limb in limbs], axis=1)
+    assert (on.sum(1) <= 1).all()
 
 
 def test_glb_is_valid_and_skinned(tmp_path, example, validator):

@@ -103,3 +103,28 @@ def test_half_turn_check_names_the_half_turn(body):
         assert found in (0, 1)
     given = estimate_orientation(cloud, up=-up)  # a wrong up, given: it stands
     assert np.allclose(given.up, -up)
+
+
+def test_skeleton_frame_is_mirror_symmetric_and_turns_with_the_skeleton(fixed_scans):
+    """The skeleton-frame model gives the mirror image of a skeleton the mirrored frame
+    exactly, and for a true skeleton tilted by 8 degrees it finds most of the tilt."""
+    from scipy.spatial.transform import Rotation
+
+    from scanrig.metrics import angle_deg
+    from scanrig.orient import skeleton_frame
+    from scanrig.skeleton import MIRROR
+    from scanrig.units import UNIT_SCALE
+
+    flip = np.array([-1.0, 1.0, 1.0])
+    errors, before = [], []
+    for i, s in enumerate(fixed_scans):
+        frame = np.stack([np.cross(s["up"], s["facing"]), s["up"], s["facing"]])
+        joints = s["joints"] * UNIT_SCALE[str(s["units"])] @ frame.T  # upright, facing +Z
+        up, facing = skeleton_frame(joints)
+        m_up, m_facing = skeleton_frame((joints * flip)[list(MIRROR)])
+        assert np.allclose(m_up, up * flip, atol=1e-5) and np.allclose(m_facing, facing * flip, atol=1e-5)
+        tilt = Rotation.from_rotvec(np.radians(8.0) * np.array([[1.0, 0, 0], [0, 0, 1.0], [1.0, 0, 1.0]])[i]
+                                    / np.linalg.norm([[1.0, 0, 0], [0, 0, 1.0], [1.0, 0, 1.0]][i])).as_matrix()
+        up, _ = skeleton_frame(joints @ tilt.T)
+        errors.append(angle_deg(up, tilt[:, 1]))
+    assert np.median(errors) < 5, errors

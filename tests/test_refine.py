@@ -74,10 +74,10 @@ def test_the_turn_round_check_keeps_the_front(body, monkeypatch, facing):
     monkeypatch.setattr(pipeline, "TURN_MIN_GAIN", 0.0)
     monkeypatch.setattr(pipeline, "estimate_orientation",
                         lambda cloud, up=None: Orientation(np.array([0.0, 1, 0]), np.array([0.0, 0, facing])))
-    checked = scanrig.rig(body, skin=False, refine_facing=False)
+    checked = scanrig.rig(body, skin=False, refine_facing=False, skeleton_frame=False)
     assert angle_deg(checked.facing, [0, 0, 1]) < 1
     assert checked.joints[JOINT_INDEX["l_shoulder"], 0] > 0  # the body's left is +X
-    unchecked = scanrig.rig(body, skin=False, refine_facing=False, turn_round_check=False)
+    unchecked = scanrig.rig(body, skin=False, refine_facing=False, skeleton_frame=False, turn_round_check=False)
     assert angle_deg(unchecked.facing, [0, 0, facing]) < 1
 
 
@@ -98,13 +98,14 @@ def test_the_upside_down_check_turns_the_body_back_up(body, monkeypatch, facing)
                             lambda cloud, up=None: Orientation(np.array([0.0, sign, 0]), np.array([0.0, 0, facing])))
 
     answer(-1.0)
-    unchecked = scanrig.rig(body, skin=False, refine_facing=False, turn_round_check=False, upside_down_check=False)
+    unchecked = scanrig.rig(body, skin=False, refine_facing=False, skeleton_frame=False, turn_round_check=False,
+                            upside_down_check=False)
     assert limb_asymmetry(unchecked.joints) > pipeline.UPSIDE_DOWN_ASYMMETRY or \
         np.mean(unchecked.confidence) < pipeline.UPSIDE_DOWN_CONFIDENCE
-    checked = scanrig.rig(body, skin=False, refine_facing=False, turn_round_check=False)
+    checked = scanrig.rig(body, skin=False, refine_facing=False, skeleton_frame=False, turn_round_check=False)
     assert angle_deg(checked.up, [0, 1, 0]) < 15 and angle_deg(checked.facing, [0, 0, 1]) < 30
     assert checked.joints[JOINT_INDEX["l_shoulder"], 0] > 0  # the body's left is +X
     answer(1.0)
     if facing > 0:
-        right = scanrig.rig(body, skin=False, refine_facing=False, turn_round_check=False)
+        right = scanrig.rig(body, skin=False, refine_facing=False, skeleton_frame=False, turn_round_check=False)
         assert angle_deg(right.up, [0, 1, 0]) < 1 and limb_asymmetry(right.joints) < pipeline.UPSIDE_DOWN_ASYMMETRY

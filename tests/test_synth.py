@@ -215,18 +215,27 @@ def tiny_data(tmp_path_factory):
     return data
 
 
-def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
+def _two_seeded_runs(model, tmp_path, data, epochs) -> list:
+    """`scanrig train MODEL` run twice with the same seed: both .npz outputs' arrays,
+    which must be the same but for their meta."""
     from scanrig.cli import main
-    from scanrig.skin import predict_logits
 
-    data = tiny_data
     runs = []
     for name in ("a.npz", "b.npz"):
-        assert main(["train", "skin", "--data", str(data), "--out", str(tmp_path / name),
-                     "--epochs", "2", "--quiet"]) == 0
-        with np.load(tmp_path / name) as model:
-            runs.append({k: model[k] for k in model.files})
+        assert main(["train", model, "--data", str(data), "--out", str(tmp_path / name),
+                     "--epochs", str(epochs), "--quiet"]) == 0
+        with np.load(tmp_path / name) as saved:
+            runs.append({k: saved[k] for k in saved.files})
     assert all(np.array_equal(runs[0][k], runs[1][k]) for k in runs[0] if k != "meta")
+    return runs
+
+
+def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
+    from scanrig.cli import main
+    from scanrig.runtime import mlp
+
+    data = tiny_data
+    runs = _two_seeded_runs("skin", tmp_path, data, 2)
     meta = json.loads(str(runs[0]["meta"]))
     assert meta["epochs"] == 2 and 0 < meta["history"][-1]["l1"] < 2
     sample = load_sample(sample_path(data, 0))
@@ -235,7 +244,7 @@ def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
                            sample["interior_centers_m"].astype(float), sample["labels"].astype(int),
                            sample["joints"].astype(float) * scale, model=runs[0])
     assert np.allclose(weights.sum(1), 1, atol=1e-5) and ((weights > 0).sum(1) <= 4).all()
-    assert predict_logits(runs[0], np.zeros((1, len(runs[0]["mean"])), np.float32)).shape == (1, 21)
+    assert mlp(runs[0], np.zeros((1, len(runs[0]["mean"])), np.float32)).shape == (1, 21)
     # --predicted: rows from the pipeline's own labels and joints, in its canonical frame
     assert main(["train", "skin", "--data", str(data), "--out", str(tmp_path / "p.npz"),
                  "--epochs", "1", "--quiet", "--predicted"]) == 0
@@ -271,3 +280,18 @@ def test_train_refine_is_seeded_resumable_and_usable(tmp_path, tiny_data):
     assert len(samples) == 1 and samples[0]["probabilities"].shape[1] == 21
     metrics = evaluate_refine(RefineModel(resumed), samples)
     assert 0 <= metrics["pck5"] <= 1 and np.isfinite(metrics["joint_error_cm"])
+
+
+def test_train_frame_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
+    from scanrig.orient import skeleton_frame
+    from scanrig.train import load_frame_samples
+
+    runs = _two_seeded_runs("frame", tmp_path, tiny_data, 3)
+    assert json.loads(str(runs[0]["meta"]))["train"] == 1
+    samples = load_frame_samples(tiny_data, "train", turns=2)
+    assert len(samples) == 2 and not np.allclose(samples[0]["joints"], samples[1]["joints"])
+    for s in samples:  # the true up and facing, in the pipeline's frame, are near its axes
+        assert s["up"] @ [0, 1, 0] > 0.5 and abs(s["up"] @ s["facing"]) < 1e-6
+    model = {k: v for k, v in runs[0].items() if k != "meta"}
+    up, facing = skeleton_frame(samples[0]["joints"], model)
+    assert np.isclose(np.linalg.norm(up), 1) and abs(up @ facing) < 1e-6

@@ -218,7 +218,7 @@ def _synth(args) -> int:
 def _train(args) -> int:
     if _lacks_extra("train", ("torch",)):
         return EXIT_USAGE
-    from .train import train_orient, train_refine, train_segment, train_skin
+    from .train import train_orient, train_refine, train_segment, train_skeleton_frame, train_skin
 
     if not (Path(args.data) / "manifest.json").exists():
         print(f"scanrig: error: {args.data}: not a dataset from scanrig synth (no manifest.json)",
@@ -235,6 +235,9 @@ def _train(args) -> int:
     elif args.model == "refine":
         metrics = train_refine(args.data, args.out, epochs=args.epochs or 40, seed=args.seed, lr=args.lr or 1e-3,
                                init=args.init, progress=not args.quiet)
+    elif args.model == "frame":
+        metrics = train_skeleton_frame(args.data, args.out, epochs=args.epochs or 300, seed=args.seed,
+                                       lr=args.lr or 2e-3, progress=not args.quiet)
     else:
         metrics = train_skin(args.data, args.out, epochs=args.epochs or 40, seed=args.seed,
                              predicted=args.predicted, progress=not args.quiet)
@@ -316,18 +319,19 @@ def build_parser() -> argparse.ArgumentParser:
     synth.set_defaults(run=_synth)
 
     train = sub.add_parser("train", help="train the models on a synthetic dataset")
-    train.add_argument("model", choices=["orient", "segment", "refine", "skin"])
+    train.add_argument("model", choices=["orient", "segment", "refine", "frame", "skin"])
     train.add_argument("--data", required=True, help="a dataset folder from scanrig synth")
     train.add_argument("--out", required=True, help="weights file (a checkpoint beside it resumes)")
     train.add_argument("--epochs-up", type=int, default=150)
     train.add_argument("--epochs-facing", type=int, default=180)
     train.add_argument("--epochs-refine", type=int, default=100, help="orient: up refinement epochs")
     train.add_argument("--epochs-flip", type=int, default=80, help="orient: half-turn check epochs")
-    train.add_argument("--epochs", type=int, help="segment (default 20), refine and skin (default 40): epochs")
+    train.add_argument("--epochs", type=int,
+                       help="segment (default 20), refine and skin (default 40), frame (default 300): epochs")
     train.add_argument("--predicted", action="store_true",
                        help="skin: train on the pipeline's own sphere labels and joints, not the true ones")
     train.add_argument("--lr", type=float, help="peak learning rate, cosine decay (segment, refine: default 1e-3; "
-                       "orient: of the facing stage, default 5e-4)")
+                       "frame: 2e-3; orient: of the facing stage, default 5e-4)")
     train.add_argument("--init", help="orient, segment, refine: start from these weights (fine-tuning)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true")

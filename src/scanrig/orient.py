@@ -18,6 +18,11 @@ behind). A third PointNet, on the cloud in the frame so found, names which of th
 four half turns that frame is off by; it sees the frame's four half-turned copies
 at once and their answers vote.
 
+The skeleton's frame: once the joints are found and refined, a small MLP reads the
+true up and facing from them (`skeleton_frame`). The true up of a posed body is
+where its pelvis points, which its skeleton's shape tells better than the cloud's
+outline; the pipeline turns its frame to that answer last.
+
 Canonical frame: up = +Y, facing = +Z, the character's left = +X, hips at the origin,
 metres. `CanonicalFrame` maps the input frame there and back exactly.
 
@@ -36,6 +41,9 @@ from .geometry import Y, rotation_between, volume_centroid
 from .geometry import unit as _unit
 
 WEIGHTS = Path(__file__).parent / "weights" / "orient.pt"
+SKELETON_WEIGHTS = Path(__file__).parent / "weights" / "skeleton_frame.npz"
+# the skeleton's frame overrules the networks' by at most this angle (degrees)
+MAX_SKELETON_TURN_DEG = 20.0
 # the half-turn check overrules the networks only when this sure (on the 150 test
 # scans run 5 cut facing flips 8 -> 4 at any posterior, 8 -> 3 from 0.8; on 60 realval
 # cases it made one flip, below 0.8; run 6, shipped: 8 -> 2, none on realval)
@@ -403,6 +411,45 @@ def upside_down(cloud, up, model: OrientationModel | None = None) -> np.ndarray:
         for _ in range(2):
             up = model.refine_up(cloud.centers, cloud.radii, up)
     return up
+
+
+# ---------------------------------------------------------------- the skeleton's frame
+
+def skeleton_features(joints) -> np.ndarray:
+    """(63,) float32: the skeleton (21, 3) relative to its hips joint, in units of its
+    RMS spread (scale-free), in the frame it is given in."""
+    from .skeleton import JOINT_INDEX
+
+    centred = joints - joints[JOINT_INDEX["hips"]]
+    size = np.sqrt(((joints - joints.mean(0)) ** 2).sum(1).mean())
+    return (centred / max(size, 1e-9)).ravel().astype(np.float32)
+
+
+@functools.lru_cache(maxsize=1)
+def skeleton_model() -> dict:
+    """The shipped skeleton-frame model's arrays, loaded on first use."""
+    with np.load(SKELETON_WEIGHTS) as data:
+        return {k: data[k] for k in data.files if k != "meta"}
+
+
+def skeleton_frame(joints, model: dict | None = None):
+    """The body's up and facing (each (3,) unit, orthogonal) read from its refined
+    joints (21, 3), in the frame the joints are given in, which must be near the
+    canonical one (within some 20 deg): a small MLP gives the true up and facing in
+    that frame, averaged with its answer for the mirror image.
+
+    See docs/MODEL_CARD.md (skeleton frame) for what it gains."""
+    from .runtime import mlp
+    from .skeleton import MIRROR
+
+    model = model or skeleton_model()
+    flip = np.array([-1.0, 1.0, 1.0])
+    x = np.stack([skeleton_features(joints), skeleton_features((joints * flip)[list(MIRROR)])])
+    out = mlp(model, x).reshape(2, 2, 3)
+    out[1] *= flip
+    up = _unit(_unit(out[0, 0]) + _unit(out[1, 0]))
+    facing = _unit(out[0, 1]) + _unit(out[1, 1])
+    return up, _unit(facing - (facing @ up) * up)
 
 
 _MODEL = None

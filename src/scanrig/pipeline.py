@@ -14,7 +14,9 @@ from .geometry import unit, volume_centroid
 from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
 from .joints import JointOptions, extract_joints
-from .orient import CanonicalFrame, Orientation, estimate_orientation, upside_down
+from .metrics import angle_deg
+from .orient import (MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation, estimate_orientation, skeleton_frame,
+                     upside_down)
 from .refine import refine_joints
 from .segment import segment
 from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, limb_asymmetry, part_labels
@@ -51,6 +53,7 @@ class RigOptions:
     refine_joints: bool = True           # the refinement network's second look at each joint
     turn_round_check: bool = True        # try the frame turned round (needs refine_joints)
     upside_down_check: bool = True       # try the frame upside down when the skeleton is implausible
+    skeleton_frame: bool = True          # last, up and facing from the refined joints (needs refine_joints)
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
@@ -228,6 +231,8 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
             if options.orient and options.upside_down_check and up is None:
                 found = _upside_down_check(cloud, options, clock, found)
             frame, _, confidence, parts, joints = found
+            if options.orient and options.skeleton_frame:
+                frame, joints = _skeleton_frame(frame, joints, given_up=up is not None)
         else:
             frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
         labels = parts.labels
@@ -265,6 +270,7 @@ def load_models() -> None:
     from . import orient, refine, segment as segment_module
 
     orient.shipped_model()
+    orient.skeleton_model()
     segment_module.shipped_model()
     refine.shipped_model()
 
@@ -334,6 +340,19 @@ def _upside_down_check(cloud, options, clock, found):
         if np.mean(other[2]) > np.mean(best[2]):
             best = other
     return best if np.mean(best[2]) > np.mean(confidence) + UPSIDE_DOWN_MIN_GAIN else found
+
+
+def _skeleton_frame(frame, joints, given_up: bool):
+    """The frame turned to the up and facing that the refined joints (canonical) give
+    (orient.skeleton_frame), unless that turns it by more than MAX_SKELETON_TURN_DEG; a
+    given up stands. Returns (frame, the joints in it)."""
+    up, facing = skeleton_frame(joints)
+    if given_up:
+        up = np.array([0.0, 1.0, 0.0])
+    if max(angle_deg(up, [0, 1, 0]), angle_deg(facing, [0, 0, 1])) > MAX_SKELETON_TURN_DEG:
+        return frame, joints
+    turned = CanonicalFrame.from_orientation(frame.rotation.T @ up, frame.rotation.T @ facing, frame.origin)
+    return turned, turned.to_canonical(frame.to_input(joints))
 
 
 def template_joints(canonical, radii):

@@ -162,6 +162,18 @@ def gather(features, index):
 
 # ---------------------------------------------------------------- orientation networks
 
+def mlp(arrays: dict, features: np.ndarray) -> np.ndarray:
+    """A ReLU MLP over standardised features, as saved by train._save_mlp: arrays
+    `mean`, `std` and per layer `w<i>` (in, out) and `b<i>`."""
+    h = (features - arrays["mean"]) / arrays["std"]
+    layers = sorted((k[1:] for k in arrays if k.startswith("w")), key=int)
+    for i, name in enumerate(layers):
+        h = h @ arrays["w" + name] + arrays["b" + name]
+        if i < len(layers) - 1:
+            np.maximum(h, 0.0, out=h)
+    return h
+
+
 class PointNet:
     """`orient.build_models`' UpNet: a shared MLP per point, max pooling, an MLP head."""
 

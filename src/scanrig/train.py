@@ -501,7 +501,7 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
 def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 600, max_scans: int | None = None,
                hidden: int = 128, batch: int = 4096, predicted: bool = False, progress: bool = True) -> dict:
     """Train the skin model (skin.py, step 3) on a synthetic dataset's true weights;
-    write `out` (.npz, numpy arrays, run by skin.predict_logits). The loss is the L1
+    write `out` (.npz, numpy arrays, run by runtime.mlp). The loss is the L1
     between weight vectors (the benchmark's metric) plus the cross-entropy to the true
     weights within the allowed joints: alone, the L1 lets a joint's score sink where
     the softmax gives it no gradient (one run never chose r_ankle). Returns the
@@ -555,16 +555,26 @@ def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 60
         history.append({"epoch": epoch + 1, "loss": total / len(tx), **metrics})
         bar.set_postfix(l1=f"{metrics['l1']:.3f}", precision=f"{metrics['precision']:.3f}",
                         recall=f"{metrics['recall']:.3f}")
-    arrays = {"mean": mean, "std": std}
-    for i, layer in enumerate(m for m in net if isinstance(m, torch.nn.Linear)):
-        arrays[f"w{i}"] = layer.weight.detach().numpy().T.astype(np.float32)
-        arrays[f"b{i}"] = layer.bias.detach().numpy().astype(np.float32)
     meta = {"data": str(data), "train_rows": len(x), "per_scan": per_scan, "seed": seed, "epochs": epochs,
             "predicted": predicted,
             "hidden": hidden, "wall_s": round(time.time() - start, 1), "history": history}
+    _save_mlp(out, net, mean, std, meta)
+    return history[-1]
+
+
+def _save_mlp(out, net, mean, std, meta: dict) -> None:
+    """Write a torch Sequential of Linear and ReLU layers as the .npz that runtime.mlp
+    runs: the feature standardisation, the layers and the run's `meta` (JSON)."""
+    import torch
+
+    from .io import atomic_write
+
+    arrays = {"mean": np.asarray(mean, np.float32), "std": np.asarray(std, np.float32)}
+    for i, layer in enumerate(m for m in net if isinstance(m, torch.nn.Linear)):
+        arrays[f"w{i}"] = layer.weight.detach().numpy().T.astype(np.float32)
+        arrays[f"b{i}"] = layer.bias.detach().numpy().astype(np.float32)
     with atomic_write(Path(out)) as file:
         np.savez(file, meta=np.array(json.dumps(meta)), **arrays)
-    return history[-1]
 
 
 def _skin_metrics(net, weights_of, features, allowed, truth) -> dict:
@@ -715,4 +725,130 @@ def train_refine(data, out, *, epochs: int = 40, seed: int = 0, batch: int = 16,
         bar.set_postfix(loss=f"{np.mean(losses):.3f}", pck=f"{metrics['pck5']:.3f}",
                         before=f"{metrics['pck5_before']:.3f}")
     bar.close()
+    return metrics
+
+
+# ---------------------------------------------------------------- the skeleton's frame
+
+def load_frame_samples(folder, split: str, *, turns: int = 1, seed: int = 0, max_scans: int | None = None,
+                       progress: bool = False) -> list:
+    """Per scan of a split and per turn: its interior cloud through the shipped pipeline
+    (without the skeleton frame), and in the pipeline's canonical frame its refined
+    joints and the true up and facing. Turn 0 is the stored cloud; each further turn
+    turns it by a random rotation first (seeded by `seed`, the scan and the turn), so
+    that the pipeline errs differently."""
+    from tqdm import tqdm
+
+    from .interior import InteriorCloud
+    from .io import Scan, ScanError
+    from .pipeline import RigOptions, rig_cloud
+
+    keys = ("interior_centers_m", "interior_radii_m", "up", "facing")
+    paths = [p for p in sorted((Path(folder) / "samples").glob("*.npz")) if split_of(int(p.stem)) == split]
+    out = []
+    runs = [(turn, path) for turn in range(turns) for path in paths[:max_scans]]
+    for turn, path in tqdm(runs, desc=f"frame inputs ({split})", disable=not progress):
+        s = load_sample(path, keys)
+        rotation = np.eye(3) if turn == 0 else random_rotation(np.random.default_rng([seed, int(path.stem), turn]))
+        centers = s["interior_centers_m"].astype(np.float64) @ rotation.T
+        radii = s["interior_radii_m"].astype(np.float64)
+        try:
+            rig = rig_cloud(Scan(centers, None, units="m"), InteriorCloud(centers, radii),
+                            RigOptions(skin=False, skeleton_frame=False))
+        except ScanError:
+            continue
+        to_canonical = rig.frame.rotation @ rotation
+        out.append({"joints": rig.frame.to_canonical(rig.joints), "up": to_canonical @ s["up"].astype(np.float64),
+                    "facing": to_canonical @ s["facing"].astype(np.float64)})
+    return out
+
+
+def frame_batch(samples, rng, *, tilt_deg: float = 6.0):
+    """(features, target) float32 for the skeleton-frame model: every sample turned by
+    a random rotation of about `tilt_deg` (as the orientation stage errs), half of them
+    mirrored; target: the true up and facing (6,) in the turned frame."""
+    from scipy.spatial.transform import Rotation
+
+    from .orient import skeleton_features
+    from .skeleton import MIRROR
+
+    x, y = [], []
+    for s in samples:
+        axis = rng.normal(size=3)
+        turn = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(rng.normal(0.0, tilt_deg))).as_matrix()
+        joints, up, facing = s["joints"] @ turn.T, turn @ s["up"], turn @ s["facing"]
+        if rng.random() < 0.5:
+            flip = np.array([-1.0, 1.0, 1.0])
+            joints, up, facing = (joints * flip)[list(MIRROR)], up * flip, facing * flip
+        x.append(skeleton_features(joints))
+        y.append(np.concatenate([up, facing]))
+    return np.array(x, np.float32), np.array(y, np.float32)
+
+
+def evaluate_frame(model, samples) -> dict:
+    """Median and 90th-percentile errors (degrees) of up and facing, the pipeline's
+    (the canonical axes) and the skeleton-frame model's (`model`: its arrays)."""
+    from .metrics import angle_deg
+    from .orient import skeleton_frame
+
+    errors = {k: [] for k in ("up_before", "up", "facing_before", "facing")}
+    for s in samples:
+        up, facing = skeleton_frame(s["joints"], model)
+        errors["up_before"].append(angle_deg([0.0, 1.0, 0.0], s["up"]))
+        errors["up"].append(angle_deg(up, s["up"]))
+        errors["facing_before"].append(angle_deg([0.0, 0.0, 1.0], s["facing"]))
+        errors["facing"].append(angle_deg(facing, s["facing"]))
+    return {f"{k}_{q}": float(np.percentile(v, p)) for k, v in errors.items() for q, p in (("median", 50), ("p90", 90))}
+
+
+def train_skeleton_frame(data, out, *, epochs: int = 600, seed: int = 0, hidden: int = 256, lr: float = 2e-3,
+                         turns: int = 1, tilt_deg: float = 8.0, max_scans: int | None = None,
+                         progress: bool = True) -> dict:
+    """Train the skeleton-frame model (orient.skeleton_frame) on a synthetic dataset:
+    the shipped pipeline's refined joints on the train split, the true up and facing
+    as targets (loss: squared distance of the unit vectors); write `out` (.npz).
+    Fresh tilts and mirrors every epoch. Minutes on a CPU, the pipeline's joints
+    most of them; no checkpoint. Returns the validation metrics."""
+    start = time.time()
+    train = load_frame_samples(data, "train", turns=turns, seed=seed, max_scans=max_scans, progress=progress)
+    val = load_frame_samples(data, "val", max_scans=max_scans, progress=progress)
+    if not train or not val:
+        raise ValueError(f"{data} has no train or val samples")
+    meta = {"data": str(data), "train": len(train), "val": len(val), "turns": turns, "seed": seed, "epochs": epochs,
+            "hidden": hidden, "lr": lr}
+    return fit_skeleton_frame(train, val, out, epochs=epochs, seed=seed, hidden=hidden, lr=lr, tilt_deg=tilt_deg,
+                              progress=progress, meta=meta, start=start)
+
+
+def fit_skeleton_frame(train, val, out, *, epochs: int, seed: int, hidden: int, lr: float, progress: bool = False,
+                       tilt_deg: float = 6.0, meta: dict | None = None, start: float | None = None) -> dict:
+    """train_skeleton_frame's fit, on samples from load_frame_samples."""
+    import torch
+    from tqdm import tqdm
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    start = time.time() if start is None else start
+    x0, _ = frame_batch(train, rng, tilt_deg=tilt_deg)
+    mean, std = x0.mean(0), x0.std(0) + 1e-6
+    net = torch.nn.Sequential(torch.nn.Linear(x0.shape[1], hidden), torch.nn.ReLU(),
+                              torch.nn.Linear(hidden, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, 6))
+    optimizer = torch.optim.Adam(net.parameters(), lr=lr)
+    for epoch in tqdm(range(epochs), desc="skeleton frame", disable=not progress):
+        _cosine_lr(optimizer, lr, epoch, epochs)
+        x, y = frame_batch(train, rng, tilt_deg=tilt_deg)
+        x, y = torch.from_numpy((x - mean) / std), torch.from_numpy(y)
+        order = torch.randperm(len(x))
+        for i in range(0, len(order), 64):
+            b = order[i:i + 64]
+            p = net(x[b]).reshape(-1, 2, 3)
+            p = p / p.norm(dim=2, keepdim=True).clamp_min(1e-6)
+            loss = ((p - y[b].reshape(-1, 2, 3)) ** 2).sum((1, 2)).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+    meta = {**(meta or {}), "tilt_deg": tilt_deg, "wall_s": round(time.time() - start, 1)}
+    _save_mlp(out, net, mean, std, meta)
+    with np.load(out) as saved:
+        metrics = evaluate_frame({k: saved[k] for k in saved.files if k != "meta"}, val)
     return metrics
