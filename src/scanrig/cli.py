@@ -236,7 +236,7 @@ def _train(args) -> int:
         metrics = train_refine(args.data, args.out, epochs=args.epochs or 40, seed=args.seed, lr=args.lr or 1e-3,
                                init=args.init, progress=not args.quiet)
     elif args.model == "frame":
-        metrics = train_skeleton_frame(args.data, args.out, epochs=args.epochs or 300, seed=args.seed,
+        metrics = train_skeleton_frame(args.data, args.out, epochs=args.epochs or 600, seed=args.seed,
                                        lr=args.lr or 2e-3, progress=not args.quiet)
     else:
         metrics = train_skin(args.data, args.out, epochs=args.epochs or 40, seed=args.seed,
@@ -327,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--epochs-refine", type=int, default=100, help="orient: up refinement epochs")
     train.add_argument("--epochs-flip", type=int, default=80, help="orient: half-turn check epochs")
     train.add_argument("--epochs", type=int,
-                       help="segment (default 20), refine and skin (default 40), frame (default 300): epochs")
+                       help="segment (default 20), refine and skin (default 40), frame (default 600): epochs")
     train.add_argument("--predicted", action="store_true",
                        help="skin: train on the pipeline's own sphere labels and joints, not the true ones")
     train.add_argument("--lr", type=float, help="peak learning rate, cosine decay (segment, refine: default 1e-3; "

@@ -328,14 +328,14 @@ def _upside_down_check(cloud, options, clock, found):
     A cloud segmented upside down gives a skeleton with one long and one short leg
     that its extractor trusts less. Chosen on the synthetic val split (150 scans x 4
     rotations): 26 of 600 skeletons looked again at, all 4 found upside down among
-    them; the right frame gained 0.15 to 0.23 in confidence, the wrong ones lost."""
+    them; the right frame gained 0.16 to 0.25 in confidence, the wrong ones lost."""
     frame, _, confidence, _, refined = found
     if limb_asymmetry(refined) <= UPSIDE_DOWN_ASYMMETRY and float(np.mean(confidence)) >= UPSIDE_DOWN_CONFIDENCE:
         return found
     up = upside_down(cloud, frame.rotation[1])
     best = found
     for facing in (-frame.rotation[2], frame.rotation[2]):  # about left, about facing
-        turned = CanonicalFrame.from_orientation(up, facing - (facing @ up) * up, frame.origin)
+        turned = CanonicalFrame.from_orientation(up, facing, frame.origin)  # facing made orthogonal there
         other = _segment_and_refine(cloud, turned, options, clock)
         if np.mean(other[2]) > np.mean(best[2]):
             best = other

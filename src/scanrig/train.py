@@ -562,9 +562,10 @@ def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 60
     return history[-1]
 
 
-def _save_mlp(out, net, mean, std, meta: dict) -> None:
+def _save_mlp(out, net, mean, std, meta: dict) -> dict:
     """Write a torch Sequential of Linear and ReLU layers as the .npz that runtime.mlp
-    runs: the feature standardisation, the layers and the run's `meta` (JSON)."""
+    runs: the feature standardisation, the layers and the run's `meta` (JSON).
+    Returns the arrays written, but for meta."""
     import torch
 
     from .io import atomic_write
@@ -575,6 +576,7 @@ def _save_mlp(out, net, mean, std, meta: dict) -> None:
         arrays[f"b{i}"] = layer.bias.detach().numpy().astype(np.float32)
     with atomic_write(Path(out)) as file:
         np.savez(file, meta=np.array(json.dumps(meta)), **arrays)
+    return arrays
 
 
 def _skin_metrics(net, weights_of, features, allowed, truth) -> dict:
@@ -763,7 +765,7 @@ def load_frame_samples(folder, split: str, *, turns: int = 1, seed: int = 0, max
     return out
 
 
-def frame_batch(samples, rng, *, tilt_deg: float = 6.0):
+def frame_batch(samples, rng, *, tilt_deg: float):
     """(features, target) float32 for the skeleton-frame model: every sample turned by
     a random rotation of about `tilt_deg` (as the orientation stage errs), half of them
     mirrored; target: the true up and facing (6,) in the turned frame."""
@@ -820,8 +822,8 @@ def train_skeleton_frame(data, out, *, epochs: int = 600, seed: int = 0, hidden:
                               progress=progress, meta=meta, start=start)
 
 
-def fit_skeleton_frame(train, val, out, *, epochs: int, seed: int, hidden: int, lr: float, progress: bool = False,
-                       tilt_deg: float = 6.0, meta: dict | None = None, start: float | None = None) -> dict:
+def fit_skeleton_frame(train, val, out, *, epochs: int, seed: int, hidden: int, lr: float, tilt_deg: float,
+                       progress: bool = False, meta: dict | None = None, start: float | None = None) -> dict:
     """train_skeleton_frame's fit, on samples from load_frame_samples."""
     import torch
     from tqdm import tqdm
@@ -848,7 +850,4 @@ def fit_skeleton_frame(train, val, out, *, epochs: int, seed: int, hidden: int, 
             loss.backward()
             optimizer.step()
     meta = {**(meta or {}), "tilt_deg": tilt_deg, "wall_s": round(time.time() - start, 1)}
-    _save_mlp(out, net, mean, std, meta)
-    with np.load(out) as saved:
-        metrics = evaluate_frame({k: saved[k] for k in saved.files if k != "meta"}, val)
-    return metrics
+    return evaluate_frame(_save_mlp(out, net, mean, std, meta), val)
