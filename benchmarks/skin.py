@@ -6,11 +6,13 @@ Scans: the test and val splits, each under --rotations uniform SO(3) rotations. 
 true weights (anny's, carried to the damaged scan by nearest skin point) are compared
 on the scan's vertices: mean per-vertex L1 between weight vectors, and precision and
 recall of the influencing joints (weight >= 0.05). Posing: every joint in turn rotated
-45 degrees with its descendants. The part's own reach is how far from its bones its
-vertices lie in the truth (the largest distance of a vertex whose true weights are at
-least half on the part); no vertex farther than that reach + 2 cm from the part's
-bones may move by more than 1 cm (weights leaking onto another limb or across the
-body), and none may be NaN.
+45 degrees with its descendants (linear blend skinning). The part's own reach is how
+far from its bones the true weights move the body: the largest distance from the
+part's bones of a vertex that the true weights move by more than 1 cm. No vertex
+farther than that reach + 2 cm may move by more than 1 cm (weights leaking onto
+another limb or across the body), and none may be NaN. (The reach was first the
+farthest vertex with at least half its true weight on the part; anny's own weights
+failed that test: a blend fades out beyond it.)
 """
 import argparse
 import sys
@@ -48,16 +50,15 @@ def posing_violations(vertices, weights, truth, joints, scale) -> int:
     bad = 0
     _, first, last = bone_segments(joints)
     gap = bone_distances(vertices, joints)[0] * scale
+    turn = Rotation.from_rotvec([0, 0, np.pi / 4]).as_matrix()
     for k in range(1, len(joints)):
         below = subtree(k)
-        turn = Rotation.from_rotvec([0, 0, np.pi / 4]).as_matrix()
-        moved = (vertices - joints[k]) @ turn.T + joints[k]
-        share = weights[:, below].sum(1, keepdims=True)
-        step = np.linalg.norm(share * (moved - vertices), axis=1) * scale
+        chord = np.linalg.norm((vertices - joints[k]) @ turn.T + joints[k] - vertices, axis=1) * scale
+        step = weights[:, below].sum(1) * chord
         part = np.isin(first, below) | np.isin(last, below)  # its bones and the one into it
         near = gap[:, part].min(axis=1)
-        own = truth[:, below].sum(1) >= 0.5
-        reach = near[own].max() if own.any() else 0.0
+        moves = truth[:, below].sum(1) * chord > 0.01
+        reach = near[moves].max() if moves.any() else 0.0
         bad += int(np.sum(~np.isfinite(step) | ((step > 0.01) & (near > reach + 0.02))))
     return bad
 
@@ -70,7 +71,7 @@ def main():
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
     l1, tp, fp, fn, seconds, violations, n, failed = [], 0, 0, 0, [], 0, 0, 0
-    pairs, scans_bad = 0, 0
+    pairs, worst = 0, []
     for path in sorted((Path(args.data) / "samples").glob("*.npz")):
         if split_of(int(path.stem)) not in ("test", "val"):
             continue
@@ -96,14 +97,15 @@ def main():
             bad = posing_violations(rig.scan.vertices, rig.weights, t, rig.joints, rig.scan.scale)
             violations += bad
             pairs += 20 * len(t)
-            scans_bad += bad > 0
+            worst.append((bad, path.stem))
             n += 1
     print(f"{n} scans: mean per-vertex L1 {np.mean(l1):.3f} (median over scans {np.median(l1):.3f}); "
           f"influence precision {100 * tp / (tp + fp):.1f} %, recall {100 * tp / (tp + fn):.1f} %; "
           f"skin stage median {np.median(seconds) * 1000:.0f} ms; posing: {violations} vertices moved "
           f"beyond their part's reach ({100 * violations / max(pairs, 1):.3f} % of vertex-joint turns; "
-          f"{scans_bad} of {n} scans have any); "
+          f"{sum(b > 0 for b, _ in worst)} of {n} scans have any); "
           f"{failed} scans not rigged")
+    print("most violations:", ", ".join(f"{stem} {b}" for b, stem in sorted(worst, reverse=True)[:8]))
 
 
 if __name__ == "__main__":

@@ -42,8 +42,13 @@ from .geometry import unit as _unit
 
 WEIGHTS = Path(__file__).parent / "weights" / "orient.pt"
 SKELETON_WEIGHTS = Path(__file__).parent / "weights" / "skeleton_frame.npz"
-# the skeleton's frame overrules the networks' by at most this angle (degrees)
-MAX_SKELETON_TURN_DEG = 20.0
+# the skeleton's frame overrules the networks' up by at most this tilt (degrees), and
+# their facing by at most this turn: a body twisted at the waist (a running stride)
+# leaves the networks' facing 20 to 27 deg off, and the skeleton frame, trained on
+# their errors, right within 2 to 5 (val, 150 scans x 4 rotations: facing within 20
+# deg 96.5 -> 98.3 % with a turn of 45 rather than 20; 30 gave the same)
+MAX_SKELETON_TILT_DEG = 20.0
+MAX_SKELETON_TURN_DEG = 45.0
 # the half-turn check overrules the networks only when this sure (on the 150 test
 # scans run 5 cut facing flips 8 -> 4 at any posterior, 8 -> 3 from 0.8; on 60 realval
 # cases it made one flip, below 0.8; run 6, shipped: 8 -> 2, none on realval)
@@ -435,7 +440,7 @@ def skeleton_model() -> dict:
 def skeleton_frame(joints, model: dict | None = None):
     """The body's up and facing (each (3,) unit, orthogonal) read from its refined
     joints (21, 3), in the frame the joints are given in, which must be near the
-    canonical one (within some 20 deg): a small MLP gives the true up and facing in
+    canonical one (up within some 20 deg): a small MLP gives the true up and facing in
     that frame, averaged with its answer for the mirror image.
 
     See docs/MODEL_CARD.md (skeleton frame) for what it gains."""

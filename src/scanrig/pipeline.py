@@ -15,8 +15,8 @@ from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
 from .joints import JointOptions, extract_joints
 from .metrics import angle_deg
-from .orient import (MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation, estimate_orientation, skeleton_frame,
-                     upside_down)
+from .orient import (MAX_SKELETON_TILT_DEG, MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation,
+                     estimate_orientation, skeleton_frame, upside_down)
 from .refine import refine_joints
 from .segment import segment
 from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, limb_asymmetry, part_labels
@@ -344,12 +344,14 @@ def _upside_down_check(cloud, options, clock, found):
 
 def _skeleton_frame(frame, joints, given_up: bool):
     """The frame turned to the up and facing that the refined joints (canonical) give
-    (orient.skeleton_frame), unless that turns it by more than MAX_SKELETON_TURN_DEG; a
-    given up stands. Returns (frame, the joints in it)."""
+    (orient.skeleton_frame), unless that tilts it by more than MAX_SKELETON_TILT_DEG or
+    turns its facing by more than MAX_SKELETON_TURN_DEG; a given up stands. Returns
+    (frame, the joints in it)."""
     up, facing = skeleton_frame(joints)
     if given_up:
         up = np.array([0.0, 1.0, 0.0])
-    if max(angle_deg(up, [0, 1, 0]), angle_deg(facing, [0, 0, 1])) > MAX_SKELETON_TURN_DEG:
+    tilt, turn = angle_deg(up, [0, 1, 0]), angle_deg(facing, [0, 0, 1])
+    if tilt > MAX_SKELETON_TILT_DEG or turn > MAX_SKELETON_TURN_DEG:
         return frame, joints
     turned = CanonicalFrame.from_orientation(frame.rotation.T @ up, frame.rotation.T @ facing, frame.origin)
     return turned, turned.to_canonical(frame.to_input(joints))
