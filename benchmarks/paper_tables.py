@@ -73,6 +73,9 @@ def main():
                                     out.parent / f"results_{name}_worst.png"))
         text += [f"## {name}: {ours['n']} scans ({repeats} rotations each), {seconds / 60:.1f} min", "",
                  headline_table(summaries), "",
+                 f"scanrig's facing is within 15 / 20 deg of the truth on {ours['facing_within_15_pct']:.1f} / "
+                 f"{ours['facing_within_20_pct']:.1f} % of the scans; its up error's 99th percentile is "
+                 f"{ours['up_p99_deg']:.1f} deg.", "",
                  "### Table IV: per joint", "", per_joint_table(ours), "",
                  "### Table V: runtime per stage (seconds, this machine)", "", stage_table(records["scanrig"]),
                  "", *[f"![{i}]({i})" for i in images], ""]
