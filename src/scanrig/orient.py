@@ -44,8 +44,8 @@ WEIGHTS = Path(__file__).parent / "weights" / "orient.pt"
 SKELETON_WEIGHTS = Path(__file__).parent / "weights" / "skeleton_frame.npz"
 # the skeleton's frame overrules the networks' up by at most this tilt (degrees), and
 # their facing by at most this turn: a body twisted at the waist (a running stride)
-# leaves the networks' facing 20 to 27 deg off, and the skeleton frame, trained on
-# their errors, right within 2 to 5 (val, 150 scans x 4 rotations: facing within 20
+# leaves the networks' facing 21 to 25 deg off, and the skeleton frame, trained on
+# their errors, right within 1.4 to 5.4 (val, 150 scans x 4 rotations: facing within 20
 # deg 96.5 -> 98.3 % with a turn of 45 rather than 20; 30 gave the same)
 MAX_SKELETON_TILT_DEG = 20.0
 MAX_SKELETON_TURN_DEG = 45.0
