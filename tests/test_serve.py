@@ -166,3 +166,18 @@ def test_serve_command_refuses_a_busy_port(tmp_path, capsys, viewer_assets):
         port = busy.getsockname()[1]
         assert main(["serve", "--port", str(port), "--jobs", str(tmp_path)]) == 2
     assert f"cannot listen on 127.0.0.1:{port} (address already in use)" in capsys.readouterr().err
+
+
+def test_a_stopped_server_leaves_no_worker_behind(tmp_path):
+    """Stopping the jobs ends every worker process, one still busy included (its job
+    would be queued again at the next start)."""
+    from scanrig.serve import Jobs
+
+    jobs = Jobs(tmp_path / "jobs")
+    jobs.start()
+    jobs.edit_pool.submit(time.sleep, 60)
+    processes = [p for pool in (jobs.rig_pool, jobs.edit_pool) for p in pool._processes.values()]
+    start = time.monotonic()
+    jobs.stop(grace_s=1.0)
+    assert len(processes) == 2 and not any(p.is_alive() for p in processes)
+    assert time.monotonic() - start < 30

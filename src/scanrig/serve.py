@@ -215,10 +215,21 @@ class Jobs:
         return ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_worker_init)
 
-    def stop(self):
-        for pool in (self.rig_pool, self.edit_pool):
-            if pool is not None:
-                pool.shutdown(wait=False, cancel_futures=True)
+    def stop(self, grace_s: float = 5.0):
+        """Cancel what is queued, give a running job `grace_s` to end, then end the
+        workers: none outlives the server (a job cut short is queued again at the next
+        start). Without the wait, a stopped server left its workers behind."""
+        pools = [pool for pool in (self.rig_pool, self.edit_pool) if pool is not None]
+        # the pools' processes (Python 3.14 has terminate_workers(); 3.11 has no public handle)
+        processes = [process for pool in pools for process in list((pool._processes or {}).values())]
+        for pool in pools:
+            pool.shutdown(wait=False, cancel_futures=True)
+        deadline = time.monotonic() + grace_s
+        for process in processes:
+            process.join(max(0.0, deadline - time.monotonic()))
+            if process.is_alive():
+                process.terminate()
+                process.join(5.0)
 
     def path(self, job_id: str) -> Path:
         """The job's folder; KeyError for an id that is malformed or unknown."""
