@@ -230,6 +230,9 @@ class Jobs:
             if process.is_alive():
                 process.terminate()
                 process.join(5.0)
+            if process.is_alive():  # SIGTERM can land while a spawned worker still starts up
+                process.kill()
+                process.join(5.0)
 
     def path(self, job_id: str) -> Path:
         """The job's folder; KeyError for an id that is malformed or unknown."""
