@@ -10,7 +10,7 @@ pytest.importorskip("anny")
 
 from scanrig.skeleton import JOINT_INDEX, N_JOINTS, PARENTS, part_labels  # noqa: E402
 from scanrig.synth import damage  # noqa: E402
-from scanrig.skin import skin_weights  # noqa: E402
+from scanrig.skin import plausible_labels, skin_weights  # noqa: E402
 from scanrig.synth.body import rest_body, rig_joints, sample_phenotype  # noqa: E402
 from scanrig.synth.dataset import DatasetError, load_sample, sample_path, synthesize  # noqa: E402
 from scanrig.synth.pose import NAMED_POSES, Pose, _directions, _flatten, limbs_collide, pose_body  # noqa: E402
@@ -168,11 +168,30 @@ def test_shipped_skin_model_matches_true_weights(sample):
     scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
     truth = dense_weights(sample)
     weights = skin_weights(sample["vertices"].astype(float) * scale, sample["faces"],
-                           sample["interior_centers_m"].astype(float), sample["labels"].astype(int),
+                           sample["interior_centers_m"].astype(float), sample["interior_radii_m"].astype(float),
+                           sample["labels"].astype(int),
                            sample["joints"].astype(float) * scale)
     body = sample["is_body"]
     l1 = np.abs(weights - truth).sum(axis=1)[body].mean()
     assert l1 < 0.35, l1
+
+
+def test_trunk_spheres_labelled_as_a_forearm_are_given_back_to_the_trunk(sample):
+    """The segmentation's typical contact error: the belly under a forearm held across
+    it labelled as the forearm. The skin's labels give those spheres back to the trunk
+    and leave the forearm's own spheres alone."""
+    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
+    centers, radii = sample["interior_centers_m"].astype(float), sample["interior_radii_m"].astype(float)
+    labels, joints = sample["labels"].astype(int), sample["joints"].astype(float) * scale
+    j = JOINT_INDEX
+    forearm = labels == j["l_elbow"]
+    trunk = np.flatnonzero(np.isin(labels, [j["spine"], j["chest"]]))
+    belly = trunk[np.argsort(np.linalg.norm(centers[trunk] - centers[trunk].mean(0), axis=1))[:15]]
+    wrong = labels.copy()
+    wrong[belly] = j["l_elbow"]
+    fixed = plausible_labels(centers, radii, wrong, joints)
+    assert np.isin(fixed[belly], [j["hips"], j["spine"], j["chest"]]).all(), fixed[belly]
+    assert np.mean(fixed[forearm] == j["l_elbow"]) > 0.9
 
 
 # ---------------------------------------------------------------- datasets
@@ -241,7 +260,8 @@ def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
     sample = load_sample(sample_path(data, 0))
     scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[sample["units"]]
     weights = skin_weights(sample["vertices"].astype(float) * scale, sample["faces"],
-                           sample["interior_centers_m"].astype(float), sample["labels"].astype(int),
+                           sample["interior_centers_m"].astype(float), sample["interior_radii_m"].astype(float),
+                           sample["labels"].astype(int),
                            sample["joints"].astype(float) * scale, model=runs[0])
     assert np.allclose(weights.sum(1), 1, atol=1e-5) and ((weights > 0).sum(1) <= 4).all()
     assert mlp(runs[0], np.zeros((1, len(runs[0]["mean"])), np.float32)).shape == (1, 21)

@@ -74,6 +74,7 @@ class Rig:
     original_weights: np.ndarray | None = None  # of scan.original's vertices, when kept
     source: str = "<array>"
     centers: np.ndarray | None = None   # (n, 3) the interior spheres, canonical metres
+    radii: np.ndarray | None = None     # (n,) their radii, metres
     labels: np.ndarray | None = None    # (n,) their body parts (the skin follows them)
     names: tuple = JOINT_NAMES
     parents: tuple = PARENTS
@@ -96,8 +97,8 @@ class Rig:
                 raise ValueError(f"joint {name!r}: the position must be 3 finite numbers")
             joints[JOINT_INDEX[name]] = position
             confidence[JOINT_INDEX[name]] = 1.0
-        weights, original_weights = skin_scan(self.scan, self.frame, self.centers, self.labels,
-                                              self.frame.to_canonical(joints))
+        weights, original_weights = skin_scan(self.scan, self.frame, self.centers, self.radii,
+                                              self.labels, self.frame.to_canonical(joints))
         return dataclasses.replace(self, joints=joints, confidence=confidence, weights=weights,
                                    original_weights=original_weights)
 
@@ -243,24 +244,24 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
     centers = frame.to_canonical(cloud.centers)
     weights = original_weights = None
     if options.skin:
-        weights, original_weights = skin_scan(scan, input_frame, centers, labels, joints)
+        weights, original_weights = skin_scan(scan, input_frame, centers, cloud.radii, labels, joints)
         clock.lap("skin")
     return Rig(joints=input_frame.to_input(joints), confidence=confidence, up=frame.rotation[1],
                facing=frame.rotation[2], units=scan.units, scan=scan, frame=input_frame,
                timings=clock.timings, weights=weights, original_weights=original_weights,
-               source=scan.source, centers=centers, labels=labels)
+               source=scan.source, centers=centers, radii=cloud.radii, labels=labels)
 
 
-def skin_scan(scan: Scan, frame: CanonicalFrame, centers, labels, joints):
+def skin_scan(scan: Scan, frame: CanonicalFrame, centers, radii, labels, joints):
     """Skin weights of the cleaned scan's vertices and of the mesh as given (None
     unless kept for its UVs or colours). frame: input units <-> canonical; centers,
-    joints: canonical metres."""
-    weights = skin_weights(frame.to_canonical(scan.vertices), scan.faces, centers, labels, joints)
+    radii, joints: canonical metres."""
+    weights = skin_weights(frame.to_canonical(scan.vertices), scan.faces, centers, radii, labels, joints)
     original_weights = None
     if scan.original is not None:
         original = scan.original
         original_weights = skin_weights(frame.to_canonical(np.asarray(original.vertices)),
-                                        np.asarray(original.faces), centers, labels, joints)
+                                        np.asarray(original.faces), centers, radii, labels, joints)
     return weights, original_weights
 
 

@@ -1,6 +1,11 @@
 """Skinning weights: per vertex, over the 21 joints (joint k moves the bone that starts
 at it: the upper arm follows l_shoulder, the thigh l_hip).
 
+0. A sphere labelled as a limb, the neck or the head that is far bigger or farther
+   from that part's bones than the part's other spheres takes the label of its
+   nearest plausible neighbours: the segmentation gives a belly under a forearm held
+   across it to the forearm, or a shoulder to the head, and a whole patch of skin
+   would follow the wrong bone.
 1. Each interior sphere gets a deformer: of the bones next to its body part (the
    segmentation's label k: the bones into and out of joint k), the nearest; the
    sphere follows that bone's start joint. The labels keep an arm resting on the
@@ -32,6 +37,14 @@ MAX_INFLUENCES = 4
 NEAREST_SPHERES = 8
 SMOOTHING_ROUNDS = 2
 WEIGHTS = Path(__file__).parent / "weights" / "skin.npz"
+# step 0: a sphere is out of its part when its distance to the part's bones plus its
+# radius exceeds the part's median of that by this factor and margin (metres); the
+# trunk's labels (hips, spine, chest) are kept. Chosen on 60 benchmark scans (stop
+# 10): posing violations 4,986 -> 705, L1 0.198 -> 0.189.
+PART_SIZE_FACTOR = 1.2
+PART_SIZE_MARGIN_M = 0.01
+TRUNK_LABELS = 3
+RELABEL_NEIGHBOURS = 5
 
 
 def _neighbourhood() -> np.ndarray:
@@ -61,6 +74,27 @@ def _along_bones(points, joints):
     return gap / max(scale, 1e-9), t
 
 
+def plausible_labels(centers, radii, labels, joints) -> np.ndarray:
+    """(n,) int: the spheres' labels with those out of their part relabelled (step 0)."""
+    _, first, last = bone_segments(joints)
+    gap = bone_distances(centers, joints)[0]
+    adjacent = (first[None] == labels[:, None]) | (last[None] == labels[:, None])
+    size = np.where(adjacent, gap, np.inf).min(axis=1) + radii
+    out = np.zeros(len(labels), bool)
+    for part in np.unique(labels[labels >= TRUNK_LABELS]):
+        mine = labels == part
+        out |= mine & (size > PART_SIZE_FACTOR * np.median(size[mine]) + PART_SIZE_MARGIN_M)
+    if not out.any() or out.all():
+        return labels
+    kept = np.flatnonzero(~out)
+    k = min(RELABEL_NEIGHBOURS, len(kept))
+    _, index = cKDTree(centers[kept]).query(centers[out], k=k)
+    votes = labels[kept][index.reshape(-1, k)]
+    fixed = labels.copy()
+    fixed[out] = [np.bincount(row).argmax() for row in votes]
+    return fixed
+
+
 def sphere_deformers(centers, labels, joints) -> np.ndarray:
     """(n,) int: the joint whose bone each sphere follows (see the module's step 1)."""
     _, first, last = bone_segments(joints)
@@ -73,9 +107,10 @@ def sphere_deformers(centers, labels, joints) -> np.ndarray:
     return first[np.where(adjacent, gap, np.inf).argmin(axis=1)]
 
 
-def vertex_features(vertices, centers, labels, joints):
+def vertex_features(vertices, centers, radii, labels, joints):
     """The skin model's input per vertex, (v, f) float32, and the joints each vertex
-    may follow, (v, 21) bool (step 2)."""
+    may follow, (v, 21) bool (steps 0 to 2)."""
+    labels = plausible_labels(centers, radii, labels, joints)
     deformer = sphere_deformers(centers, labels, joints)
     k = min(NEAREST_SPHERES, len(centers))
     distance, index = cKDTree(centers).query(vertices, k=k, workers=-1)
@@ -104,13 +139,13 @@ def masked_softmax(logits, allowed) -> np.ndarray:
     return weights / weights.sum(axis=1, keepdims=True)
 
 
-def skin_weights(vertices, faces, centers, labels, joints, model: dict | None = None) -> np.ndarray:
+def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | None = None) -> np.ndarray:
     """(v, 21) float32 weights: non-negative, rows summing to 1, at most 4 non-zero.
 
-    vertices (v, 3), centers (n, 3), joints (21, 3): one frame and unit (metres);
-    faces (f, 3) or None (point cloud); labels (n,) the spheres' body parts.
+    vertices (v, 3), centers (n, 3), radii (n,), joints (21, 3): one frame and unit
+    (metres); faces (f, 3) or None (point cloud); labels (n,) the spheres' body parts.
     """
-    features, allowed = vertex_features(vertices, centers, labels, joints)
+    features, allowed = vertex_features(vertices, centers, radii, labels, joints)
     weights = masked_softmax(mlp(model or shipped_model(), features), allowed)
     if faces is not None and len(faces):
         average = _edge_average(len(vertices), faces)

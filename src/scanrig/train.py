@@ -468,8 +468,8 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
     from .synth.sample import dense_weights
     from .units import UNIT_SCALE
 
-    keys = ("vertices", "is_body", "units", "joints", "interior_centers_m", "labels", "skin_index", "skin_weight",
-            *(("interior_radii_m",) if predicted else ()))
+    keys = ("vertices", "is_body", "units", "joints", "interior_centers_m", "interior_radii_m", "labels",
+            "skin_index", "skin_weight")
     paths = [p for p in sorted((Path(folder) / "samples").glob("*.npz")) if split_of(int(p.stem)) == split]
     features, allowed, truth = [], [], []
     for path in tqdm(paths[:max_scans], desc=f"skin rows ({split})", disable=not progress):
@@ -479,9 +479,10 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
         pick = rng.choice(body, min(per_scan, len(body)), replace=False)
         vertices = s["vertices"][pick].astype(np.float64) * scale
         centers, labels = s["interior_centers_m"].astype(np.float64), s["labels"].astype(np.int64)
+        radii = s["interior_radii_m"].astype(np.float64)
         if predicted:
             scan = Scan(vertices, None, units="m")  # (only its units are read: no skinning)
-            cloud = InteriorCloud(centers, s["interior_radii_m"].astype(np.float64))
+            cloud = InteriorCloud(centers, radii)
             try:
                 rig = rig_cloud(scan, cloud, RigOptions(skin=False))
             except ScanError:
@@ -491,7 +492,7 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
         else:
             joints = s["joints"].astype(np.float64) * scale
             joints = joints + rng.normal(0, joint_noise_m, joints.shape)
-        f, a = vertex_features(vertices, centers, labels, joints)
+        f, a = vertex_features(vertices, centers, radii, labels, joints)
         features.append(f)
         allowed.append(a)
         truth.append(dense_weights({k: s[k][pick] for k in ("skin_index", "skin_weight")}))
