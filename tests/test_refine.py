@@ -109,3 +109,29 @@ def test_the_upside_down_check_turns_the_body_back_up(body, monkeypatch, facing)
     if facing > 0:
         right = scanrig.rig(body, skin=False, refine_facing=False, skeleton_frame=False, turn_round_check=False)
         assert angle_deg(right.up, [0, 1, 0]) < 1 and limb_asymmetry(right.joints) < pipeline.UPSIDE_DOWN_ASYMMETRY
+
+
+def test_the_lopsided_check_tilts_a_frame_that_is_off_back(body, monkeypatch):
+    """The orientation stage answers an up 30 degrees off about the facing axis: the
+    cloud segmented there gives a lopsided skeleton, and the check takes the frame
+    tilted 20 degrees back, where the limbs match again. With the up given it may
+    only turn about it, so the tilt stays."""
+    import scanrig
+    from scanrig import pipeline
+    from scanrig.metrics import angle_deg
+    from scanrig.orient import Orientation
+    from scanrig.skeleton import limb_asymmetry
+
+    off = np.radians(30)
+    wrong_up = np.array([np.sin(off), np.cos(off), 0.0])
+    monkeypatch.setattr(pipeline, "estimate_orientation", lambda cloud, up=None: Orientation(
+        wrong_up, np.array([0.0, 0, 1])))
+    options = dict(skin=False, refine_facing=False, skeleton_frame=False, turn_round_check=False,
+                   upside_down_check=False)
+    unchecked = scanrig.rig(body, lopsided_check=False, **options)
+    assert limb_asymmetry(unchecked.joints) > pipeline.LOPSIDED_ASYMMETRY
+    checked = scanrig.rig(body, **options)
+    assert angle_deg(checked.up, [0, 1, 0]) < 12 and angle_deg(checked.facing, [0, 0, 1]) < 5
+    assert limb_asymmetry(checked.joints) < pipeline.SYMMETRIC
+    given = scanrig.rig(body, up=wrong_up, **options)
+    assert angle_deg(given.up, wrong_up) < 1e-6

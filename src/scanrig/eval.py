@@ -155,6 +155,7 @@ def variants(ablations: bool) -> dict:
             "no joint refinement": RigOptions(refine_joints=False, skin=False),
             "no turn-round check": RigOptions(turn_round_check=False, skin=False),
             "no upside-down check": RigOptions(upside_down_check=False, skin=False),
+            "no lopsided check": RigOptions(lopsided_check=False, skin=False),
             "no skeleton frame": RigOptions(skeleton_frame=False, skin=False),
             "no orientation": RigOptions(orient=False, skin=False),
             "template baseline": RigOptions(method="template", skin=False),

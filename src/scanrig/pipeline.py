@@ -35,6 +35,13 @@ TURN_MIN_GAIN = 0.01
 UPSIDE_DOWN_ASYMMETRY = 0.2
 UPSIDE_DOWN_CONFIDENCE = 0.7
 UPSIDE_DOWN_MIN_GAIN = 0.05
+# the lopsided check (see _lopsided_check) looks again at skeletons this lopsided, in
+# the frame tilted by LOPSIDED_TILT_DEG four ways and turned by LOPSIDED_TURN_DEG both
+# ways, and takes the most symmetric when it is under SYMMETRIC and no less confident
+LOPSIDED_ASYMMETRY = 0.3
+LOPSIDED_TILT_DEG = 20.0
+LOPSIDED_TURN_DEG = 45.0
+SYMMETRIC = 0.15
 # a joint below this confidence is reported (and drawn) as a guess
 LOW_CONFIDENCE = 0.3
 # the spheres' volume over their convex hull's: up to 0.36 for synthetic bodies and
@@ -53,6 +60,7 @@ class RigOptions:
     refine_joints: bool = True           # the refinement network's second look at each joint
     turn_round_check: bool = True        # try the frame turned round (needs refine_joints)
     upside_down_check: bool = True       # try the frame upside down when the skeleton is implausible
+    lopsided_check: bool = True          # try frames tilted and turned when the skeleton is lopsided
     skeleton_frame: bool = True          # last, up and facing from the refined joints (needs refine_joints)
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
@@ -231,6 +239,8 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
                 found = _turn_round_check(cloud, options, clock, found)
             if options.orient and options.upside_down_check and up is None:
                 found = _upside_down_check(cloud, options, clock, found)
+            if options.orient and options.lopsided_check:
+                found = _lopsided_check(cloud, options, clock, found, given_up=up is not None)
             frame, _, confidence, parts, joints = found
             if options.orient and options.skeleton_frame:
                 frame, joints = _skeleton_frame(frame, joints, given_up=up is not None)
@@ -341,6 +351,42 @@ def _upside_down_check(cloud, options, clock, found):
         if np.mean(other[2]) > np.mean(best[2]):
             best = other
     return best if np.mean(best[2]) > np.mean(confidence) + UPSIDE_DOWN_MIN_GAIN else found
+
+
+def _lopsided_check(cloud, options, clock, found, given_up: bool):
+    """A frame some way off: when the refined skeleton is lopsided (limb asymmetry
+    above LOPSIDED_ASYMMETRY), segment the cloud in the frame tilted by
+    LOPSIDED_TILT_DEG about left and about facing, both ways (not when the up is
+    given), and turned by LOPSIDED_TURN_DEG about up, both ways; take the most
+    symmetric of them when its asymmetry is under SYMMETRIC and its joints are no less
+    confident.
+
+    A body segmented 20 to 45 degrees off its frame (a prop or a crouch misleads the
+    orientation networks) gives limbs of unequal lengths; in the right frame they
+    match again. Chosen on the synthetic val split (150 scans x 4 rotations): 12 of
+    600 skeletons looked at; 4 found a frame under SYMMETRIC, all of them right (up
+    and facing errors from 7-16 and 16-61 degrees to 1-3 and 1-3), and none of the
+    wrong frames was under it."""
+    frame, _, confidence, _, refined = found
+    if limb_asymmetry(refined) <= LOPSIDED_ASYMMETRY:
+        return found
+    left, up, facing = frame.rotation
+    frames = []
+    for sign in (-1.0, 1.0):
+        turn = np.radians(sign * LOPSIDED_TURN_DEG)
+        frames.append((up, np.cos(turn) * facing + np.sin(turn) * left))
+        if not given_up:
+            tilt = np.radians(sign * LOPSIDED_TILT_DEG)
+            frames.append((np.cos(tilt) * up + np.sin(tilt) * facing, np.cos(tilt) * facing - np.sin(tilt) * up))
+            frames.append((np.cos(tilt) * up + np.sin(tilt) * left, facing))
+    best, best_asymmetry = found, SYMMETRIC
+    for other_up, other_facing in frames:
+        other = _segment_and_refine(cloud, CanonicalFrame.from_orientation(other_up, other_facing, frame.origin),
+                                    dataclasses.replace(options, refine_facing=False), clock)
+        asymmetry = limb_asymmetry(other[4])
+        if asymmetry < best_asymmetry and np.mean(other[2]) >= np.mean(confidence):
+            best, best_asymmetry = other, asymmetry
+    return best
 
 
 def _skeleton_frame(frame, joints, given_up: bool):
