@@ -180,6 +180,23 @@ def test_cleaning_drops_debris_and_floor_keeps_body(body):
     assert np.allclose(np.ptp(scan.vertices, axis=0), body.extents)
 
 
+def test_cleaning_drops_a_pole_beside_the_body_but_not_a_limb_shaped_piece(body):
+    """A scanner's pole (a straight rod, big enough to pass for part of the body) is
+    dropped; a piece of the same size that tapers, as a limb cut off would, is kept."""
+    def beside(piece):
+        piece.apply_translation([0.6, 0.7, 0.0])
+        return piece
+
+    pole = beside(trimesh.creation.cylinder(radius=0.04, height=1.2, sections=16))
+    assert pole.area > 0.1 * body.area  # not dropped as debris
+    scan = load_scan(trimesh.util.concatenate([body, pole]))
+    assert len(scan.faces) == len(body.faces)
+    assert np.allclose(np.ptp(scan.vertices, axis=0), body.extents)
+    limb = beside(trimesh.creation.revolve([[0, 0], [0.07, 0], [0.03, 1.0], [0, 1.0]], sections=16))  # 7 -> 3 cm
+    assert limb.area > 0.1 * body.area
+    assert len(load_scan(trimesh.util.concatenate([body, limb])).faces) == len(body.faces) + len(limb.faces)
+
+
 def test_cleaning_keeps_a_hand_cut_off_by_a_hole(body):
     # a 2 cm band of missing faces across the left forearm leaves the hand on its own
     x = body.triangles_center[:, 0]

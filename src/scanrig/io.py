@@ -366,6 +366,7 @@ def _body_pieces(points, weight, label, count):
     # (a 3 cm slab of 80 cm is 4 %; a limb or torso is 30 % and more)
     flat = spread[:, 0] < 0.08 * np.maximum(spread[:, 1], 1e-300)
     solid = np.where(flat, 0.0, total)
+    solid[_straight_rods(centred, weight, label, cov, spread, solid)] = 0.0
     if solid.max() <= 0:
         largest = total >= total.max()  # all flat: keep the largest, the shape check decides
         return largest, largest
@@ -383,6 +384,25 @@ def _body_pieces(points, weight, label, count):
     gap, _ = tree.query(points[in_small], distance_upper_bound=0.02 * extent)
     touching = np.bincount(label[in_small], np.isfinite(gap), minlength=count) > 0
     return big | touching, big
+
+
+def _straight_rods(centred, weight, label, cov, spread, solid):
+    """(count,) bool: the big pieces (see _body_pieces) other than the largest that
+    are straight rods: five times longer than wide, their points all at one distance
+    from their long axis (spread under 15 % of the mean). A scanner's pole beside the
+    body; kept, the segmentation takes it for a limb and the skeleton goes wrong (all
+    4 of the synthetic val scans with such a pole). A limb cut off by a hole tapers
+    and bends. The small rods of an avatar's gear are left to the touching rule."""
+    rod = np.zeros(len(solid), bool)
+    big = (solid >= 0.1 * solid.max()) & (solid < solid.max())
+    for piece in np.flatnonzero(big & (spread[:, 1] < 0.2 * spread[:, 2])):
+        mine = label == piece
+        axis = np.linalg.eigh(cov[piece])[1][:, 2]
+        points, w = centred[mine], weight[mine]
+        radial = np.linalg.norm(points - np.outer(points @ axis, axis), axis=1)
+        mean = np.average(radial, weights=w)
+        rod[piece] = np.sqrt(np.average((radial - mean) ** 2, weights=w)) < 0.15 * mean
+    return rod
 
 
 def _clean_points(vertices, normals):
