@@ -46,9 +46,12 @@ SKELETON_WEIGHTS = Path(__file__).parent / "weights" / "skeleton_frame.npz"
 # their facing by at most this turn: a body twisted at the waist (a running stride)
 # leaves the networks' facing 21 to 25 deg off, and the skeleton frame, trained on
 # their errors, right within 1.4 to 5.4 (val, 150 scans x 4 rotations: facing within 20
-# deg 96.5 -> 98.3 % with a turn of 45 rather than 20; 30 gave the same)
+# deg 96.5 -> 98.3 % with a turn of 45 rather than 20; 30 gave the same). 60 since stop
+# 10: a realval child avatar left 47 deg off (its pole dropped), one val scan 49 deg
+# off put right, nothing else on val or realval changed; 90 changed only scans wrong
+# either way
 MAX_SKELETON_TILT_DEG = 20.0
-MAX_SKELETON_TURN_DEG = 45.0
+MAX_SKELETON_TURN_DEG = 60.0
 # the half-turn check overrules the networks only when this sure (on the 150 test
 # scans run 5 cut facing flips 8 -> 4 at any posterior, 8 -> 3 from 0.8; on 60 realval
 # cases it made one flip, below 0.8; run 6, shipped: 8 -> 2, none on realval)
