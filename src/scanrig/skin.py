@@ -31,7 +31,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from .runtime import mlp
-from .skeleton import N_JOINTS, PARENTS, bone_distances, bone_segments
+from .skeleton import JOINT_INDEX, N_JOINTS, PARENTS, bone_distances, bone_segments
 
 MAX_INFLUENCES = 4
 NEAREST_SPHERES = 8
@@ -43,7 +43,7 @@ WEIGHTS = Path(__file__).parent / "weights" / "skin.npz"
 # 10): posing violations 4,986 -> 705, L1 0.198 -> 0.189.
 PART_SIZE_FACTOR = 1.2
 PART_SIZE_MARGIN_M = 0.01
-TRUNK_LABELS = 3
+TRUNK = [JOINT_INDEX[name] for name in ("hips", "spine", "chest")]
 RELABEL_NEIGHBOURS = 5
 
 
@@ -81,7 +81,7 @@ def plausible_labels(centers, radii, labels, joints) -> np.ndarray:
     adjacent = (first[None] == labels[:, None]) | (last[None] == labels[:, None])
     size = np.where(adjacent, gap, np.inf).min(axis=1) + radii
     out = np.zeros(len(labels), bool)
-    for part in np.unique(labels[labels >= TRUNK_LABELS]):
+    for part in np.setdiff1d(labels, TRUNK):
         mine = labels == part
         out |= mine & (size > PART_SIZE_FACTOR * np.median(size[mine]) + PART_SIZE_MARGIN_M)
     if not out.any() or out.all():
