@@ -38,6 +38,17 @@ def test_rig_json_schema(tmp_path, capsys):
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def test_a_rig_from_an_older_version_refuses_joint_moves_clearly(example_rig):
+    """A rig pickled before the spheres' radii were kept (the server's saved jobs)
+    cannot recompute its skin: a clear error, not an internal one."""
+    import dataclasses
+
+    old = dataclasses.replace(example_rig, radii=None)
+    with pytest.raises(ValueError, match="older scanrig"):
+        old.with_joints({"l_elbow": example_rig.joints[7]})
+    assert example_rig.with_joints({"l_elbow": example_rig.joints[7]}).weights is not None
+
+
 def test_joints_are_in_the_input_frame_and_units(example_rig):
     scan = trimesh.load(EXAMPLE, process=False)
     # millimetres, inside the scan's bounding box, and spread over a body's height

@@ -98,6 +98,8 @@ class Rig:
         unknown = sorted(set(moved) - set(self.names))
         if unknown:
             raise ValueError(f"unknown joint {unknown[0]!r}")
+        if self.radii is None:  # pickled by an earlier version, which kept no radii
+            raise ValueError("this rig was saved by an older scanrig; rig the scan again to move its joints")
         joints, confidence = self.joints.copy(), self.confidence.copy()
         for name, position in moved.items():
             position = np.asarray(position, float).reshape(3)
