@@ -382,9 +382,10 @@ def _lopsided_check(cloud, options, clock, found, given_up: bool):
             frames.append((np.cos(tilt) * up + np.sin(tilt) * facing, np.cos(tilt) * facing - np.sin(tilt) * up))
             frames.append((np.cos(tilt) * up + np.sin(tilt) * left, facing))
     best, best_asymmetry = found, SYMMETRIC
+    options = dataclasses.replace(options, refine_facing=False)
     for other_up, other_facing in frames:
         other = _segment_and_refine(cloud, CanonicalFrame.from_orientation(other_up, other_facing, frame.origin),
-                                    dataclasses.replace(options, refine_facing=False), clock)
+                                    options, clock)
         asymmetry = limb_asymmetry(other[4])
         if asymmetry < best_asymmetry and np.mean(other[2]) >= np.mean(confidence):
             best, best_asymmetry = other, asymmetry

@@ -74,12 +74,16 @@ def _along_bones(points, joints):
     return gap / max(scale, 1e-9), t
 
 
+def _part_bones(labels, joints) -> np.ndarray:
+    """(n, s) bool: the bones of each label's part, those into and out of its joint."""
+    _, first, last = bone_segments(joints)
+    return (first[None] == labels[:, None]) | (last[None] == labels[:, None])
+
+
 def plausible_labels(centers, radii, labels, joints) -> np.ndarray:
     """(n,) int: the spheres' labels with those out of their part relabelled (step 0)."""
-    _, first, last = bone_segments(joints)
     gap = bone_distances(centers, joints)[0]
-    adjacent = (first[None] == labels[:, None]) | (last[None] == labels[:, None])
-    size = np.where(adjacent, gap, np.inf).min(axis=1) + radii
+    size = np.where(_part_bones(labels, joints), gap, np.inf).min(axis=1) + radii
     out = np.zeros(len(labels), bool)
     for part in np.setdiff1d(labels, TRUNK):
         mine = labels == part
@@ -97,14 +101,12 @@ def plausible_labels(centers, radii, labels, joints) -> np.ndarray:
 
 def sphere_deformers(centers, labels, joints) -> np.ndarray:
     """(n,) int: the joint whose bone each sphere follows (see the module's step 1)."""
-    _, first, last = bone_segments(joints)
+    _, first, _ = bone_segments(joints)
     gap, t = _along_bones(centers, joints)
     # a sphere past a joint is as near the bone into it as the bone out of it (both
     # nearest at the joint); the bone it overshoots less wins, not the listing order
     gap = gap + 1e-3 * np.abs(t - np.clip(t, 0, 1))
-    # only the bones into or out of the sphere's labelled joint
-    adjacent = (first[None] == labels[:, None]) | (last[None] == labels[:, None])
-    return first[np.where(adjacent, gap, np.inf).argmin(axis=1)]
+    return first[np.where(_part_bones(labels, joints), gap, np.inf).argmin(axis=1)]
 
 
 def vertex_features(vertices, centers, radii, labels, joints):
