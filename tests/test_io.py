@@ -228,6 +228,58 @@ def test_cleaning_keeps_an_avatar_made_of_pieces_and_drops_what_is_inside_or_fla
     assert np.allclose(np.ptp(scan.vertices, axis=0), body.extents, atol=2e-3)
 
 
+def _turned(mesh, rotation):
+    out = mesh.copy()
+    out.vertices = out.vertices @ rotation.T
+    return out
+
+
+def test_a_dropped_floor_gives_the_up(body):
+    """A slab or a few thick fragments of floor under the feet, dropped by the
+    cleaning, give the body's up exactly (to 0.01 deg), in the scan's own rotation; a
+    fragment that touches a foot goes with the rest. A body with no floor, or lying on
+    one, gets none."""
+    from conftest import random_rotation
+
+    foot = body.vertices[:, 1].min()
+    slab = trimesh.creation.box(extents=[1.2, 0.02, 1.0])
+    slab.apply_translation([0.1, foot - 0.012, 0.0])
+    fragments = []
+    for k, (x, z, size) in enumerate([(-0.3, 0.2, 0.12), (0.35, -0.1, 0.08), (0.05, 0.45, 0.1)]):
+        piece = trimesh.creation.box(extents=[size, 0.025, size * 1.3])  # 2.5 cm thick, as wide as 8 cm
+        piece.apply_translation([x, foot - 0.0125 - 0.002 * k, z])
+        fragments.append(piece)
+    for floor in ([slab], fragments):
+        rotation = random_rotation(len(floor))
+        scan = load_scan(_turned(trimesh.util.concatenate([body, *floor]), rotation))
+        assert len(scan.faces) == len(body.faces)
+        assert scan.floor_up is not None
+        assert np.degrees(np.arccos(np.clip(scan.floor_up @ rotation[:, 1], -1, 1))) < 0.01
+    assert load_scan(body).floor_up is None
+    lying = _turned(body, trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0])[:3, :3])
+    bed = trimesh.creation.box(extents=[1.0, 0.02, 2.2])
+    bed.apply_translation([0, lying.vertices[:, 1].min() - 0.011, 0])
+    assert load_scan(trimesh.util.concatenate([lying, bed])).floor_up is None
+
+
+def test_a_dropped_pole_gives_the_up_axis(body):
+    """A scanner's pole beside the body, dropped as debris (small) or as a rod (big),
+    gives the up axis (sign left to the networks); a bent, tapered piece does not."""
+    from conftest import random_rotation
+
+    for radius, height in ((0.02, 0.6), (0.04, 1.2)):
+        pole = trimesh.creation.cylinder(radius=radius, height=height, sections=16)
+        pole.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+        pole.apply_translation([0.7, height / 2 + 0.1, 0.2])
+        rotation = random_rotation(int(100 * radius))
+        scan = load_scan(_turned(trimesh.util.concatenate([body, pole]), rotation))
+        assert len(scan.faces) == len(body.faces) and scan.floor_up is None
+        assert abs(scan.pole_axis @ rotation[:, 1]) > np.cos(np.radians(0.01))
+    cone = trimesh.creation.cone(radius=0.05, height=0.6, sections=16)
+    cone.apply_translation([0.7, 0.3, 0.2])
+    assert load_scan(trimesh.util.concatenate([body, cone])).pole_axis is None
+
+
 def test_point_cloud_cleaning_drops_debris_and_nan(body):
     points = np.asarray(body.vertices)
     rng = np.random.default_rng(0)

@@ -81,6 +81,20 @@ def test_missing_labels_are_filled_with_low_confidence():
     assert np.linalg.norm(joints[elbow] - (truth[shoulder] + truth[hand]) / 2) < 0.02
 
 
+def test_a_missing_toe_is_placed_off_its_own_ankle_as_the_other_foot_is():
+    """In a stride the feet are far apart: a missing right toe goes where the left foot
+    (mirrored) says it is from the right ankle, not onto the other foot."""
+    truth, points, radii, labels, attention = _labelled_cloud()
+    j = JOINT_INDEX
+    truth[[j["l_ankle"], j["l_toe"]]] = [[0.1, 0.1, -0.3], [0.1, 0.05, -0.17]]  # left foot back
+    truth[[j["r_ankle"], j["r_toe"]]] = [[-0.1, 0.1, 0.3], [-0.1, 0.05, 0.43]]  # right foot forward
+    points = truth[labels] + np.random.default_rng(1).normal(0, 0.02, (len(labels), 3))
+    keep = labels != j["r_toe"]
+    joints, confidence = extract_joints(points[keep], radii[keep], labels[keep], attention[keep])
+    assert confidence[j["r_toe"]] < 0.1
+    assert np.linalg.norm(joints[j["r_toe"]] - truth[j["r_toe"]]) < 0.03
+
+
 def test_dbscan_matches_scikit_learn_with_one_sample():
     pytest = __import__("pytest")
     cluster = pytest.importorskip("sklearn.cluster")

@@ -109,6 +109,37 @@ def test_known_up_and_no_orient(tmp_path):
     assert angle_deg(given.facing, [0, 0, 1]) < 20
 
 
+def test_a_floor_in_the_scan_gives_the_rig_its_up():
+    """The up of a scan standing on a floor slab is the floor's normal, whatever the
+    rotation; switched off, it is the networks' (a degree or more off)."""
+    from conftest import random_rotation
+    from scanrig.metrics import angle_deg
+
+    body = trimesh.load(Path(__file__).parent / "data" / "anny_body.ply", process=False)
+    slab = trimesh.creation.box(extents=[1.2, 0.02, 1.0])
+    slab.apply_translation([0.0, body.vertices[:, 1].min() - 0.012, 0.0])
+    scan = trimesh.util.concatenate([body, slab])
+    rotation = random_rotation(11)
+    scan.vertices = scan.vertices @ rotation.T
+    rig = scanrig.rig(scan, skin=False)
+    assert angle_deg(rig.up, rotation[:, 1]) < 0.01
+    assert angle_deg(rig.facing, rotation[:, 2]) < 15
+    assert angle_deg(scanrig.rig(scan, skin=False, level_up=False).up, rotation[:, 1]) > 0.1
+
+
+def test_a_brim_over_the_head_is_not_taken_for_the_floor():
+    """A thin piece just over the head (a hat's brim) passes the loader's floor test
+    with the body hanging under it; the networks' up, the other way, overrules it."""
+    from scanrig.metrics import angle_deg
+
+    body = trimesh.load(Path(__file__).parent / "data" / "anny_body.ply", process=False)
+    brim = trimesh.creation.box(extents=[0.35, 0.01, 0.35])
+    brim.apply_translation([0.0, body.vertices[:, 1].max() + 0.006, 0.0])
+    scan = trimesh.util.concatenate([body, brim])
+    assert angle_deg(scanrig.load_scan(scan).floor_up, [0, -1, 0]) < 0.01
+    assert angle_deg(scanrig.rig(scan, skin=False).up, [0, 1, 0]) < 15
+
+
 def test_accuracy_floor_on_fixed_synthetic_scans(fixed_scans):
     """A regression guard on three fixed synthetic scans (seed 7777, never trained on)."""
     from scanrig.eval import Case, score

@@ -11,6 +11,7 @@ import dataclasses
 import os
 import tempfile
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import point_cloud_utils as pcu
@@ -20,12 +21,21 @@ import scipy.sparse.csgraph
 import trimesh
 from scipy.spatial import cKDTree
 
+from .geometry import unit
 from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 POINT_SUFFIXES = (".ply", ".xyz", ".npy")
 MAX_FACES = 20_000_000
 MIN_POINTS = 100
+# a floor gives the up when the body's lowest point is this close to its plane and the
+# body is this tall along its normal (fractions of the body's largest extent)
+FLOOR_GAP = 0.05
+FLOOR_MIN_HEIGHT = 0.5
+FLOOR_THIN = 0.3  # a floor piece: thinner than this share of its width (a 3 cm fragment of 10 cm)
+FLOOR_MIN_AREA = 0.002  # and at least this share of the body's area (not the shreds of a hole)
+FLOOR_PLANE_DEG = 5.0  # the pieces of one floor: normals this close, offsets within FLOOR_GAP
+POLE_MIN_LENGTH = 0.15  # a scanner's pole: a dropped rod this long (share of the body's size)
 
 
 class ScanError(ValueError):
@@ -43,6 +53,10 @@ class Scan:
     source : where it came from (a path), for messages
     original : the mesh as given, before cleaning, kept when it has UVs or colours
       (the rigged GLB carries it, with its look); None otherwise
+    floor_up : (3,) unit vector, the normal of the floor the body stands on when the
+      cleaning dropped one (pointing to the body), or None
+    pole_axis : (3,) unit vector (no sign), the axis of a scanner's pole the cleaning
+      dropped, when there was no floor; or None
     """
     vertices: np.ndarray
     faces: np.ndarray | None
@@ -50,6 +64,8 @@ class Scan:
     normals: np.ndarray | None = None
     source: str = "<array>"
     original: trimesh.Trimesh | None = None
+    floor_up: np.ndarray | None = None
+    pole_axis: np.ndarray | None = None
 
     @property
     def scale(self) -> float:
@@ -59,6 +75,12 @@ class Scan:
     @property
     def is_point_cloud(self) -> bool:
         return self.faces is None
+
+
+class Levels(NamedTuple):
+    """What the pieces that cleaning drops tell of the vertical (see Scan)."""
+    floor_up: np.ndarray | None = None
+    pole_axis: np.ndarray | None = None
 
 
 def load_scan(source, units: str = "auto", *, max_faces: int = MAX_FACES,
@@ -90,15 +112,16 @@ def load_scan(source, units: str = "auto", *, max_faces: int = MAX_FACES,
         raise ScanError(f"{len(faces):,} faces is over the limit of {max_faces:,}")
     _check_shape(vertices[np.isfinite(vertices).all(axis=1)])
     if faces is None:
-        vertices, normals = _clean_points(vertices, normals)
+        vertices, normals, levels = _clean_points(vertices, normals)
     else:
-        vertices, faces = _clean_mesh(vertices, faces)
+        vertices, faces, levels = _clean_mesh(vertices, faces)
     if len(vertices) == 0:
         raise ScanError("the scan contains no usable geometry")
     if len(vertices) < min_points:
         raise ScanError(f"only {len(vertices)} points; a scan needs at least {min_points}")
     units = _resolve_units(vertices, units)
-    return Scan(vertices=vertices, faces=faces, units=units, normals=normals, source=name, original=original)
+    return Scan(vertices=vertices, faces=faces, units=units, normals=normals, source=name, original=original,
+                floor_up=levels.floor_up, pole_axis=levels.pole_axis)
 
 
 def _with_look(source) -> trimesh.Trimesh | None:
@@ -238,7 +261,8 @@ def _ply_normals(geometry):
 # ---------------------------------------------------------------- cleaning
 
 def _clean_mesh(vertices, faces):
-    """Drop bad vertices and faces, then debris and flat pieces (floors, walls)."""
+    """Drop bad vertices and faces, then debris and flat pieces (floors, walls).
+    Returns vertices, faces and the Levels its dropped pieces give."""
     if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
         raise ScanError("the mesh has faces that point at missing vertices")
     finite = np.isfinite(vertices).all(axis=1)
@@ -249,7 +273,7 @@ def _clean_mesh(vertices, faces):
     faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
                   & (faces[:, 0] != faces[:, 2])]
     if len(faces) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), Levels()
     area = _face_areas(vertices, faces)
     extent = np.ptp(vertices[finite], axis=0).max()
     keep = area > 1e-14 * extent ** 2
@@ -261,13 +285,13 @@ def _clean_mesh(vertices, faces):
     repeat[order[1:]] = (ordered[order[1:]] == ordered[order[:-1]]).all(axis=1)
     faces, area = faces[~repeat], area[~repeat]
     if len(faces) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    faces = _keep_body_components(vertices, faces, area)
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), Levels()
+    faces, levels = _keep_body_components(vertices, faces, area)
     # drop unreferenced vertices, keeping the original order of the others
     used = np.zeros(len(vertices), bool)
     used[faces] = True
     remap = np.cumsum(used) - 1
-    return vertices[used], remap[faces]
+    return vertices[used], remap[faces], levels
 
 
 def _weld(vertices, faces):
@@ -307,7 +331,8 @@ def triangle_areas(e1, e2):
 
 
 def _keep_body_components(vertices, faces, area):
-    """Keep the connected pieces that make up the body; drop debris and flat slabs."""
+    """Keep the connected pieces that make up the body; drop debris and flat slabs.
+    Returns the faces kept and the Levels the dropped pieces give."""
     n = len(vertices)
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
     graph = scipy.sparse.coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])),
@@ -317,11 +342,14 @@ def _keep_body_components(vertices, faces, area):
     present = np.zeros(count, bool)
     present[vertex_label[faces[:, 0]]] = True
     if present.sum() == 1:
-        return faces
+        return faces, Levels()
     label = (np.cumsum(present) - 1)[vertex_label[faces[:, 0]]]
-    keep, big = _body_pieces(vertices[faces[:, 0]], area, label, int(present.sum()))
+    v0 = vertices[faces[:, 0]]
+    normals = np.cross(vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0)
+    normals /= np.maximum(2 * area, 1e-300)[:, None]
+    keep, big, levels = _body_pieces(v0, area, label, int(present.sum()), normals)
     keep &= ~_inner_pieces(vertices, faces, label, big, keep & ~big)
-    return faces[keep[label]]
+    return faces[keep[label]], levels
 
 
 def _inner_pieces(vertices, faces, label, big, candidates):
@@ -344,12 +372,13 @@ def _inner_pieces(vertices, faces, label, big, candidates):
     return candidates & (mean > 0.75)
 
 
-def _body_pieces(points, weight, label, count):
+def _body_pieces(points, weight, label, count, normals=None):
     """Which of `count` labelled pieces to keep: the big, non-flat ones and the small
     ones that touch them.
 
-    points : (n, 3) float, weight : (n,) float (area or 1), label : (n,) int in [0, count)
-    Returns keep, big : (count,) bool
+    points : (n, 3) float, weight : (n,) float (area or 1), label : (n,) int in [0, count),
+    normals : (n, 3) unit face normals or None (points)
+    Returns keep, big : (count,) bool, and the Levels the dropped pieces give
     """
     total = np.bincount(label, weight, minlength=count)
     mean = np.stack([np.bincount(label, weight * points[:, i], minlength=count)
@@ -361,48 +390,112 @@ def _body_pieces(points, weight, label, count):
             cov[:, i, j] = cov[:, j, i] = np.bincount(
                 label, weight * centred[:, i] * centred[:, j], minlength=count)
     cov /= np.maximum(total, 1e-300)[:, None, None]
-    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(cov), 0))  # ascending
+    eigenvalues, axes = np.linalg.eigh(cov)  # ascending
+    spread = np.sqrt(np.maximum(eigenvalues, 0))
     # a piece thinner than 8 % of its width is a floor, wall or turntable, never a body
     # (a 3 cm slab of 80 cm is 4 %; a limb or torso is 30 % and more)
     flat = spread[:, 0] < 0.08 * np.maximum(spread[:, 1], 1e-300)
     solid = np.where(flat, 0.0, total)
-    solid[_straight_rods(centred, weight, label, cov, spread, solid)] = 0.0
+    solid[_straight_rods(centred, weight, label, axes, spread, solid)] = 0.0
     if solid.max() <= 0:
         largest = total >= total.max()  # all flat: keep the largest, the shape check decides
-        return largest, largest
+        return largest, largest, Levels()
     big = solid >= 0.1 * solid.max()
     # a small piece is the body's too when it touches a big one: a hand cut off by a
     # hole, or an avatar's separate face, hair and clothes (Rocketbox has up to 80
     # pieces); debris floats further off
     small = np.flatnonzero((solid > 0) & ~big)
-    if len(small) == 0:
-        return big, big
-    in_big = big[label]
-    extent = np.ptp(points[in_big], axis=0).max()
-    tree = cKDTree(points[in_big][:: max(1, in_big.sum() // 200_000)])
-    in_small = np.isin(label, small)
-    gap, _ = tree.query(points[in_small], distance_upper_bound=0.02 * extent)
-    touching = np.bincount(label[in_small], np.isfinite(gap), minlength=count) > 0
-    return big | touching, big
+    touching = np.zeros(count, bool)
+    if len(small):
+        in_big = big[label]
+        extent = np.ptp(points[in_big], axis=0).max()
+        tree = cKDTree(points[in_big][:: max(1, in_big.sum() // 200_000)])
+        in_small = np.isin(label, small)
+        gap, _ = tree.query(points[in_small], distance_upper_bound=0.02 * extent)
+        touching = np.bincount(label[in_small], np.isfinite(gap), minlength=count) > 0
+    keep = big | touching
+    floor_up, floor = _floor_up(points, weight, label, keep, big, spread, mean, axes, normals)
+    keep &= ~floor  # a fragment of the floor touching a foot goes too
+    levels = Levels(floor_up, None if floor_up is not None else
+                    _pole_axis(points, weight, label, keep, big, centred, axes, spread))
+    return keep, big, levels
 
 
-def _straight_rods(centred, weight, label, cov, spread, solid):
+def _floor_up(points, weight, label, keep, big, spread, mean, axes, normals=None):
+    """The floor the body stands on: the dropped thin pieces (slabs and fragments of a
+    floor, a turntable) and the small ones kept for touching the body that lie in one
+    plane with the largest dropped one, when the body's lowest point is within
+    FLOOR_GAP of the body's size from that plane and the body is tall along it (at
+    least FLOOR_MIN_HEIGHT of its size: a body lying on a table is not).
+
+    points, weight, label : as _body_pieces; keep, big : (count,) bool, the body's
+    pieces and its big ones; spread, mean, axes : per piece (ascending spreads,
+    centroid, principal axes as columns); normals : (n, 3) unit face normals, or None.
+    Returns the floor's normal pointing to the body (or None) and its pieces (count,) bool."""
+    count = len(keep)
+    none = None, np.zeros(count, bool)
+    total = np.bincount(label, weight, minlength=count)
+    thin = ~big & (spread[:, 0] < FLOOR_THIN * spread[:, 1]) & (total >= FLOOR_MIN_AREA * total[big].sum())
+    if not (thin & ~keep).any():
+        return none
+    largest = np.flatnonzero(thin & ~keep)[np.argmax(total[thin & ~keep])]
+    normal = axes[:, :, 0]
+    n = normal[largest]
+    body_points = points[big[label]]
+    size = float(np.ptp(body_points, axis=0).max())
+    plane = thin & (np.abs(normal @ n) > np.cos(np.radians(FLOOR_PLANE_DEG))) \
+        & (np.abs((mean - mean[largest]) @ n) < FLOOR_GAP * size)
+    if normals is not None:  # a box's corners bias its spread; its top and bottom faces do not
+        mine = plane[label] & (np.abs(normals @ n) > np.cos(np.radians(30.0)))
+        n = unit((weight[mine] * np.sign(normals[mine] @ n)) @ normals[mine])
+    else:
+        n = unit((total[plane] * np.sign(normal[plane] @ n)) @ normal[plane])
+    height = (body_points - mean[largest]) @ n
+    if np.median(height) < 0:
+        n, height = -n, -height
+    if abs(height.min()) > FLOOR_GAP * size or np.ptp(height) < FLOOR_MIN_HEIGHT * size:
+        return none
+    return n, plane
+
+
+def _straight_rods(centred, weight, label, axes, spread, solid):
     """(count,) bool: the big pieces (see _body_pieces) other than the largest that
-    are straight rods: five times longer than wide, their points all at one distance
-    from their long axis (spread under 15 % of the mean). A scanner's pole beside the
-    body; kept, the segmentation takes it for a limb and the skeleton goes wrong (all
-    4 of the synthetic val scans with such a pole). A limb cut off by a hole tapers
-    and bends. The small rods of an avatar's gear are left to the touching rule."""
+    are straight rods (_is_rod). A scanner's pole beside the body; kept, the
+    segmentation takes it for a limb and the skeleton goes wrong (all 4 of the
+    synthetic val scans with such a pole). The small rods of an avatar's gear are
+    left to the touching rule."""
     rod = np.zeros(len(solid), bool)
     big = (solid >= 0.1 * solid.max()) & (solid < solid.max())
-    for piece in np.flatnonzero(big & (spread[:, 1] < 0.2 * spread[:, 2])):
-        mine = label == piece
-        axis = np.linalg.eigh(cov[piece])[1][:, 2]
-        points, w = centred[mine], weight[mine]
-        radial = np.linalg.norm(points - np.outer(points @ axis, axis), axis=1)
-        mean = np.average(radial, weights=w)
-        rod[piece] = np.sqrt(np.average((radial - mean) ** 2, weights=w)) < 0.15 * mean
+    for piece in np.flatnonzero(big):
+        rod[piece] = _is_rod(piece, centred, weight, label, axes, spread)
     return rod
+
+
+def _is_rod(piece, centred, weight, label, axes, spread) -> bool:
+    """A straight rod: five times longer than wide, its points all at one distance
+    from its long axis (spread under 15 % of the mean). A limb tapers and bends."""
+    if spread[piece, 1] >= 0.2 * spread[piece, 2]:
+        return False
+    mine = label == piece
+    axis = axes[piece][:, 2]
+    points, w = centred[mine], weight[mine]
+    radial = np.linalg.norm(points - np.outer(points @ axis, axis), axis=1)
+    mean = np.average(radial, weights=w)
+    return bool(np.sqrt(np.average((radial - mean) ** 2, weights=w)) < 0.15 * mean)
+
+
+def _pole_axis(points, weight, label, keep, big, centred, axes, spread):
+    """(3,) unit axis (no sign) of the longest straight rod (_is_rod) dropped as not
+    the body's, at least POLE_MIN_LENGTH of the body's size long and FLOOR_MIN_AREA of
+    its area: a scanner's pole, which stands upright; or None."""
+    total = np.bincount(label, weight, minlength=len(keep))
+    size = float(np.ptp(points[big[label]], axis=0).max())
+    length = np.sqrt(12.0) * spread[:, 2]  # a uniform rod's length from its spread
+    candidates = np.flatnonzero(~keep & (total >= FLOOR_MIN_AREA * total[big].sum())
+                                & (length >= POLE_MIN_LENGTH * size))
+    rods = [k for k in candidates[np.argsort(-length[candidates])]
+            if _is_rod(k, centred, weight, label, axes, spread)]
+    return axes[rods[0]][:, 2] if rods else None
 
 
 def _clean_points(vertices, normals):
@@ -412,7 +505,7 @@ def _clean_points(vertices, normals):
     vertices = vertices[finite]
     normals = normals[finite] if normals is not None else None
     if len(vertices) == 0:
-        return vertices, normals
+        return vertices, normals, Levels()
     _, first = np.unique(vertices, axis=0, return_index=True)
     first = np.sort(first)
     vertices = vertices[first]
@@ -422,15 +515,16 @@ def _clean_points(vertices, normals):
         normals = normals / np.where(length > 0, length, 1.0)[:, None]
         if (length == 0).mean() > 0.5:
             normals = None  # mostly missing: estimate them later instead
-    keep = _point_body_mask(vertices)
-    return vertices[keep], (normals[keep] if normals is not None else None)
+    keep, levels = _point_body_mask(vertices)
+    return vertices[keep], (normals[keep] if normals is not None else None), levels
 
 
 def _point_body_mask(points):
-    """Drop point clusters that are debris or flat (floor) by voxel connectivity."""
+    """Drop point clusters that are debris or flat (floor) by voxel connectivity.
+    Returns the points kept and the Levels the dropped clusters give."""
     extent = np.ptp(points, axis=0).max()
     if extent <= 0 or len(points) < 10:
-        return np.ones(len(points), bool)
+        return np.ones(len(points), bool), Levels()
     # voxels of 1/60 of the extent link points of one body, debris stays apart
     voxel = extent / 60.0
     keys = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
@@ -438,10 +532,10 @@ def _point_body_mask(points):
     grid[tuple(keys.T)] = True
     labels, count = scipy.ndimage.label(grid, structure=np.ones((3, 3, 3)))
     if count <= 1:
-        return np.ones(len(points), bool)
+        return np.ones(len(points), bool), Levels()
     label = labels[tuple(keys.T)] - 1
-    keep, _ = _body_pieces(points, np.ones(len(points)), label, count)
-    return keep[label]
+    keep, _, levels = _body_pieces(points, np.ones(len(points)), label, count)
+    return keep[label], levels
 
 
 def _check_shape(vertices):

@@ -38,6 +38,9 @@ class JointOptions:
     use_dbscan: bool = True
 
 
+MISSING_CONFIDENCE = 0.05  # a joint no point was labelled with, placed from its neighbours
+
+
 def extract_joints(points, radii, labels, attention, votes=None, options: JointOptions | None = None):
     """(21, 3) joint positions and (21,) confidences in [0, 1].
 
@@ -72,7 +75,7 @@ def extract_joints(points, radii, labels, attention, votes=None, options: JointO
     if missing.all():
         raise ScanError("no body part was found in the scan")
     _fill_missing(joints, missing)
-    confidence[missing] = 0.05
+    confidence[missing] = MISSING_CONFIDENCE
     return joints, confidence
 
 
@@ -95,8 +98,11 @@ def _weights(radii, attention, options):
 
 
 def _fill_missing(joints, missing):
-    """Place missing joints from their neighbours: between parent and a found child,
-    else the mirror joint reflected across the body's midline, else at the parent."""
+    """Place missing joints from their neighbours: between parent and a found child;
+    else off the parent as the mirror joint is off its own parent, reflected (a toe
+    from its ankle: the mirror joint itself is on the other foot, which in a stride
+    is half a metre away); else the mirror joint reflected across the body's
+    midline; else at the parent."""
     children = {k: [c for c, p in enumerate(PARENTS) if p == k] for k in range(N_JOINTS)}
     found = ~missing
     midline = joints[[i for i, n in enumerate(JOINT_NAMES) if not n[:2] in ("l_", "r_") and found[i]]]
@@ -107,6 +113,8 @@ def _fill_missing(joints, missing):
             mirror = MIRROR[k]
             if parent >= 0 and not np.isnan(joints[parent, 0]) and kids:
                 joints[k] = (joints[parent] + joints[kids[0]]) / 2
+            elif parent >= 0 and mirror != k and not np.isnan(joints[[parent, mirror, PARENTS[mirror]], 0]).any():
+                joints[k] = joints[parent] + (joints[mirror] - joints[PARENTS[mirror]]) * [-1.0, 1.0, 1.0]
             elif mirror != k and not np.isnan(joints[mirror, 0]) and len(midline) >= 2:
                 # reflect across the plane through the midline joints, normal = left axis
                 centre = midline.mean(0)

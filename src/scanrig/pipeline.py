@@ -13,9 +13,9 @@ import numpy as np
 from .geometry import unit, volume_centroid
 from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
-from .joints import JointOptions, extract_joints
+from .joints import MISSING_CONFIDENCE, JointOptions, extract_joints
 from .metrics import angle_deg
-from .orient import (MAX_SKELETON_TILT_DEG, MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation,
+from .orient import (MAX_SKELETON_TILT_DEG, MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation, level_up,
                      estimate_orientation, skeleton_frame, upside_down)
 from .refine import refine_joints
 from .segment import segment
@@ -56,6 +56,7 @@ class RigOptions:
     units: str = "auto"
     up: str | np.ndarray | None = None   # 'auto'/None, an axis name ('y', '-z', ...) or a vector
     orient: bool = True                  # False: the input frame is taken as canonical
+    level_up: bool = True                # a floor or a scanner's pole the loader dropped gives the up
     refine_facing: bool = True           # re-run segmentation facing the joints' own front
     refine_joints: bool = True           # the refinement network's second look at each joint
     turn_round_check: bool = True        # try the frame turned round (needs refine_joints)
@@ -221,6 +222,8 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
     calls it once per ablation on the same cloud.)"""
     clock = _Clock(timings, progress)
     up = parse_up(options.up)
+    if up is None and options.orient and options.level_up:
+        up = level_up(scan, cloud)
     if options.orient:
         orientation = estimate_orientation(cloud, up=up)
     else:  # the paper's ablation: the input axes are the body's (up +Y unless given)
@@ -244,7 +247,9 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
             if options.orient and options.lopsided_check:
                 found = _lopsided_check(cloud, options, clock, found, given_up=up is not None)
             frame, _, confidence, parts, joints = found
-            if options.orient and options.skeleton_frame:
+            # the skeleton frame reads whole skeletons: a joint placed from its
+            # neighbours (no sphere had its label) would turn it
+            if options.orient and options.skeleton_frame and (confidence > MISSING_CONFIDENCE).all():
                 frame, joints = _skeleton_frame(frame, joints, given_up=up is not None)
         else:
             frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
