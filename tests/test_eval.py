@@ -56,7 +56,8 @@ def test_score_flags_a_left_right_swap(fixed_scans):
     s = fixed_scans[0]
     case = Case("x", s["vertices"], s["faces"], str(s["units"]), s["joints"].astype(float), s["up"], s["facing"],
                 float(s["height_m"]), 0.0)
-    rig = type("Rig", (), {"joints": case.joints, "up": case.up, "facing": case.facing, "timings": {}})
+    rig = type("Rig", (), {"joints": case.joints, "up": case.up, "facing": case.facing, "timings": {},
+                           "up_from": "networks"})
     perfect = score(case, rig)
     assert perfect["pck"] == 1 and perfect["cd_j2j"] == 0 and not perfect["lr_swap"]
     rig.joints = case.joints[list(MIRROR)]

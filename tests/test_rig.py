@@ -122,22 +122,25 @@ def test_a_floor_in_the_scan_gives_the_rig_its_up():
     rotation = random_rotation(11)
     scan.vertices = scan.vertices @ rotation.T
     rig = scanrig.rig(scan, skin=False)
-    assert angle_deg(rig.up, rotation[:, 1]) < 0.01
+    assert rig.up_from == "floor" and angle_deg(rig.up, rotation[:, 1]) < 0.01
     assert angle_deg(rig.facing, rotation[:, 2]) < 15
     assert angle_deg(scanrig.rig(scan, skin=False, level_up=False).up, rotation[:, 1]) > 0.1
 
 
 def test_a_brim_over_the_head_is_not_taken_for_the_floor():
-    """A thin piece just over the head (a hat's brim) passes the loader's floor test
-    with the body hanging under it; the networks' up, the other way, overrules it."""
+    """A small thin piece just over the head (a hat's brim, 2 % of the body's area)
+    passes the loader's floor test with the body hanging under it; the networks' up,
+    the other way, overrules it."""
     from scanrig.metrics import angle_deg
 
     body = trimesh.load(Path(__file__).parent / "data" / "anny_body.ply", process=False)
-    brim = trimesh.creation.box(extents=[0.35, 0.01, 0.35])
+    brim = trimesh.creation.box(extents=[0.14, 0.01, 0.14])
     brim.apply_translation([0.0, body.vertices[:, 1].max() + 0.006, 0.0])
     scan = trimesh.util.concatenate([body, brim])
-    assert angle_deg(scanrig.load_scan(scan).floor_up, [0, -1, 0]) < 0.01
-    assert angle_deg(scanrig.rig(scan, skin=False).up, [0, 1, 0]) < 15
+    loaded = scanrig.load_scan(scan)
+    assert angle_deg(loaded.floor_up, [0, -1, 0]) < 0.01 and loaded.floor_area < 0.03
+    rig = scanrig.rig(scan, skin=False)
+    assert rig.up_from == "networks" and angle_deg(rig.up, [0, 1, 0]) < 15
 
 
 def test_accuracy_floor_on_fixed_synthetic_scans(fixed_scans):

@@ -134,7 +134,8 @@ def score(case: Case, rig) -> dict:
             "recall": recall, "iou": hungarian_iou(pred, true), "pck": float(np.mean(errors <= 0.05)),
             "joint_errors_m": errors.tolist(), "lr_swap": bool(swapped),
             "up_deg": angle_deg(rig.up, case.up), "facing_deg": angle_deg(rig.facing, case.facing),
-            "rotation_deg": case.rotation_deg, "timings_s": rig.timings, "units": case.units}
+            "rotation_deg": case.rotation_deg, "timings_s": rig.timings, "units": case.units,
+            "up_from": rig.up_from}
 
 
 def variants(ablations: bool) -> dict:
@@ -206,6 +207,7 @@ def summarise(records) -> dict:
     errors = np.array([r["joint_errors_m"] for r in good])
     facing = np.array([r["facing_deg"] for r in good])
     up = np.array([r["up_deg"] for r in good])
+    networks = np.array([r.get("up_from", "networks") == "networks" for r in good])
     return {
         "n": len(records), "failed": len(records) - len(good),
         "cd_j2j_pct": float(np.mean([r["cd_j2j"] for r in good])),
@@ -216,6 +218,10 @@ def summarise(records) -> dict:
         "mean_error_cm": 100 * float(np.mean(errors)),
         "lr_swaps": int(sum(r["lr_swap"] for r in good)),
         "up_median_deg": float(np.median(up)), "up_p99_deg": float(np.percentile(up, 99)),
+        # the networks' own up, on the scans that had no floor or pole to give it
+        "up_networks_n": int(np.sum(networks)),
+        "up_networks_median_deg": float(np.median(up[networks])) if networks.any() else float("nan"),
+        "up_networks_p99_deg": float(np.percentile(up[networks], 99)) if networks.any() else float("nan"),
         "facing_median_deg": float(np.median(facing)),
         "facing_within_15_pct": 100 * float(np.mean(facing <= 15)),
         "facing_within_20_pct": 100 * float(np.mean(facing <= 20)),

@@ -57,6 +57,7 @@ class Scan:
       cleaning dropped one (pointing to the body), or None
     pole_axis : (3,) unit vector (no sign), the axis of a scanner's pole the cleaning
       dropped, when there was no floor; or None
+    floor_area : the floor's area (its pieces' in one plane) as a share of the body's
     """
     vertices: np.ndarray
     faces: np.ndarray | None
@@ -66,6 +67,7 @@ class Scan:
     original: trimesh.Trimesh | None = None
     floor_up: np.ndarray | None = None
     pole_axis: np.ndarray | None = None
+    floor_area: float = 0.0
 
     @property
     def scale(self) -> float:
@@ -81,6 +83,7 @@ class Levels(NamedTuple):
     """What the pieces that cleaning drops tell of the vertical (see Scan)."""
     floor_up: np.ndarray | None = None
     pole_axis: np.ndarray | None = None
+    floor_area: float = 0.0  # the floor's area, a share of the body's
 
 
 def load_scan(source, units: str = "auto", *, max_faces: int = MAX_FACES,
@@ -121,7 +124,7 @@ def load_scan(source, units: str = "auto", *, max_faces: int = MAX_FACES,
         raise ScanError(f"only {len(vertices)} points; a scan needs at least {min_points}")
     units = _resolve_units(vertices, units)
     return Scan(vertices=vertices, faces=faces, units=units, normals=normals, source=name, original=original,
-                floor_up=levels.floor_up, pole_axis=levels.pole_axis)
+                floor_up=levels.floor_up, pole_axis=levels.pole_axis, floor_area=levels.floor_area)
 
 
 def _with_look(source) -> trimesh.Trimesh | None:
@@ -416,8 +419,10 @@ def _body_pieces(points, weight, label, count, normals=None):
     keep = big | touching
     floor_up, floor = _floor_up(points, weight, label, keep, big, spread, mean, axes, normals)
     keep &= ~floor  # a fragment of the floor touching a foot goes too
-    levels = Levels(floor_up, None if floor_up is not None else
-                    _pole_axis(points, weight, label, keep, big, centred, axes, spread))
+    if floor_up is not None:
+        levels = Levels(floor_up, floor_area=float(total[floor].sum() / total[big].sum()))
+    else:
+        levels = Levels(pole_axis=_pole_axis(points, weight, label, keep, big, centred, axes, spread))
     return keep, big, levels
 
 

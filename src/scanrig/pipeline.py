@@ -85,6 +85,7 @@ class Rig:
     centers: np.ndarray | None = None   # (n, 3) the interior spheres, canonical metres
     radii: np.ndarray | None = None     # (n,) their radii, metres
     labels: np.ndarray | None = None    # (n,) their body parts (the skin follows them)
+    up_from: str = "networks"           # or "given", "floor", "pole", "input axes" (no orientation)
     names: tuple = JOINT_NAMES
     parents: tuple = PARENTS
 
@@ -222,8 +223,10 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
     calls it once per ablation on the same cloud.)"""
     clock = _Clock(timings, progress)
     up = parse_up(options.up)
+    up_from = "given" if up is not None else "networks" if options.orient else "input axes"
     if up is None and options.orient and options.level_up:
-        up = level_up(scan, cloud)
+        up, level = level_up(scan, cloud)
+        up_from = level or up_from
     if options.orient:
         orientation = estimate_orientation(cloud, up=up)
     else:  # the paper's ablation: the input axes are the body's (up +Y unless given)
@@ -266,7 +269,7 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
     return Rig(joints=input_frame.to_input(joints), confidence=confidence, up=frame.rotation[1],
                facing=frame.rotation[2], units=scan.units, scan=scan, frame=input_frame,
                timings=clock.timings, weights=weights, original_weights=original_weights,
-               source=scan.source, centers=centers, radii=cloud.radii, labels=labels)
+               source=scan.source, centers=centers, radii=cloud.radii, labels=labels, up_from=up_from)
 
 
 def skin_scan(scan: Scan, frame: CanonicalFrame, centers, radii, labels, joints):
