@@ -28,7 +28,7 @@ AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1),
 # the synthetic and real validation data: 0.59 and more)
 MIN_CONFIDENCE = 0.3
 # the turn-round check's margin in mean joint confidence (see _turn_round_check)
-TURN_MIN_GAIN = 0.01
+TURN_MIN_GAIN = 0.02
 # the upside-down check (see _upside_down_check) looks again at skeletons this lopsided
 # or this unsure, and takes a frame turned upside down when its joints are this much
 # more confident
@@ -330,7 +330,9 @@ def _turn_round_check(cloud, options, clock, found):
     wrong answer with certainty; a body segmented from behind gives joints that its
     own extractor trusts less and that the refinement moves more. The rule was chosen
     on the synthetic val split (150 scans x 4 rotations: it turned 6 of the 11 swapped
-    scans round and none of the others)."""
+    scans round and none of the others). With the floor's exact up (stop 11) the val
+    rigs it turns gain 0.024 to 0.051 and a realval case standing right gained 0.011
+    turned round, so the margin went from 0.01 to 0.02 (val: the same 5 turns)."""
     frame = found[0]
     turned = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
     other = _segment_and_refine(cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
