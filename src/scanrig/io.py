@@ -347,10 +347,12 @@ def _keep_body_components(vertices, faces, area):
     if present.sum() == 1:
         return faces, Levels()
     label = (np.cumsum(present) - 1)[vertex_label[faces[:, 0]]]
-    v0 = vertices[faces[:, 0]]
-    normals = np.cross(vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0)
-    normals /= np.maximum(2 * area, 1e-300)[:, None]
-    keep, big, levels = _body_pieces(v0, area, label, int(present.sum()), normals)
+    def normals(mask):  # unit normals of the faces in mask, asked for a floor's faces only
+        f = faces[mask]
+        v0 = vertices[f[:, 0]]
+        return np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0) / np.maximum(2 * area[mask], 1e-300)[:, None]
+
+    keep, big, levels = _body_pieces(vertices[faces[:, 0]], area, label, int(present.sum()), normals)
     keep &= ~_inner_pieces(vertices, faces, label, big, keep & ~big)
     return faces[keep[label]], levels
 
@@ -380,7 +382,7 @@ def _body_pieces(points, weight, label, count, normals=None):
     ones that touch them.
 
     points : (n, 3) float, weight : (n,) float (area or 1), label : (n,) int in [0, count),
-    normals : (n, 3) unit face normals or None (points)
+    normals : function (n,) bool mask -> (m, 3) unit face normals, or None (points)
     Returns keep, big : (count,) bool, and the Levels the dropped pieces give
     """
     total = np.bincount(label, weight, minlength=count)
@@ -408,54 +410,53 @@ def _body_pieces(points, weight, label, count, normals=None):
     # hole, or an avatar's separate face, hair and clothes (Rocketbox has up to 80
     # pieces); debris floats further off
     small = np.flatnonzero((solid > 0) & ~big)
+    in_big = big[label]
+    size = float(np.ptp(points[in_big], axis=0).max())  # the body's
     touching = np.zeros(count, bool)
     if len(small):
-        in_big = big[label]
-        extent = np.ptp(points[in_big], axis=0).max()
         tree = cKDTree(points[in_big][:: max(1, in_big.sum() // 200_000)])
         in_small = np.isin(label, small)
-        gap, _ = tree.query(points[in_small], distance_upper_bound=0.02 * extent)
+        gap, _ = tree.query(points[in_small], distance_upper_bound=0.02 * size)
         touching = np.bincount(label[in_small], np.isfinite(gap), minlength=count) > 0
     keep = big | touching
-    floor_up, floor = _floor_up(points, weight, label, keep, big, spread, mean, axes, normals)
+    floor_up, floor = _floor_up(points, weight, label, total, size, keep, big, spread, mean, axes, normals)
     keep &= ~floor  # a fragment of the floor touching a foot goes too
     if floor_up is not None:
         levels = Levels(floor_up, floor_area=float(total[floor].sum() / total[big].sum()))
     else:
-        levels = Levels(pole_axis=_pole_axis(points, weight, label, keep, big, centred, axes, spread))
+        levels = Levels(pole_axis=_pole_axis(label, total, size, keep, big, centred, weight, axes, spread))
     return keep, big, levels
 
 
-def _floor_up(points, weight, label, keep, big, spread, mean, axes, normals=None):
+def _floor_up(points, weight, label, total, size, keep, big, spread, mean, axes, normals=None):
     """The floor the body stands on: the dropped thin pieces (slabs and fragments of a
     floor, a turntable) and the small ones kept for touching the body that lie in one
     plane with the largest dropped one, when the body's lowest point is within
     FLOOR_GAP of the body's size from that plane and the body is tall along it (at
     least FLOOR_MIN_HEIGHT of its size: a body lying on a table is not).
 
-    points, weight, label : as _body_pieces; keep, big : (count,) bool, the body's
+    points, weight, label, normals : as _body_pieces; total : (count,) the pieces'
+    weights; size : the body's largest extent; keep, big : (count,) bool, the body's
     pieces and its big ones; spread, mean, axes : per piece (ascending spreads,
-    centroid, principal axes as columns); normals : (n, 3) unit face normals, or None.
+    centroid, principal axes as columns).
     Returns the floor's normal pointing to the body (or None) and its pieces (count,) bool."""
-    count = len(keep)
-    none = None, np.zeros(count, bool)
-    total = np.bincount(label, weight, minlength=count)
+    none = None, np.zeros(len(keep), bool)
     thin = ~big & (spread[:, 0] < FLOOR_THIN * spread[:, 1]) & (total >= FLOOR_MIN_AREA * total[big].sum())
     if not (thin & ~keep).any():
         return none
     largest = np.flatnonzero(thin & ~keep)[np.argmax(total[thin & ~keep])]
     normal = axes[:, :, 0]
     n = normal[largest]
-    body_points = points[big[label]]
-    size = float(np.ptp(body_points, axis=0).max())
     plane = thin & (np.abs(normal @ n) > np.cos(np.radians(FLOOR_PLANE_DEG))) \
         & (np.abs((mean - mean[largest]) @ n) < FLOOR_GAP * size)
     if normals is not None:  # a box's corners bias its spread; its top and bottom faces do not
-        mine = plane[label] & (np.abs(normals @ n) > np.cos(np.radians(30.0)))
-        n = unit((weight[mine] * np.sign(normals[mine] @ n)) @ normals[mine])
+        in_plane = plane[label]
+        face_normal, face_weight = normals(in_plane), weight[in_plane]
+        mine = np.abs(face_normal @ n) > np.cos(np.radians(30.0))
+        n = unit((face_weight[mine] * np.sign(face_normal[mine] @ n)) @ face_normal[mine])
     else:
         n = unit((total[plane] * np.sign(normal[plane] @ n)) @ normal[plane])
-    height = (body_points - mean[largest]) @ n
+    height = (points[big[label]] - mean[largest]) @ n
     if np.median(height) < 0:
         n, height = -n, -height
     if abs(height.min()) > FLOOR_GAP * size or np.ptp(height) < FLOOR_MIN_HEIGHT * size:
@@ -489,12 +490,11 @@ def _is_rod(piece, centred, weight, label, axes, spread) -> bool:
     return bool(np.sqrt(np.average((radial - mean) ** 2, weights=w)) < 0.15 * mean)
 
 
-def _pole_axis(points, weight, label, keep, big, centred, axes, spread):
+def _pole_axis(label, total, size, keep, big, centred, weight, axes, spread):
     """(3,) unit axis (no sign) of the longest straight rod (_is_rod) dropped as not
     the body's, at least POLE_MIN_LENGTH of the body's size long and FLOOR_MIN_AREA of
-    its area: a scanner's pole, which stands upright; or None."""
-    total = np.bincount(label, weight, minlength=len(keep))
-    size = float(np.ptp(points[big[label]], axis=0).max())
+    its area: a scanner's pole, which stands upright; or None. (Arguments as
+    _floor_up's.)"""
     length = np.sqrt(12.0) * spread[:, 2]  # a uniform rod's length from its spread
     candidates = np.flatnonzero(~keep & (total >= FLOOR_MIN_AREA * total[big].sum())
                                 & (length >= POLE_MIN_LENGTH * size))
