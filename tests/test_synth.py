@@ -14,7 +14,7 @@ from scanrig.skin import plausible_labels, skin_weights  # noqa: E402
 from scanrig.synth.body import rest_body, rig_joints, sample_phenotype  # noqa: E402
 from scanrig.synth.dataset import DatasetError, load_sample, sample_path, synthesize  # noqa: E402
 from scanrig.synth.pose import NAMED_POSES, Pose, _directions, _flatten, limbs_collide, pose_body  # noqa: E402
-from scanrig.synth.sample import DEFAULTS, clean_body, dense_weights, make_sample  # noqa: E402
+from scanrig.synth.sample import DEFAULTS, MOTIONS, clean_body, dense_weights, make_sample  # noqa: E402
 
 from conftest import winding  # noqa: E402
 
@@ -199,6 +199,32 @@ def test_trunk_spheres_labelled_as_a_forearm_are_given_back_to_the_trunk(sample)
     assert np.isin(fixed[forearm], near).all()
 
 
+def test_no_vertex_follows_a_part_that_does_not_reach_it(sample):
+    """The skin's reach rule on a fixed sample whose right ankle is placed on the left
+    foot (a misplaced joint, as in a crouch): weights on a joint or any joint below it
+    only within its part's reach (+ the margin), on every vertex, after the smoothing
+    too. Without the rule 14 of the 20 joints break it here, 2 to 389 vertices each."""
+    from scanrig.skeleton import bone_distances, bone_segments
+    from scanrig.skin import REACH_MARGIN_M, SUBTREE, _part_distances, part_reach, sphere_deformers
+
+    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
+    vertices = sample["vertices"].astype(float) * scale
+    centers, radii = sample["interior_centers_m"].astype(float), sample["interior_radii_m"].astype(float)
+    labels, joints = sample["labels"].astype(int), sample["joints"].astype(float) * scale
+    j = JOINT_INDEX
+    joints[j["r_ankle"]] = joints[j["l_ankle"]] + [0.02, 0.0, 0.0]
+    weights = skin_weights(vertices, sample["faces"], centers, radii, labels, joints)
+    reach = part_reach(centers, radii, sphere_deformers(centers, plausible_labels(centers, radii, labels, joints),
+                                                        joints), joints)
+    _, first, last = bone_segments(joints)
+    near = _part_distances(bone_distances(vertices, joints)[0], first, last)
+    for k in range(1, N_JOINTS):
+        beyond = near[:, k] > reach[k] + REACH_MARGIN_M
+        assert weights[beyond][:, SUBTREE[k]].sum() == 0, k
+    assert np.isfinite(reach).sum() == N_JOINTS - 1
+    assert np.allclose(weights.sum(axis=1), 1.0, atol=1e-5)
+
+
 # ---------------------------------------------------------------- datasets
 
 def test_dataset_resume_and_manifest(tmp_path):
@@ -231,6 +257,21 @@ def test_dask_path_on_a_local_cluster(tmp_path):
     assert np.array_equal(local["joints"], remote["joints"])
 
 
+@pytest.mark.skipif(not MOTIONS.is_dir(), reason="needs ../shared/data/motions")
+def test_a_dataset_posed_from_chosen_clips(tmp_path):
+    from scanrig.cli import main
+
+    params = {**DEFAULTS, "clips": ["cmu_mb_05_06_dance_pirouettes"], "mocap_share": 1.0}
+    for index in range(3):
+        assert clean_body(np.random.default_rng([4, index]), params)[3].name == "mocap:cmu_mb_05_06_dance_pirouettes"
+    assert main(["synth", "--n", "1", "--out", str(tmp_path / "ds"), "--workers", "0", "--quiet",
+                 "--clips", "cmu_mb_05_06_dance_pirouettes", "--mocap-share", "1"]) == 0
+    manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    assert manifest["params"]["clips"] == ["cmu_mb_05_06_dance_pirouettes"]
+    assert "--clips cmu_mb_05_06_dance_pirouettes --mocap-share 1.0" in manifest["command"]
+    assert main(["synth", "--n", "1", "--out", str(tmp_path / "other"), "--clips", "no_such_clip"]) == 2
+
+
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     """A 3-scan dataset: 0 test, 1 val, 2 train."""
@@ -252,6 +293,26 @@ def _two_seeded_runs(model, tmp_path, data, epochs) -> list:
             runs.append({k: saved[k] for k in saved.files})
     assert all(np.array_equal(runs[0][k], runs[1][k]) for k in runs[0] if k != "meta")
     return runs
+
+
+def test_train_segment_on_two_folders_writes_a_usable_model(tmp_path, tiny_data):
+    import torch
+
+    from scanrig.cli import main
+    from scanrig.segment import SegmentModel, segment
+
+    other = tmp_path / "other"
+    synthesize(other, 3, seed=8, workers=0, progress=False)
+    out = tmp_path / "s.pt"
+    assert main(["train", "segment", "--data", str(tiny_data), str(other), "--out", str(out),
+                 "--epochs", "1", "--quiet"]) == 0
+    meta = torch.load(out, map_location="cpu", weights_only=False)["meta"]
+    assert meta["train"] == 2 and meta["data"] == f"{tiny_data} {other}"
+    s = load_sample(sample_path(tiny_data, 1))
+    parts = segment(s["interior_centers_m"].astype(np.float64), s["interior_radii_m"].astype(np.float64),
+                    model=SegmentModel.load(out))
+    assert len(parts.labels) == len(s["interior_radii_m"])
+    assert main(["train", "skin", "--data", str(tiny_data), str(other), "--out", str(tmp_path / "k.npz")]) == 2
 
 
 def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):

@@ -201,9 +201,22 @@ def _synth(args) -> int:
     if args.n < 1:
         print("scanrig: error: --n must be at least 1", file=sys.stderr)
         return EXIT_USAGE
+    motions = Path(args.motions or MOTIONS)
+    params = {}
+    if args.clips:
+        params["clips"] = sorted(set(args.clips.split(",")))
+        unknown = [c for c in params["clips"] if not (motions / f"{c}.bvh").is_file()]
+        if unknown:
+            print(f"scanrig: error: no clip {unknown[0]}.bvh in {motions}", file=sys.stderr)
+            return EXIT_USAGE
+    if args.mocap_share is not None:
+        if not 0.0 <= args.mocap_share <= 1.0:
+            print("scanrig: error: --mocap-share must be between 0 and 1", file=sys.stderr)
+            return EXIT_USAGE
+        params["mocap_share"] = args.mocap_share
     try:
         summary = synthesize(args.out, args.n, args.seed, workers=args.workers,
-                             scheduler=args.scheduler, motions=args.motions or MOTIONS,
+                             scheduler=args.scheduler, params=params, motions=motions,
                              progress=not args.quiet)
     except DatasetError as error:
         print(f"scanrig: error: {error}", file=sys.stderr)
@@ -220,12 +233,16 @@ def _train(args) -> int:
         return EXIT_USAGE
     from .train import train_orient, train_refine, train_segment, train_skeleton_frame, train_skin
 
-    if not (Path(args.data) / "manifest.json").exists():
-        print(f"scanrig: error: {args.data}: not a dataset from scanrig synth (no manifest.json)",
-              file=sys.stderr)
+    for folder in args.data:
+        if not (Path(folder) / "manifest.json").exists():
+            print(f"scanrig: error: {folder}: not a dataset from scanrig synth (no manifest.json)", file=sys.stderr)
+            return EXIT_USAGE
+    if len(args.data) > 1 and args.model != "segment":
+        print(f"scanrig: error: train {args.model} takes one --data folder", file=sys.stderr)
         return EXIT_USAGE
+    data = args.data[0]
     if args.model == "orient":
-        metrics = train_orient(args.data, args.out, epochs_up=args.epochs_up, epochs_facing=args.epochs_facing,
+        metrics = train_orient(data, args.out, epochs_up=args.epochs_up, epochs_facing=args.epochs_facing,
                                epochs_refine=args.epochs_refine, epochs_flip=args.epochs_flip, seed=args.seed,
                                lr_facing=args.lr or 5e-4,
                                init=args.init, progress=not args.quiet)
@@ -233,13 +250,13 @@ def _train(args) -> int:
         metrics = train_segment(args.data, args.out, epochs=args.epochs or 20, seed=args.seed, lr=args.lr or 1e-3,
                                 init=args.init, progress=not args.quiet)
     elif args.model == "refine":
-        metrics = train_refine(args.data, args.out, epochs=args.epochs or 40, seed=args.seed, lr=args.lr or 1e-3,
+        metrics = train_refine(data, args.out, epochs=args.epochs or 40, seed=args.seed, lr=args.lr or 1e-3,
                                init=args.init, progress=not args.quiet)
     elif args.model == "frame":
-        metrics = train_skeleton_frame(args.data, args.out, epochs=args.epochs or 600, seed=args.seed,
+        metrics = train_skeleton_frame(data, args.out, epochs=args.epochs or 600, seed=args.seed,
                                        lr=args.lr or 2e-3, progress=not args.quiet)
     else:
-        metrics = train_skin(args.data, args.out, epochs=args.epochs or 40, seed=args.seed,
+        metrics = train_skin(data, args.out, epochs=args.epochs or 40, seed=args.seed,
                              predicted=args.predicted, progress=not args.quiet)
     print(f"{args.out}: validation {metrics}")
     return EXIT_OK
@@ -315,12 +332,15 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--workers", type=int, default=2, help="local worker processes (0: in this process)")
     synth.add_argument("--scheduler", help="address of a Dask scheduler to run on instead")
     synth.add_argument("--motions", help="folder of BVH clips to pose from (default ../shared/data/motions)")
+    synth.add_argument("--clips", help="pose from these clips only: comma-separated names of the motions folder's BVH files, without .bvh")
+    synth.add_argument("--mocap-share", type=float, help="share of poses from the clips (default 0.4; the rest are procedural)")
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
     synth.set_defaults(run=_synth)
 
     train = sub.add_parser("train", help="train the models on a synthetic dataset")
     train.add_argument("model", choices=["orient", "segment", "refine", "frame", "skin"])
-    train.add_argument("--data", required=True, help="a dataset folder from scanrig synth")
+    train.add_argument("--data", required=True, nargs="+",
+                       help="a dataset folder from scanrig synth (segment: several, trained on all, validated on the first)")
     train.add_argument("--out", required=True, help="weights file (a checkpoint beside it resumes)")
     train.add_argument("--epochs-up", type=int, default=150)
     train.add_argument("--epochs-facing", type=int, default=180)

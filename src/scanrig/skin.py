@@ -5,7 +5,7 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    from that part's bones than the part's other spheres takes the label of its
    nearest plausible neighbours: the segmentation gives a belly under a forearm held
    across it to the forearm, or a shoulder to the head, and a whole patch of skin
-   would follow the wrong bone.
+   would follow the wrong bone. One far out of it takes only a label it fits.
 1. Each interior sphere gets a deformer: of the bones next to its body part (the
    segmentation's label k: the bones into and out of joint k), the nearest; the
    sphere follows that bone's start joint. The labels keep an arm resting on the
@@ -13,7 +13,10 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
 2. A vertex may only follow its nearest sphere's deformer, the joints one skeleton hop
    from it and the deformer's grandparent: the inside of a thigh never follows the
    other leg, but the side of the chest, whose spheres the segmentation gives to the
-   arm hanging beside it, may still follow the chest.
+   arm hanging beside it, may still follow the chest. And only joints whose part
+   reaches it: no farther from the part's bones than the part's own spheres reach
+   (+ 2 cm), for the joint and each joint above it. A joint placed far off (an ankle
+   on the other foot) would otherwise drag skin that lies nowhere near its bones.
 3. Within those, a small learned model (`scanrig train skin`, weights/skin.npz) gives
    the weights from where the vertex lies along and away from each bone and from the
    labels of its nearest spheres: it learns how wide each joint's blend is on real
@@ -45,6 +48,14 @@ PART_SIZE_FACTOR = 1.2
 PART_SIZE_MARGIN_M = 0.01
 TRUNK = [JOINT_INDEX[name] for name in ("hips", "spine", "chest")]
 RELABEL_NEIGHBOURS = 5
+# a sphere this far out of its part (its size over the part's limit) is relabelled
+# only with a label it fits, else the trunk's (stop 12: posing violations 4,172 ->
+# 3,380, L1 0.164 -> 0.175 on the skin benchmark's 300 scans; 2.0: 3,722 and 0.167)
+FAR_FACTOR = 1.6
+# step 2: a vertex may follow a joint only within this much of its part's reach
+# (metres; stop 12, same scans: violations 6,433 -> 4,172, L1 0.159 -> 0.164; 1 cm:
+# 3,830 and 0.173; 0: 3,196 and 0.213)
+REACH_MARGIN_M = 0.02
 
 
 def _neighbourhood() -> np.ndarray:
@@ -65,13 +76,48 @@ def _neighbourhood() -> np.ndarray:
 NEIGHBOURHOOD = _neighbourhood()
 
 
+def _subtrees() -> np.ndarray:
+    """(21, 21) bool: row j marks joint j and every joint below it."""
+    below = np.eye(N_JOINTS, dtype=bool)
+    for k in range(N_JOINTS):
+        j = PARENTS[k]
+        while j >= 0:
+            below[j, k] = True
+            j = PARENTS[j]
+    return below
+
+
+SUBTREE = _subtrees()
+# parents before children, so that a joint's reach test can include its parent's
+DEPTH_ORDER = sorted(range(N_JOINTS), key=lambda k: int(SUBTREE[:, k].sum()))
+
+
+def _part_distances(gap, first, last) -> np.ndarray:
+    """(n, 21): each point's distance to the bones that move when joint j turns and
+    the bone into j (the root: every bone), from its distances gap (n, s) to the bones
+    of bone_segments (start joints first, end joints last)."""
+    below = np.full((len(gap), N_JOINTS), np.inf)  # the bones that start at j or under it
+    for j in reversed(DEPTH_ORDER):  # children before parents
+        own = first == j
+        if own.any():
+            below[:, j] = np.minimum(below[:, j], gap[:, own].min(axis=1))
+        if PARENTS[j] >= 0:
+            below[:, PARENTS[j]] = np.minimum(below[:, PARENTS[j]], below[:, j])
+    into = np.full((len(gap), N_JOINTS), np.inf)
+    into[:, last[last >= 0]] = gap[:, last >= 0]
+    return np.minimum(below, into)
+
+
+def _mean_bone_length(joints) -> float:
+    return max(float(np.mean([np.linalg.norm(joints[child] - joints[parent])
+                              for child, parent in enumerate(PARENTS) if parent >= 0])), 1e-9)
+
+
 def _along_bones(points, joints):
     """Each point's distance (n, s) to each bone segment, in units of the mean bone
     length, and its position t (n, s) along the bone (0 at its start joint)."""
     gap, t = bone_distances(points, joints)
-    scale = np.mean([np.linalg.norm(joints[child] - joints[parent])
-                     for child, parent in enumerate(PARENTS) if parent >= 0])
-    return gap / max(scale, 1e-9), t
+    return gap / _mean_bone_length(joints), t
 
 
 def _part_bones(labels, joints) -> np.ndarray:
@@ -81,21 +127,36 @@ def _part_bones(labels, joints) -> np.ndarray:
 
 
 def plausible_labels(centers, radii, labels, joints) -> np.ndarray:
-    """(n,) int: the spheres' labels with those out of their part relabelled (step 0)."""
+    """(n,) int: the spheres' labels with those out of their part relabelled (step 0):
+    each takes the label most of its nearest kept spheres have among the labels it
+    would be in, else the label of its nearest kept trunk sphere. (A web of clothing
+    between a forearm and the belly lies among forearm spheres, out of the forearm.)"""
     gap = bone_distances(centers, joints)[0]
+    _, first, last = bone_segments(joints)
+    limit = np.full(N_JOINTS, np.inf)  # the trunk's parts take any sphere
     size = np.where(_part_bones(labels, joints), gap, np.inf).min(axis=1) + radii
-    out = np.zeros(len(labels), bool)
     for part in np.setdiff1d(labels, TRUNK):
-        mine = labels == part
-        out |= mine & (size > PART_SIZE_FACTOR * np.median(size[mine]) + PART_SIZE_MARGIN_M)
+        limit[part] = PART_SIZE_FACTOR * np.median(size[labels == part]) + PART_SIZE_MARGIN_M
+    out = size > limit[labels]
     if not out.any() or out.all():
         return labels
     kept = np.flatnonzero(~out)
     k = min(RELABEL_NEIGHBOURS, len(kept))
     _, index = cKDTree(centers[kept]).query(centers[out], k=k)
     votes = labels[kept][index.reshape(-1, k)]
+    # the size each out sphere would have in each part, against that part's limit
+    fits = np.stack([np.where((first == part) | (last == part), gap[out], np.inf).min(axis=1) + radii[out]
+                     for part in range(N_JOINTS)], axis=1) <= limit
+    far = (size > FAR_FACTOR * limit[labels])[out]
+    trunk = kept[np.isin(labels[kept], TRUNK)]
     fixed = labels.copy()
-    fixed[out] = [np.bincount(row).argmax() for row in votes]
+    for row, (sphere, candidates) in enumerate(zip(np.flatnonzero(out), votes)):
+        if far[row]:
+            candidates = candidates[fits[row, candidates]]
+        if len(candidates):
+            fixed[sphere] = np.bincount(candidates).argmax()
+        elif len(trunk):
+            fixed[sphere] = labels[trunk[np.argmin(((centers[trunk] - centers[sphere]) ** 2).sum(1))]]
     return fixed
 
 
@@ -109,6 +170,33 @@ def sphere_deformers(centers, labels, joints) -> np.ndarray:
     return first[np.where(_part_bones(labels, joints), gap, np.inf).argmin(axis=1)]
 
 
+def part_reach(centers, radii, deformer, joints) -> np.ndarray:
+    """(21,) metres: how far each joint's part reaches from its bones (_part_distances):
+    the largest distance plus radius of the spheres that follow the joint or one below
+    it. The root's is infinite (it moves everything). (Only the spheres that sit on
+    the part's bones: far too short, anny's blends reach 2 to 9 cm further.)"""
+    _, first, last = bone_segments(joints)
+    size = _part_distances(bone_distances(centers, joints)[0], first, last) + radii[:, None]
+    reach = np.full(N_JOINTS, np.inf)
+    for j in range(N_JOINTS):
+        if PARENTS[j] >= 0:
+            mine = SUBTREE[j][deformer]
+            reach[j] = size[mine, j].max() if mine.any() else 0.0
+    return reach
+
+
+def within_reach(gap, reach, joints) -> np.ndarray:
+    """(v, 21) bool: the joints whose turn may move each vertex (step 2's reach): the
+    vertex lies within REACH_MARGIN_M of the joint's part's reach and of each of its
+    ancestors'. gap (v, s): the vertices' distances to the bones, metres."""
+    _, first, last = bone_segments(joints)
+    within = _part_distances(gap, first, last) <= reach + REACH_MARGIN_M
+    for j in DEPTH_ORDER:  # parents first
+        if PARENTS[j] >= 0:
+            within[:, j] &= within[:, PARENTS[j]]
+    return within
+
+
 def vertex_features(vertices, centers, radii, labels, joints):
     """The skin model's input per vertex, (v, f) float32, and the joints each vertex
     may follow, (v, 21) bool (steps 0 to 2)."""
@@ -117,12 +205,19 @@ def vertex_features(vertices, centers, radii, labels, joints):
     k = min(NEAREST_SPHERES, len(centers))
     distance, index = cKDTree(centers).query(vertices, k=k, workers=-1)
     distance, index = distance.reshape(len(vertices), k), index.reshape(len(vertices), k)
-    allowed = NEIGHBOURHOOD[deformer[index[:, 0]]]
+    gap, t = bone_distances(vertices, joints)
+    within = within_reach(gap, part_reach(centers, radii, deformer, joints), joints)
+    allowed = NEIGHBOURHOOD[deformer[index[:, 0]]] & within
+    lost = ~allowed.any(axis=1)
+    if lost.any():  # no joint near its sphere's in reach: the in-reach joint of its nearest bone
+        _, first, _ = bone_segments(joints)
+        nearest = first[np.where(within[lost][:, first], gap[lost], np.inf).argmin(axis=1)]
+        allowed[np.flatnonzero(lost), nearest] = True
     mix = 1.0 / np.maximum(distance, 1e-4) ** 2
     mix /= mix.sum(axis=1, keepdims=True)
     cell = np.arange(len(vertices))[:, None] * N_JOINTS + labels[index]
     label_share = np.bincount(cell.ravel(), mix.ravel(), len(vertices) * N_JOINTS).reshape(-1, N_JOINTS)
-    gap, t = _along_bones(vertices, joints)
+    gap = gap / _mean_bone_length(joints)
     features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1)
     return features.astype(np.float32), allowed
 

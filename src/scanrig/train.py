@@ -291,8 +291,10 @@ def noisy_frame(sample, rng, *, yaw_deg=12.0, tilt_deg=4.0):
 
 def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8, lr: float = 1e-3,
                   init=None, progress: bool = True) -> dict:
-    """Train the segmentation network on a synthetic dataset; write `out`. `init`: start
-    from these weights (a fine-tuning run, usually with a lower `lr`).
+    """Train the segmentation network on a synthetic dataset; write `out`. `data`: a
+    folder, or several (train on all their train splits, validate on the first's val
+    split). `init`: start from these weights (a fine-tuning run, usually with a lower
+    `lr`).
 
     Every batch puts each cloud in a canonical frame from its true orientation turned
     by orientation-like errors, and mirrors half of them (left and right swapped, labels
@@ -313,10 +315,12 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
         config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in start_from["config"].items()})
         net = build_model(config)
         net.load_state_dict(start_from["net"])
-    train = load_segment_samples(data, "train", config, rng)
-    val = load_segment_samples(data, "val", config, rng)
+    folders = [data] if isinstance(data, (str, Path)) else list(data)
+    train = [s for folder in folders for s in load_segment_samples(folder, "train", config, rng)]
+    val = load_segment_samples(folders[0], "val", config, rng)
     if not train or not val:
-        raise ValueError(f"{data} has no train or val samples")
+        raise ValueError(f"{folders[0]} has no val samples, or no folder has train samples")
+    data = " ".join(str(folder) for folder in folders)
     out = Path(out)
     checkpoint = out.with_suffix(".ckpt")
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)

@@ -61,8 +61,14 @@ def manifest_for(n: int, seed: int, params: dict, motions: Path) -> dict:
         "motions": {"clips": [p.name for p in clips], "sha256_16": digest},
         "splits": {"rule": f"index % {SPLIT_EVERY}: 0 test, 1 val, else train",
                    "counts": {s: sum(split_of(i) == s for i in range(n)) for s in ("train", "val", "test")}},
-        "command": f"scanrig synth --n {n} --seed {seed} --out DIR",
+        "command": f"scanrig synth --n {n} --seed {seed} --out DIR" + _options(params),
     }
+
+
+def _options(params: dict) -> str:
+    """The command-line options that give these non-default parameters."""
+    options = f" --clips {','.join(params['clips'])}" if params.get("clips") else ""
+    return options + (f" --mocap-share {params['mocap_share']}" if "mocap_share" in params else "")
 
 
 def synthesize(out, n: int, seed: int, *, workers: int = 2, scheduler: str | None = None,

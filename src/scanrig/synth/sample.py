@@ -45,6 +45,8 @@ def clean_body(rng: np.random.Generator, params: dict, motions=MOTIONS):
     of its generator): (rest body, posed vertices (v, 3), joints (21, 3), pose)."""
     body = rest_body(sample_phenotype(rng))
     clips = _clips(str(motions))
+    if params.get("clips"):  # a dataset posed from some clips only (not a default: old manifests stay valid)
+        clips = [clip for clip in clips if clip[0] in params["clips"]]
     for _ in range(20):  # resample the pose until no limb goes through the body
         if clips and rng.random() < params["mocap_share"]:
             name, frames = clips[rng.integers(len(clips))]
