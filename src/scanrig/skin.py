@@ -132,9 +132,11 @@ def plausible_labels(centers, radii, labels, joints) -> np.ndarray:
     would be in, else the label of its nearest kept trunk sphere. (A web of clothing
     between a forearm and the belly lies among forearm spheres, out of the forearm.)"""
     gap = bone_distances(centers, joints)[0]
-    _, first, last = bone_segments(joints)
+    # each sphere's size in each part: its distance to the part's bones plus its radius
+    sizes = np.stack([np.where(bones, gap, np.inf).min(axis=1) for bones in
+                      _part_bones(np.arange(N_JOINTS), joints)], axis=1) + radii[:, None]
+    size = sizes[np.arange(len(labels)), labels]
     limit = np.full(N_JOINTS, np.inf)  # the trunk's parts take any sphere
-    size = np.where(_part_bones(labels, joints), gap, np.inf).min(axis=1) + radii
     for part in np.setdiff1d(labels, TRUNK):
         limit[part] = PART_SIZE_FACTOR * np.median(size[labels == part]) + PART_SIZE_MARGIN_M
     out = size > limit[labels]
@@ -144,9 +146,7 @@ def plausible_labels(centers, radii, labels, joints) -> np.ndarray:
     k = min(RELABEL_NEIGHBOURS, len(kept))
     _, index = cKDTree(centers[kept]).query(centers[out], k=k)
     votes = labels[kept][index.reshape(-1, k)]
-    # the size each out sphere would have in each part, against that part's limit
-    fits = np.stack([np.where((first == part) | (last == part), gap[out], np.inf).min(axis=1) + radii[out]
-                     for part in range(N_JOINTS)], axis=1) <= limit
+    fits = sizes[out] <= limit
     far = (size > FAR_FACTOR * limit[labels])[out]
     trunk = kept[np.isin(labels[kept], TRUNK)]
     fixed = labels.copy()
@@ -173,8 +173,9 @@ def sphere_deformers(centers, labels, joints) -> np.ndarray:
 def part_reach(centers, radii, deformer, joints) -> np.ndarray:
     """(21,) metres: how far each joint's part reaches from its bones (_part_distances):
     the largest distance plus radius of the spheres that follow the joint or one below
-    it. The root's is infinite (it moves everything). (Only the spheres that sit on
-    the part's bones: far too short, anny's blends reach 2 to 9 cm further.)"""
+    it. The root's is infinite (it moves everything). (Tried and dropped: only the
+    spheres that sit on the part's bones; that reach falls 2 to 9 cm short of anny's
+    blends.)"""
     _, first, last = bone_segments(joints)
     size = _part_distances(bone_distances(centers, joints)[0], first, last) + radii[:, None]
     reach = np.full(N_JOINTS, np.inf)
