@@ -207,6 +207,29 @@ def test_cleaning_keeps_a_hand_cut_off_by_a_hole(body):
     assert scan.vertices[:, 0].max() > 0.5
 
 
+def test_cleaning_keeps_a_head_or_forearm_a_bite_cut_loose_but_not_floor_fragments(body):
+    """A bite out of the surface can leave a forearm or the lower legs 8 to 10 cm from
+    the rest; they are the body's. A floor's fragments as near, even thick ones, and a
+    blob of debris are not."""
+    y, x = body.triangles_center[:, 1], body.triangles_center[:, 0]
+    top = body.vertices[:, 1].max()
+    for gone in ((y > 0.25) & (y < 0.33),   # the shins: both lower legs
+                 (x > 0.32) & (x < 0.42)):  # the left elbow: the forearm
+        faces = body.faces[~gone]
+        scan = load_scan((body.vertices, faces))
+        assert len(scan.faces) == len(faces)
+    low = body.vertices[:, 1].min()
+    fragments = []
+    for k, extents in enumerate(([0.06, 0.03, 0.25], [0.3, 0.02, 0.2], [0.08, 0.03, 0.12])):
+        box = trimesh.creation.box(extents=extents)
+        box.apply_translation([0.35 * (k - 1), low - 0.03, 0.25])
+        fragments.append(box)
+    debris = trimesh.creation.icosphere(subdivisions=1, radius=0.04)
+    debris.apply_translation([0.0, top + 0.12, 0.0])
+    scan = load_scan(trimesh.util.concatenate([body] + fragments + [debris]))
+    assert len(scan.faces) == len(body.faces)
+
+
 def test_cleaning_keeps_an_avatar_made_of_pieces_and_drops_what_is_inside_or_flat(body):
     # an avatar's face, hair and clothes are separate pieces, each with its own vertex
     # copies along the seams (a hair's breadth apart, so welding does not join them)

@@ -35,6 +35,12 @@ FLOOR_MIN_HEIGHT = 0.5
 FLOOR_THIN = 0.3  # a floor piece: thinner than this share of its width (a 3 cm fragment of 10 cm)
 FLOOR_MIN_AREA = 0.002  # and at least this share of the body's area (not the shreds of a hole)
 FLOOR_PLANE_DEG = 5.0  # the pieces of one floor: normals this close, offsets within FLOOR_GAP
+# a small piece is the body's when this close to the big ones, or when at least this
+# long, this large and this close (shares of the body's size and area; _body_pieces)
+TOUCH_GAP = 0.02
+PART_MIN_LENGTH = 0.06
+PART_MIN_AREA = 0.015
+PART_MAX_GAP = 0.12
 POLE_MIN_LENGTH = 0.15  # a scanner's pole: a dropped rod this long (share of the body's size)
 
 
@@ -408,7 +414,10 @@ def _body_pieces(points, weight, label, count, normals=None):
     big = solid >= 0.1 * solid.max()
     # a small piece is the body's too when it touches a big one: a hand cut off by a
     # hole, or an avatar's separate face, hair and clothes (Rocketbox has up to 80
-    # pieces); debris floats further off
+    # pieces); or when it is as long and large as a hand (PART_MIN_LENGTH and _AREA),
+    # not thin and lies near one (PART_MAX_GAP): a head or a forearm that a bite out of the neck or the
+    # elbow cut loose. Debris is smaller and floats further off, a floor's fragments
+    # are thin, a pole is a straight rod.
     small = np.flatnonzero((solid > 0) & ~big)
     in_big = big[label]
     size = float(np.ptp(points[in_big], axis=0).max())  # the body's
@@ -416,8 +425,16 @@ def _body_pieces(points, weight, label, count, normals=None):
     if len(small):
         tree = cKDTree(points[in_big][:: max(1, in_big.sum() // 200_000)])
         in_small = np.isin(label, small)
-        gap, _ = tree.query(points[in_small], distance_upper_bound=0.02 * size)
-        touching = np.bincount(label[in_small], np.isfinite(gap), minlength=count) > 0
+        gap, _ = tree.query(points[in_small], distance_upper_bound=PART_MAX_GAP * size)
+        nearest = np.full(count, np.inf)
+        np.minimum.at(nearest, label[in_small], gap)
+        touching = nearest <= TOUCH_GAP * size
+        length = np.sqrt(12.0) * spread[:, 2]  # a uniform rod's length from its spread
+        thick = spread[:, 0] >= FLOOR_THIN * spread[:, 1]  # not a fragment of a floor
+        sizeable = (length >= PART_MIN_LENGTH * size) & (total >= PART_MIN_AREA * total[big].sum())
+        for piece in np.flatnonzero(~touching & np.isfinite(nearest) & thick & sizeable):
+            touching[piece] = not (_is_rod(piece, centred, weight, label, axes, spread)
+                                   or _is_boxy(piece, weight, label, normals))
     keep = big | touching
     floor_up, floor = _floor_up(points, weight, label, total, size, keep, big, spread, mean, axes, normals)
     keep &= ~floor  # a fragment of the floor touching a foot goes too
@@ -475,6 +492,24 @@ def _straight_rods(centred, weight, label, axes, spread, solid):
     for piece in np.flatnonzero(big):
         rod[piece] = _is_rod(piece, centred, weight, label, axes, spread)
     return rod
+
+
+def _is_boxy(piece, weight, label, normals) -> bool:
+    """Made of planes square to each other, as a fragment of a floor slab: most of its
+    area faces along three square directions (within 8 deg; the first that of its
+    largest face). Skin curves. False for points (normals None)."""
+    if normals is None:
+        return False
+    mine = label == piece
+    n, area = normals(mine), weight[mine]
+    first = n[np.argmax(area)]
+    across = np.abs(n @ first) < np.sin(np.radians(8.0))
+    if not across.any():
+        return False
+    second = n[across][np.argmax(area[across])]
+    square = np.stack([first, second, np.cross(first, second)])
+    facing = np.abs(n @ square.T).max(axis=1) > np.cos(np.radians(8.0))
+    return bool(area[facing].sum() > 0.5 * area.sum())
 
 
 def _is_rod(piece, centred, weight, label, axes, spread) -> bool:
