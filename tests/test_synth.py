@@ -214,8 +214,8 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample):
     j = JOINT_INDEX
     joints[j["r_ankle"]] = joints[j["l_ankle"]] + [0.02, 0.0, 0.0]
     weights = skin_weights(vertices, sample["faces"], centers, radii, labels, joints)
-    reach = part_reach(centers, radii, sphere_deformers(centers, plausible_labels(centers, radii, labels, joints),
-                                                        joints), joints)
+    fixed = plausible_labels(centers, radii, labels, joints)
+    reach = part_reach(centers, radii, fixed, sphere_deformers(centers, fixed, joints), joints)
     _, first, last = bone_segments(joints)
     near = _part_distances(bone_distances(vertices, joints)[0], first, last)
     for k in range(1, N_JOINTS):
@@ -223,6 +223,34 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample):
         assert weights[beyond][:, SUBTREE[k]].sum() == 0, k
     assert np.isfinite(reach).sum() == N_JOINTS - 1
     assert np.allclose(weights.sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_spheres_out_of_their_part_do_not_stretch_its_reach(sample, monkeypatch):
+    """Spheres labelled as the left thigh that lie well out of it (a hand resting on
+    it, a web of clothing, which the relabelling leaves when their neighbours share
+    the label) would let the thigh drag skin that does not follow it: the thigh's
+    reach counts only the spheres that fit it."""
+    from scanrig import skin
+
+    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
+    centers, radii = sample["interior_centers_m"].astype(float), sample["interior_radii_m"].astype(float)
+    labels, joints = sample["labels"].astype(int), sample["joints"].astype(float) * scale
+    thigh = JOINT_INDEX["l_hip"]
+
+    def reach(centers, radii, labels):
+        return skin.part_reach(centers, radii, labels, skin.sphere_deformers(centers, labels, joints), joints)[thigh]
+
+    truth = reach(centers, radii, labels)
+    hip, knee = joints[thigh], joints[JOINT_INDEX["l_knee"]]
+    bone = (knee - hip) / np.linalg.norm(knee - hip)
+    side = np.cross(bone, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    along = hip + np.linspace(0.3, 0.7, 10)[:, None] * (knee - hip)
+    out = along + (truth + 0.04) * side  # 2 cm spheres, 6 cm beyond the thigh's reach
+    more = (np.vstack([centers, out]), np.append(radii, np.full(10, 0.02)), np.append(labels, np.full(10, thigh)))
+    assert reach(*more) <= truth + 1e-6
+    monkeypatch.setattr(skin, "REACH_FIT_FACTOR", np.inf)  # without the rule
+    assert reach(*more) > truth + 0.05
 
 
 # ---------------------------------------------------------------- datasets

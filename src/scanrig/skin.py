@@ -14,9 +14,11 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    from it and the deformer's grandparent: the inside of a thigh never follows the
    other leg, but the side of the chest, whose spheres the segmentation gives to the
    arm hanging beside it, may still follow the chest. And only joints whose part
-   reaches it: no farther from the part's bones than the part's own spheres reach
-   (+ 2 cm), for the joint and each joint above it. A joint placed far off (an ankle
-   on the other foot) would otherwise drag skin that lies nowhere near its bones.
+   reaches it: no farther from the part's bones than the part's own spheres that fit
+   it (step 0's limit) reach (+ 2 cm), for the joint and each joint above it. A joint
+   placed far off (an ankle on the other foot) would otherwise drag skin that lies
+   nowhere near its bones, and a waist sphere labelled as the thigh would let the
+   thigh drag the waist.
 3. Within those, a small learned model (`scanrig train skin`, weights/skin.npz) gives
    the weights from where the vertex lies along and away from each bone and from the
    labels of its nearest spheres: it learns how wide each joint's blend is on real
@@ -56,6 +58,10 @@ FAR_FACTOR = 1.6
 # (metres; stop 12, same scans: violations 6,433 -> 4,172, L1 0.159 -> 0.164; 1 cm:
 # 3,830 and 0.173; 0: 3,196 and 0.213)
 REACH_MARGIN_M = 0.02
+# a part's reach counts only its spheres within this factor of its limit (stop 13, the
+# benchmark's 300 scans: violations 3,070 -> 349, L1 0.174 -> 0.207; 0.95: 165 and
+# 0.224; 0.9: 82 and 0.247; no limit, as at stop 12: 3,070 and 0.174)
+REACH_FIT_FACTOR = 1.0
 
 
 def _neighbourhood() -> np.ndarray:
@@ -126,19 +132,28 @@ def _part_bones(labels, joints) -> np.ndarray:
     return (first[None] == labels[:, None]) | (last[None] == labels[:, None])
 
 
+def part_sizes(centers, radii, labels, joints):
+    """Each sphere's size in every part, (n, 21): its distance to the part's bones plus
+    its radius; and each part's limit, (21,): PART_SIZE_FACTOR x the median size of
+    the spheres labelled with it, + PART_SIZE_MARGIN_M (infinite for the trunk, which
+    takes any sphere, and for labels no sphere has)."""
+    gap = bone_distances(centers, joints)[0]
+    sizes = np.stack([np.where(bones, gap, np.inf).min(axis=1) for bones in
+                      _part_bones(np.arange(N_JOINTS), joints)], axis=1) + radii[:, None]
+    size = sizes[np.arange(len(labels)), labels]
+    limit = np.full(N_JOINTS, np.inf)
+    for part in np.setdiff1d(labels, TRUNK):
+        limit[part] = PART_SIZE_FACTOR * np.median(size[labels == part]) + PART_SIZE_MARGIN_M
+    return sizes, limit
+
+
 def plausible_labels(centers, radii, labels, joints) -> np.ndarray:
     """(n,) int: the spheres' labels with those out of their part relabelled (step 0):
     each takes the label most of its nearest kept spheres have among the labels it
     would be in, else the label of its nearest kept trunk sphere. (A web of clothing
     between a forearm and the belly lies among forearm spheres, out of the forearm.)"""
-    gap = bone_distances(centers, joints)[0]
-    # each sphere's size in each part: its distance to the part's bones plus its radius
-    sizes = np.stack([np.where(bones, gap, np.inf).min(axis=1) for bones in
-                      _part_bones(np.arange(N_JOINTS), joints)], axis=1) + radii[:, None]
+    sizes, limit = part_sizes(centers, radii, labels, joints)
     size = sizes[np.arange(len(labels)), labels]
-    limit = np.full(N_JOINTS, np.inf)  # the trunk's parts take any sphere
-    for part in np.setdiff1d(labels, TRUNK):
-        limit[part] = PART_SIZE_FACTOR * np.median(size[labels == part]) + PART_SIZE_MARGIN_M
     out = size > limit[labels]
     if not out.any() or out.all():
         return labels
@@ -170,18 +185,25 @@ def sphere_deformers(centers, labels, joints) -> np.ndarray:
     return first[np.where(_part_bones(labels, joints), gap, np.inf).argmin(axis=1)]
 
 
-def part_reach(centers, radii, deformer, joints) -> np.ndarray:
+def part_reach(centers, radii, labels, deformer, joints) -> np.ndarray:
     """(21,) metres: how far each joint's part reaches from its bones (_part_distances):
     the largest distance plus radius of the spheres that follow the joint or one below
-    it. The root's is infinite (it moves everything). (Tried and dropped: only the
-    spheres that sit on the part's bones; that reach falls 2 to 9 cm short of anny's
-    blends.)"""
+    it and fit their own part (size within REACH_FIT_FACTOR x its limit, part_sizes; a
+    part none of whose spheres fit takes them all). The root's is infinite (it moves
+    everything). A sphere out of its part that kept its label (its neighbours have it)
+    would stretch the reach over skin that does not follow the part: a waist sphere
+    labelled as the thigh. (Tried and dropped: only the spheres that sit on the part's
+    bones; that reach falls 2 to 9 cm short of anny's blends.)"""
     _, first, last = bone_segments(joints)
     size = _part_distances(bone_distances(centers, joints)[0], first, last) + radii[:, None]
+    own, limit = part_sizes(centers, radii, labels, joints)
+    fits = own[np.arange(len(labels)), labels] <= REACH_FIT_FACTOR * limit[labels]
     reach = np.full(N_JOINTS, np.inf)
     for j in range(N_JOINTS):
         if PARENTS[j] >= 0:
             mine = SUBTREE[j][deformer]
+            if (mine & fits).any():
+                mine &= fits
             reach[j] = size[mine, j].max() if mine.any() else 0.0
     return reach
 
@@ -207,7 +229,7 @@ def vertex_features(vertices, centers, radii, labels, joints):
     distance, index = cKDTree(centers).query(vertices, k=k, workers=-1)
     distance, index = distance.reshape(len(vertices), k), index.reshape(len(vertices), k)
     gap, t = bone_distances(vertices, joints)
-    within = within_reach(gap, part_reach(centers, radii, deformer, joints), joints)
+    within = within_reach(gap, part_reach(centers, radii, labels, deformer, joints), joints)
     allowed = NEIGHBOURHOOD[deformer[index[:, 0]]] & within
     lost = ~allowed.any(axis=1)
     if lost.any():  # no joint near its sphere's in reach: the in-reach joint of its nearest bone
