@@ -225,6 +225,32 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample):
     assert np.allclose(weights.sum(axis=1), 1.0, atol=1e-5)
 
 
+def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch):
+    """Within REACH_FADE_M of the edge of a part's reach (+ the margin) the vertices
+    carry less of the part than with a hard edge, and beyond it none."""
+    from scanrig import skin
+    from scanrig.skeleton import bone_distances, bone_segments
+
+    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
+    vertices = sample["vertices"].astype(float) * scale
+    centers, radii = sample["interior_centers_m"].astype(float), sample["interior_radii_m"].astype(float)
+    labels, joints = sample["labels"].astype(int), sample["joints"].astype(float) * scale
+    args = (vertices, sample["faces"], centers, radii, labels, joints)
+    fixed = skin.plausible_labels(centers, radii, labels, joints)
+    reach = skin.part_reach(centers, radii, fixed, skin.sphere_deformers(centers, fixed, joints), joints)
+    _, first, last = bone_segments(joints)
+    slack = reach + skin.REACH_MARGIN_M - skin._part_distances(bone_distances(vertices, joints)[0], first, last)
+    faded, fade = skin_weights(*args), skin.REACH_FADE_M
+    monkeypatch.setattr(skin, "REACH_FADE_M", 1e-9)
+    hard = skin_weights(*args)
+    edge, beyond = 0, 0
+    for k in range(1, N_JOINTS):
+        band = (slack[:, k] > 0) & (slack[:, k] < 0.5 * fade)
+        edge += hard[band][:, skin.SUBTREE[k]].sum() - faded[band][:, skin.SUBTREE[k]].sum()
+        beyond += faded[slack[:, k] < 0][:, skin.SUBTREE[k]].sum()
+    assert edge > 1.0 and beyond == 0
+
+
 def test_spheres_out_of_their_part_do_not_stretch_its_reach(sample, monkeypatch):
     """Spheres labelled as the left thigh that lie well out of it (a hand resting on
     it, a web of clothing, which the relabelling leaves when their neighbours share

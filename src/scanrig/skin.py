@@ -15,10 +15,10 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    other leg, but the side of the chest, whose spheres the segmentation gives to the
    arm hanging beside it, may still follow the chest. And only joints whose part
    reaches it: no farther from the part's bones than the part's own spheres that fit
-   it (step 0's limit) reach (+ 2 cm), for the joint and each joint above it. A joint
-   placed far off (an ankle on the other foot) would otherwise drag skin that lies
-   nowhere near its bones, and a waist sphere labelled as the thigh would let the
-   thigh drag the waist.
+   it (step 0's limit) reach (+ 2 cm), for the joint and each joint above it; its
+   weight fades out over the last 4 cm. A joint placed far off (an ankle on the
+   other foot) would otherwise drag skin that lies nowhere near its bones, and a
+   waist sphere labelled as the thigh would let the thigh drag the waist.
 3. Within those, a small learned model (`scanrig train skin`, weights/skin.npz) gives
    the weights from where the vertex lies along and away from each bone and from the
    labels of its nearest spheres: it learns how wide each joint's blend is on real
@@ -58,6 +58,9 @@ FAR_FACTOR = 1.6
 # (metres; stop 12, same scans: violations 6,433 -> 4,172, L1 0.159 -> 0.164; 1 cm:
 # 3,830 and 0.173; 0: 3,196 and 0.213)
 REACH_MARGIN_M = 0.02
+# and its weight fades out over this much before that (metres; stop 13, same scans:
+# violations 349 -> 161, L1 0.207 -> 0.215; 2 cm: 231 and 0.210; 6 cm: 132 and 0.225)
+REACH_FADE_M = 0.04
 # a part's reach counts only its spheres within this factor of its limit (stop 13, the
 # benchmark's 300 scans: violations 3,070 -> 349, L1 0.174 -> 0.207; 0.95: 165 and
 # 0.224; 0.9: 82 and 0.247; no limit, as at stop 12: 3,070 and 0.174)
@@ -208,33 +211,35 @@ def part_reach(centers, radii, labels, deformer, joints) -> np.ndarray:
     return reach
 
 
-def within_reach(gap, reach, joints) -> np.ndarray:
-    """(v, 21) bool: the joints whose turn may move each vertex (step 2's reach): the
-    vertex lies within REACH_MARGIN_M of the joint's part's reach and of each of its
-    ancestors'. gap (v, s): the vertices' distances to the bones, metres."""
+def reach_weights(gap, reach, joints) -> np.ndarray:
+    """(v, 21) in [0, 1]: how much each joint's turn may move each vertex (step 2's
+    reach): 1 up to REACH_FADE_M inside the joint's part's reach + REACH_MARGIN_M,
+    falling linearly to 0 there; for the joint and each of its ancestors, the least.
+    gap (v, s): the vertices' distances to the bones, metres."""
     _, first, last = bone_segments(joints)
-    within = _part_distances(gap, first, last) <= reach + REACH_MARGIN_M
+    slack = reach + REACH_MARGIN_M - _part_distances(gap, first, last)
     for j in DEPTH_ORDER:  # parents first
         if PARENTS[j] >= 0:
-            within[:, j] &= within[:, PARENTS[j]]
-    return within
+            slack[:, j] = np.minimum(slack[:, j], slack[:, PARENTS[j]])
+    return np.clip(slack / REACH_FADE_M, 0.0, 1.0)
 
 
 def vertex_features(vertices, centers, radii, labels, joints):
-    """The skin model's input per vertex, (v, f) float32, and the joints each vertex
-    may follow, (v, 21) bool (steps 0 to 2)."""
+    """The skin model's input per vertex, (v, f) float32, and how much each vertex
+    may follow each joint, (v, 21) float32 in [0, 1], 0 for a joint it may not follow
+    (steps 0 to 2)."""
     labels = plausible_labels(centers, radii, labels, joints)
     deformer = sphere_deformers(centers, labels, joints)
     k = min(NEAREST_SPHERES, len(centers))
     distance, index = cKDTree(centers).query(vertices, k=k, workers=-1)
     distance, index = distance.reshape(len(vertices), k), index.reshape(len(vertices), k)
     gap, t = bone_distances(vertices, joints)
-    within = within_reach(gap, part_reach(centers, radii, labels, deformer, joints), joints)
-    allowed = NEIGHBOURHOOD[deformer[index[:, 0]]] & within
+    fade = reach_weights(gap, part_reach(centers, radii, labels, deformer, joints), joints)
+    allowed = NEIGHBOURHOOD[deformer[index[:, 0]]] & (fade > 0)
     lost = ~allowed.any(axis=1)
     if lost.any():  # no joint near its sphere's in reach: the in-reach joint of its nearest bone
         _, first, _ = bone_segments(joints)
-        nearest = first[np.where(within[lost][:, first], gap[lost], np.inf).argmin(axis=1)]
+        nearest = first[np.where(fade[lost][:, first] > 0, gap[lost], np.inf).argmin(axis=1)]
         allowed[np.flatnonzero(lost), nearest] = True
     mix = 1.0 / np.maximum(distance, 1e-4) ** 2
     mix /= mix.sum(axis=1, keepdims=True)
@@ -242,7 +247,7 @@ def vertex_features(vertices, centers, radii, labels, joints):
     label_share = np.bincount(cell.ravel(), mix.ravel(), len(vertices) * N_JOINTS).reshape(-1, N_JOINTS)
     gap = gap / _mean_bone_length(joints)
     features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1)
-    return features.astype(np.float32), allowed
+    return features.astype(np.float32), np.where(allowed, fade, 0.0).astype(np.float32)
 
 
 @functools.lru_cache(maxsize=1)
@@ -265,8 +270,10 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | 
     vertices (v, 3), centers (n, 3), radii (n,), joints (21, 3): one frame and unit
     (metres); faces (f, 3) or None (point cloud); labels (n,) the spheres' body parts.
     """
-    features, allowed = vertex_features(vertices, centers, radii, labels, joints)
-    weights = masked_softmax(mlp(model or shipped_model(), features), allowed)
+    features, reach = vertex_features(vertices, centers, radii, labels, joints)
+    allowed = reach > 0
+    weights = masked_softmax(mlp(model or shipped_model(), features), allowed) * reach
+    weights /= weights.sum(axis=1, keepdims=True)
     if faces is not None and len(faces):
         average = _edge_average(len(vertices), faces)
         for _ in range(SMOOTHING_ROUNDS):

@@ -496,7 +496,8 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
         else:
             joints = s["joints"].astype(np.float64) * scale
             joints = joints + rng.normal(0, joint_noise_m, joints.shape)
-        f, a = vertex_features(vertices, centers, radii, labels, joints)
+        f, reach = vertex_features(vertices, centers, radii, labels, joints)
+        a = reach > 0
         features.append(f)
         allowed.append(a)
         truth.append(dense_weights({k: s[k][pick] for k in ("skin_index", "skin_weight")}))

@@ -24,7 +24,9 @@ from .body import rest_body, rig_joints, sample_phenotype
 from .damage import damage_scan
 from .pose import bvh_poses, limbs_collide, mocap_pose, pose_body, sample_procedural_pose
 
-GENERATOR_VERSION = "3"  # 2: spine and chest by rig_joints; 3: the loader keeps touching pieces, drops floors up to 8 % thick
+# 2: spine and chest by rig_joints; 3: the loader keeps touching pieces, drops floors
+# up to 8 % thick; 4: it keeps pieces as big as a hand that a hole cut loose nearby
+GENERATOR_VERSION = "4"
 MOTIONS = Path(__file__).resolve().parents[4] / "shared" / "data" / "motions"
 DEFAULTS = {
     "yaw_only_share": 0.3,     # the rest get a uniform rotation on SO(3)
