@@ -415,9 +415,9 @@ def _body_pieces(points, weight, label, count, normals=None):
     # a small piece is the body's too when it touches a big one: a hand cut off by a
     # hole, or an avatar's separate face, hair and clothes (Rocketbox has up to 80
     # pieces); or when it is as long and large as a hand (PART_MIN_LENGTH and _AREA),
-    # not thin and lies near one (PART_MAX_GAP): a head or a forearm that a bite out of the neck or the
-    # elbow cut loose. Debris is smaller and floats further off, a floor's fragments
-    # are thin, a pole is a straight rod.
+    # not thin and lies near one (PART_MAX_GAP): a head or a forearm that a bite out
+    # of the neck or the elbow cut loose. Debris is smaller and floats further off, a
+    # floor's fragments are thin or boxy, a pole is a straight rod.
     small = np.flatnonzero((solid > 0) & ~big)
     in_big = big[label]
     size = float(np.ptp(points[in_big], axis=0).max())  # the body's
