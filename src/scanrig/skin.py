@@ -135,12 +135,12 @@ def _part_bones(labels, joints) -> np.ndarray:
     return (first[None] == labels[:, None]) | (last[None] == labels[:, None])
 
 
-def part_sizes(centers, radii, labels, joints):
+def part_sizes(gap, radii, labels, joints):
     """Each sphere's size in every part, (n, 21): its distance to the part's bones plus
     its radius; and each part's limit, (21,): PART_SIZE_FACTOR x the median size of
     the spheres labelled with it, + PART_SIZE_MARGIN_M (infinite for the trunk, which
-    takes any sphere, and for labels no sphere has)."""
-    gap = bone_distances(centers, joints)[0]
+    takes any sphere, and for labels no sphere has). gap (n, s): the spheres'
+    distances to the bones of bone_segments."""
     sizes = np.stack([np.where(bones, gap, np.inf).min(axis=1) for bones in
                       _part_bones(np.arange(N_JOINTS), joints)], axis=1) + radii[:, None]
     size = sizes[np.arange(len(labels)), labels]
@@ -155,7 +155,7 @@ def plausible_labels(centers, radii, labels, joints) -> np.ndarray:
     each takes the label most of its nearest kept spheres have among the labels it
     would be in, else the label of its nearest kept trunk sphere. (A web of clothing
     between a forearm and the belly lies among forearm spheres, out of the forearm.)"""
-    sizes, limit = part_sizes(centers, radii, labels, joints)
+    sizes, limit = part_sizes(bone_distances(centers, joints)[0], radii, labels, joints)
     size = sizes[np.arange(len(labels)), labels]
     out = size > limit[labels]
     if not out.any() or out.all():
@@ -198,8 +198,9 @@ def part_reach(centers, radii, labels, deformer, joints) -> np.ndarray:
     labelled as the thigh. (Tried and dropped: only the spheres that sit on the part's
     bones; that reach falls 2 to 9 cm short of anny's blends.)"""
     _, first, last = bone_segments(joints)
-    size = _part_distances(bone_distances(centers, joints)[0], first, last) + radii[:, None]
-    own, limit = part_sizes(centers, radii, labels, joints)
+    gap = bone_distances(centers, joints)[0]
+    size = _part_distances(gap, first, last) + radii[:, None]
+    own, limit = part_sizes(gap, radii, labels, joints)
     fits = own[np.arange(len(labels)), labels] <= REACH_FIT_FACTOR * limit[labels]
     reach = np.full(N_JOINTS, np.inf)
     for j in range(N_JOINTS):

@@ -320,7 +320,7 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
     val = load_segment_samples(folders[0], "val", config, rng)
     if not train or not val:
         raise ValueError(f"{folders[0]} has no val samples, or no folder has train samples")
-    data = " ".join(str(folder) for folder in folders)
+    sources = " ".join(str(folder) for folder in folders)  # recorded with the weights
     out = Path(out)
     checkpoint = out.with_suffix(".ckpt")
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
@@ -367,13 +367,13 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
         metrics = evaluate_segment(net, config, val)
         state["history"].append({"epoch": state["epoch"], "loss": float(np.mean(losses)), **metrics})
         torch.save({"net": net.state_dict(), "optimizer": optimizer.state_dict(), "state": state}, checkpoint)
-        _save_segment(out, net, config, data, train, seed, state, metrics)
+        _save_segment(out, net, config, sources, train, seed, state, metrics)
         bar.update(1)
         bar.set_postfix(loss=f"{np.mean(losses):.4f}", acc=f"{metrics['label_accuracy']:.3f}",
                         pck=f"{metrics['pck5']:.3f}")
     bar.close()
     # (again: a finished run re-run writes the weights with what later versions add)
-    _save_segment(out, net, config, data, train, seed, state, state["history"][-1])
+    _save_segment(out, net, config, sources, train, seed, state, state["history"][-1])
     return state["history"][-1]
 
 
@@ -497,9 +497,8 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
             joints = s["joints"].astype(np.float64) * scale
             joints = joints + rng.normal(0, joint_noise_m, joints.shape)
         f, reach = vertex_features(vertices, centers, radii, labels, joints)
-        a = reach > 0
         features.append(f)
-        allowed.append(a)
+        allowed.append(reach > 0)
         truth.append(dense_weights({k: s[k][pick] for k in ("skin_index", "skin_weight")}))
     return np.concatenate(features), np.concatenate(allowed), np.concatenate(truth)
 
