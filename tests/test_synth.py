@@ -15,6 +15,7 @@ from scanrig.synth.body import rest_body, rig_joints, sample_phenotype  # noqa: 
 from scanrig.synth.dataset import DatasetError, load_sample, sample_path, synthesize  # noqa: E402
 from scanrig.synth.pose import NAMED_POSES, Pose, _directions, _flatten, limbs_collide, pose_body  # noqa: E402
 from scanrig.synth.sample import DEFAULTS, MOTIONS, clean_body, dense_weights, make_sample  # noqa: E402
+from scanrig.units import UNIT_SCALE  # noqa: E402
 
 from conftest import winding  # noqa: E402
 
@@ -30,6 +31,14 @@ def posed():
 @pytest.fixture(scope="module")
 def sample():
     return make_sample(seed=3, index=5)
+
+
+def _skin_inputs(sample):
+    """A sample's skin inputs in metres: vertices, sphere centres and radii, labels, joints."""
+    scale = UNIT_SCALE[str(sample["units"])]
+    return (sample["vertices"].astype(float) * scale, sample["interior_centers_m"].astype(float),
+            sample["interior_radii_m"].astype(float), sample["labels"].astype(int),
+            sample["joints"].astype(float) * scale)
 
 
 # ---------------------------------------------------------------- bodies and poses
@@ -128,7 +137,7 @@ def test_sample_is_deterministic(sample):
 
 def test_sample_ground_truth(sample):
     meta = json.loads(str(sample["meta"]))
-    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
+    scale = UNIT_SCALE[str(sample["units"])]
     rng = np.random.default_rng([3, 5])
     body, vertices, _, _ = clean_body(rng, DEFAULTS)
     rotation, shift = sample["rotation"].astype(float), sample["translation_m"].astype(float)
@@ -165,7 +174,7 @@ def test_spine_and_chest_sit_where_rigs_put_them(posed):
 def test_shipped_skin_model_matches_true_weights(sample):
     """A floor on one fixed sample with its true joints and labels (the benchmark,
     benchmarks/skin.py, measures the whole pipeline on the test split)."""
-    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
+    scale = UNIT_SCALE[str(sample["units"])]
     truth = dense_weights(sample)
     weights = skin_weights(sample["vertices"].astype(float) * scale, sample["faces"],
                            sample["interior_centers_m"].astype(float), sample["interior_radii_m"].astype(float),
@@ -183,9 +192,7 @@ def test_trunk_spheres_labelled_as_a_forearm_are_given_back_to_the_trunk(sample)
     or the arm next to it. (Where the pose lays the forearm against the body, the true
     labels, which follow the nearest bone, already give it some trunk spheres: the
     fixed sample's pose depends on whether ../shared's mocap clips are there.)"""
-    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
-    centers, radii = sample["interior_centers_m"].astype(float), sample["interior_radii_m"].astype(float)
-    labels, joints = sample["labels"].astype(int), sample["joints"].astype(float) * scale
+    _, centers, radii, labels, joints = _skin_inputs(sample)
     j = JOINT_INDEX
     forearm = labels == j["l_elbow"]
     trunk = np.flatnonzero(np.isin(labels, [j["spine"], j["chest"]]))
@@ -207,10 +214,7 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample):
     from scanrig.skeleton import bone_distances, bone_segments
     from scanrig.skin import REACH_MARGIN_M, SUBTREE, _part_distances, part_reach, sphere_deformers
 
-    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
-    vertices = sample["vertices"].astype(float) * scale
-    centers, radii = sample["interior_centers_m"].astype(float), sample["interior_radii_m"].astype(float)
-    labels, joints = sample["labels"].astype(int), sample["joints"].astype(float) * scale
+    vertices, centers, radii, labels, joints = _skin_inputs(sample)
     j = JOINT_INDEX
     joints[j["r_ankle"]] = joints[j["l_ankle"]] + [0.02, 0.0, 0.0]
     weights = skin_weights(vertices, sample["faces"], centers, radii, labels, joints)
@@ -231,10 +235,7 @@ def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch)
     from scanrig import skin
     from scanrig.skeleton import bone_distances, bone_segments
 
-    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
-    vertices = sample["vertices"].astype(float) * scale
-    centers, radii = sample["interior_centers_m"].astype(float), sample["interior_radii_m"].astype(float)
-    labels, joints = sample["labels"].astype(int), sample["joints"].astype(float) * scale
+    vertices, centers, radii, labels, joints = _skin_inputs(sample)
     args = (vertices, sample["faces"], centers, radii, labels, joints)
     fixed = skin.plausible_labels(centers, radii, labels, joints)
     reach = skin.part_reach(centers, radii, fixed, skin.sphere_deformers(centers, fixed, joints), joints)
@@ -258,9 +259,7 @@ def test_spheres_out_of_their_part_do_not_stretch_its_reach(sample, monkeypatch)
     reach counts only the spheres that fit it."""
     from scanrig import skin
 
-    scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[str(sample["units"])]
-    centers, radii = sample["interior_centers_m"].astype(float), sample["interior_radii_m"].astype(float)
-    labels, joints = sample["labels"].astype(int), sample["joints"].astype(float) * scale
+    _, centers, radii, labels, joints = _skin_inputs(sample)
     thigh = JOINT_INDEX["l_hip"]
 
     def reach(centers, radii, labels):
