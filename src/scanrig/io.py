@@ -429,7 +429,7 @@ def _body_pieces(points, weight, label, count, normals=None):
         nearest = np.full(count, np.inf)
         np.minimum.at(nearest, label[in_small], gap)
         touching = nearest <= TOUCH_GAP * size
-        length = np.sqrt(12.0) * spread[:, 2]  # a uniform rod's length from its spread
+        length = _lengths(spread)
         thick = spread[:, 0] >= FLOOR_THIN * spread[:, 1]  # not a fragment of a floor
         sizeable = (length >= PART_MIN_LENGTH * size) & (total >= PART_MIN_AREA * total[big].sum())
         for piece in np.flatnonzero(~touching & np.isfinite(nearest) & thick & sizeable):
@@ -494,6 +494,11 @@ def _straight_rods(centred, weight, label, axes, spread, solid):
     return rod
 
 
+def _lengths(spread) -> np.ndarray:
+    """Each piece's length from its spread along its long axis (a uniform rod's)."""
+    return np.sqrt(12.0) * spread[:, 2]
+
+
 def _is_boxy(piece, weight, label, normals) -> bool:
     """Made of planes square to each other, as a fragment of a floor slab: most of its
     area faces along three square directions (within 8 deg; the first that of its
@@ -530,7 +535,7 @@ def _pole_axis(label, total, size, keep, big, centred, weight, axes, spread):
     the body's, at least POLE_MIN_LENGTH of the body's size long and FLOOR_MIN_AREA of
     its area: a scanner's pole, which stands upright; or None. (Arguments as
     _floor_up's.)"""
-    length = np.sqrt(12.0) * spread[:, 2]  # a uniform rod's length from its spread
+    length = _lengths(spread)
     candidates = np.flatnonzero(~keep & (total >= FLOOR_MIN_AREA * total[big].sum())
                                 & (length >= POLE_MIN_LENGTH * size))
     rods = [k for k in candidates[np.argsort(-length[candidates])]
