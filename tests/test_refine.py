@@ -81,6 +81,24 @@ def test_the_turn_round_check_keeps_the_front(body, monkeypatch, facing):
     assert angle_deg(unchecked.facing, [0, 0, facing]) < 1
 
 
+def test_toes_tell_a_body_seen_from_behind(body):
+    """The test body facing +Z has its toes in front ("front"); turned half round about
+    up they point back; a kneeling body's toes, behind but well below the ankles,
+    say nothing."""
+    import scanrig
+    from scanrig import pipeline
+
+    rig = scanrig.rig(body, skin=False)
+    joints = rig.frame.to_canonical(rig.joints)
+    assert pipeline.toes_point(joints) == "front"
+    turned = joints * [-1, 1, -1]
+    assert pipeline.toes_point(turned) == "back"
+    kneeling = turned.copy()
+    for side in "lr":
+        kneeling[JOINT_INDEX[f"{side}_toe"], 1] = kneeling[JOINT_INDEX[f"{side}_ankle"], 1] - 0.12
+    assert pipeline.toes_point(kneeling) is None
+
+
 @pytest.mark.parametrize("facing", [1.0, -1.0])
 def test_the_upside_down_check_turns_the_body_back_up(body, monkeypatch, facing):
     """The orientation stage answers 'up -Y' for a body standing up +Y and facing +Z,

@@ -29,6 +29,11 @@ AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1),
 MIN_CONFIDENCE = 0.3
 # the turn-round check's margin in mean joint confidence (see _turn_round_check)
 TURN_MIN_GAIN = 0.02
+# and its toes test: a foot whose toe lies this far behind its ankle (metres, along
+# the facing) points backwards unless the toe also lies this far below the ankle (a
+# kneeling body's feet)
+TOE_BEHIND_M = 0.04
+TOE_DOWN_M = 0.08
 # the upside-down check (see _upside_down_check) looks again at skeletons this lopsided
 # or this unsure, and takes a frame turned upside down when its joints are this much
 # more confident
@@ -336,9 +341,34 @@ def _turn_round_check(cloud, options, clock, found):
     frame = found[0]
     turned = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
     other = _segment_and_refine(cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
+    if toes_point(found[4]) == "back" and toes_point(other[4]) == "front":
+        return other
     gain = float(np.mean(other[2]) - np.mean(found[2]))
     moves = [np.linalg.norm(f[4] - f[1], axis=1).mean() for f in (found, other)]
     return other if gain > TURN_MIN_GAIN and moves[1] < moves[0] else found
+
+
+def toes_point(joints) -> str | None:
+    """Where both feet of a skeleton (canonical joints) point: "back" when each toe
+    lies TOE_BEHIND_M behind its ankle and not TOE_DOWN_M below it (a body kneeling
+    with its feet stretched behind it points its toes down), "front" when each lies
+    TOE_BEHIND_M in front of it, else None.
+
+    Toes point forwards on standing, sitting and lying bodies alike, and their
+    segmentation is sure even when the rest of a body seen from behind looks right
+    to every network. Chosen on the synthetic val split (150 scans x 4 rotations,
+    the stop-13 pipeline): the 3 rigs turned round (122 to 166 degrees off) had both
+    toes 7 to 10 cm behind and within 5 cm of level with the ankles; of the 597
+    others, none had both behind and level (8 rigs of 2 kneeling bodies had them
+    behind, 11 to 17 cm down)."""
+    j = JOINT_INDEX
+    ahead = np.array([joints[j[f"{s}_toe"], 2] - joints[j[f"{s}_ankle"], 2] for s in "lr"])
+    down = np.array([joints[j[f"{s}_ankle"], 1] - joints[j[f"{s}_toe"], 1] for s in "lr"])
+    if (ahead < -TOE_BEHIND_M).all() and (down < TOE_DOWN_M).all():
+        return "back"
+    if (ahead > TOE_BEHIND_M).all():
+        return "front"
+    return None
 
 
 def _upside_down_check(cloud, options, clock, found):
