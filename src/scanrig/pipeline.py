@@ -328,8 +328,10 @@ def _segment_and_refine(cloud, frame, options, clock):
 
 def _turn_round_check(cloud, options, clock, found):
     """The body seen from behind: segment the cloud in the frame turned half round about
-    up too, and take that frame when its joints are clearly the more confident (mean
-    confidence higher by TURN_MIN_GAIN) and the refinement moves them less.
+    up too, and take that frame when both toes point backwards in the found frame and
+    forwards in the turned one (toes_point), or when its joints are clearly the more
+    confident (mean confidence higher by TURN_MIN_GAIN) and the refinement moves them
+    less.
 
     Both networks of the orientation's half-turn check now and then agree on the
     wrong answer with certainty; a body segmented from behind gives joints that its
@@ -354,9 +356,9 @@ def toes_point(joints) -> str | None:
     with its feet stretched behind it points its toes down), "front" when each lies
     TOE_BEHIND_M in front of it, else None.
 
-    Toes point forwards on standing, sitting and lying bodies alike, and their
-    segmentation is sure even when the rest of a body seen from behind looks right
-    to every network. Chosen on the synthetic val split (150 scans x 4 rotations,
+    Toes point forwards on standing, sitting and lying bodies alike, and the
+    segmenter finds them (the feet stick out) even when every network takes the rest
+    of a body seen from behind for its front. Chosen on the synthetic val split (150 scans x 4 rotations,
     the stop-13 pipeline): the 3 rigs turned round (122 to 166 degrees off) had both
     toes 7 to 10 cm behind and within 5 cm of level with the ankles; of the 597
     others, none had both behind and level (8 rigs of 2 kneeling bodies had them
