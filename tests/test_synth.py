@@ -368,6 +368,31 @@ def test_train_segment_on_two_folders_writes_a_usable_model(tmp_path, tiny_data)
     assert main(["train", "skin", "--data", str(tiny_data), str(other), "--out", str(tmp_path / "k.npz")]) == 2
 
 
+def test_train_orient_on_two_folders_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
+    """One epoch of each stage on two folders' train splits, twice with one seed: the
+    same weights; the shipped runtime loads them and finds an up for a scan."""
+    import torch
+
+    from scanrig.cli import main
+    from scanrig.orient import OrientationModel
+
+    other = tmp_path / "other"
+    synthesize(other, 3, seed=8, workers=0, progress=False)
+    runs = []
+    for name in ("a.pt", "b.pt"):
+        assert main(["train", "orient", "--data", str(tiny_data), str(other), "--out", str(tmp_path / name),
+                     "--epochs-up", "1", "--epochs-facing", "1", "--epochs-refine", "1", "--epochs-flip", "1",
+                     "--seed", "3", "--quiet"]) == 0
+        runs.append(torch.load(tmp_path / name, map_location="cpu", weights_only=False))
+    assert runs[0]["meta"]["train"] == 2 and runs[0]["meta"]["data"] == f"{tiny_data} {other}"
+    for net in ("up", "facing", "refine", "flip"):
+        assert all(torch.equal(v, runs[1][net][k]) for k, v in runs[0][net].items())
+    s = load_sample(sample_path(tiny_data, 1))
+    up = OrientationModel.load(tmp_path / "a.pt").predict_up(s["interior_centers_m"].astype(np.float64),
+                                                             s["interior_radii_m"].astype(np.float64))
+    assert np.isclose(np.linalg.norm(up), 1.0)
+
+
 def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
     from scanrig.cli import main
     from scanrig.runtime import mlp

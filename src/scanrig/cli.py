@@ -237,12 +237,12 @@ def _train(args) -> int:
         if not (Path(folder) / "manifest.json").exists():
             print(f"scanrig: error: {folder}: not a dataset from scanrig synth (no manifest.json)", file=sys.stderr)
             return EXIT_USAGE
-    if len(args.data) > 1 and args.model != "segment":
+    if len(args.data) > 1 and args.model not in ("segment", "orient"):
         print(f"scanrig: error: train {args.model} takes one --data folder", file=sys.stderr)
         return EXIT_USAGE
     data = args.data[0]
     if args.model == "orient":
-        metrics = train_orient(data, args.out, epochs_up=args.epochs_up, epochs_facing=args.epochs_facing,
+        metrics = train_orient(args.data, args.out, epochs_up=args.epochs_up, epochs_facing=args.epochs_facing,
                                epochs_refine=args.epochs_refine, epochs_flip=args.epochs_flip, seed=args.seed,
                                lr_facing=args.lr or 5e-4,
                                init=args.init, progress=not args.quiet)
@@ -340,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train the models on a synthetic dataset")
     train.add_argument("model", choices=["orient", "segment", "refine", "frame", "skin"])
     train.add_argument("--data", required=True, nargs="+",
-                       help="a dataset folder from scanrig synth (segment: several, trained on all, validated on the first)")
+                       help="a dataset folder from scanrig synth (segment, orient: several, trained on all, validated on the first)")
     train.add_argument("--out", required=True, help="weights file (a checkpoint beside it resumes)")
     train.add_argument("--epochs-up", type=int, default=150)
     train.add_argument("--epochs-facing", type=int, default=180)

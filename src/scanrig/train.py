@@ -42,8 +42,9 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
                  epochs_flip: int = 80, seed: int = 0, batch: int = 32, lr_facing: float = 5e-4, init=None,
                  progress: bool = True) -> dict:
     """Train the up network, the facing ViT, the up refinement and the half-turn check
-    on a synthetic dataset; write `out`. `init`: start from these weights (a
-    fine-tuning run; a stage given 0 epochs keeps its network as it is).
+    on a synthetic dataset; write `out`. `data`: a folder, or several (train on all
+    their train splits, validate on the first's val split). `init`: start from these
+    weights (a fine-tuning run; a stage given 0 epochs keeps its network as it is).
 
     Returns the validation metrics (median and p95 angle errors, degrees).
     """
@@ -54,9 +55,12 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
     rng = np.random.default_rng(seed)
     config = OrientConfig()
     up_net, facing_net, refine_net, flip_net = build_models(config)
-    train, val = load_clouds(data, "train"), load_clouds(data, "val")
+    folders = [data] if isinstance(data, (str, Path)) else list(data)
+    train = [cloud for folder in folders for cloud in load_clouds(folder, "train")]
+    val = load_clouds(folders[0], "val")
     if not train or not val:
-        raise ValueError(f"{data} has no train or val samples")
+        raise ValueError(f"{folders[0]} has no val samples, or no folder has train samples")
+    sources = " ".join(str(folder) for folder in folders)  # recorded with the weights
     if init is not None:
         start = torch.load(init, map_location="cpu", weights_only=False)
         for net, key in ((up_net, "up"), (facing_net, "facing"), (refine_net, "refine"), (flip_net, "flip")):
@@ -208,7 +212,7 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
     torch.save({"config": dataclasses.asdict(config), "up": up_net.state_dict(),
                 "facing": facing_net.state_dict(), "refine": refine_net.state_dict(),
                 **({"flip": flip_net.state_dict()} if trained_flip else {}),
-                "meta": {"data": str(data), "train": len(train), "val_n": len(val), "seed": seed,
+                "meta": {"data": sources, "train": len(train), "val_n": len(val), "seed": seed,
                          "epochs_up": epochs_up, "epochs_facing": epochs_facing, "epochs_refine": epochs_refine,
                          "epochs_flip": epochs_flip,
                          "init": None if init is None else str(init), "lr_facing": lr_facing,
