@@ -254,6 +254,8 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
                 found = _upside_down_check(cloud, options, clock, found)
             if options.orient and options.lopsided_check:
                 found = _lopsided_check(cloud, options, clock, found, given_up=up is not None)
+            if options.orient and options.turn_round_check:
+                found = _toes_check(cloud, options, clock, found)
             frame, _, confidence, parts, joints = found
             # the skeleton frame reads whole skeletons: a joint placed from its
             # neighbours (no sphere had its label) would turn it
@@ -328,10 +330,8 @@ def _segment_and_refine(cloud, frame, options, clock):
 
 def _turn_round_check(cloud, options, clock, found):
     """The body seen from behind: segment the cloud in the frame turned half round about
-    up too, and take that frame when both toes point backwards in the found frame and
-    forwards in the turned one (toes_point), or when its joints are clearly the more
-    confident (mean confidence higher by TURN_MIN_GAIN) and the refinement moves them
-    less.
+    up too, and take that frame when its joints are clearly the more confident (mean
+    confidence higher by TURN_MIN_GAIN) and the refinement moves them less.
 
     Both networks of the orientation's half-turn check now and then agree on the
     wrong answer with certainty; a body segmented from behind gives joints that its
@@ -343,11 +343,22 @@ def _turn_round_check(cloud, options, clock, found):
     frame = found[0]
     turned = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
     other = _segment_and_refine(cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
-    if toes_point(found[4]) == "back" and toes_point(other[4]) == "front":
-        return other
     gain = float(np.mean(other[2]) - np.mean(found[2]))
     moves = [np.linalg.norm(f[4] - f[1], axis=1).mean() for f in (found, other)]
     return other if gain > TURN_MIN_GAIN and moves[1] < moves[0] else found
+
+
+def _toes_check(cloud, options, clock, found):
+    """The body still seen from behind, by its toes: when both point backwards
+    (toes_point), segment the cloud in the frame turned half round about up and take
+    it if both point forwards there. It comes after the other checks, since turning a
+    body back up can leave it facing backwards."""
+    if toes_point(found[4]) != "back":
+        return found
+    frame = found[0]
+    turned = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
+    other = _segment_and_refine(cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
+    return other if toes_point(other[4]) == "front" else found
 
 
 def toes_point(joints) -> str | None:
