@@ -328,6 +328,12 @@ def _segment_and_refine(cloud, frame, options, clock):
     return frame, joints, confidence, parts, refined
 
 
+def _segment_turned_round(cloud, options, clock, frame):
+    """_segment_and_refine in `frame` turned half round about its up."""
+    turned = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
+    return _segment_and_refine(cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
+
+
 def _turn_round_check(cloud, options, clock, found):
     """The body seen from behind: segment the cloud in the frame turned half round about
     up too, and take that frame when its joints are clearly the more confident (mean
@@ -340,9 +346,7 @@ def _turn_round_check(cloud, options, clock, found):
     scans round and none of the others). With the floor's exact up (stop 11) the val
     rigs it turns gain 0.024 to 0.051 and a realval case standing right gained 0.011
     turned round, so the margin went from 0.01 to 0.02 (val: the same 5 turns)."""
-    frame = found[0]
-    turned = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
-    other = _segment_and_refine(cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
+    other = _segment_turned_round(cloud, options, clock, found[0])
     gain = float(np.mean(other[2]) - np.mean(found[2]))
     moves = [np.linalg.norm(f[4] - f[1], axis=1).mean() for f in (found, other)]
     return other if gain > TURN_MIN_GAIN and moves[1] < moves[0] else found
@@ -355,9 +359,7 @@ def _toes_check(cloud, options, clock, found):
     body back up can leave it facing backwards."""
     if toes_point(found[4]) != "back":
         return found
-    frame = found[0]
-    turned = CanonicalFrame.from_orientation(frame.rotation[1], -frame.rotation[2], frame.origin)
-    other = _segment_and_refine(cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
+    other = _segment_turned_round(cloud, options, clock, found[0])
     return other if toes_point(other[4]) == "front" else found
 
 
