@@ -371,11 +371,12 @@ def toes_point(joints) -> str | None:
 
     Toes point forwards on standing, sitting and lying bodies alike, and the
     segmenter finds them (the feet stick out) even when every network takes the rest
-    of a body seen from behind for its front. Chosen on the synthetic val split (150 scans x 4 rotations,
-    the stop-13 pipeline): the 3 rigs turned round (122 to 166 degrees off) had both
-    toes 7 to 10 cm behind and within 5 cm of level with the ankles; of the 597
-    others, none had both behind and level (8 rigs of 2 kneeling bodies had them
-    behind, 11 to 17 cm down)."""
+    of a body seen from behind for its front. Chosen on the synthetic val split (150
+    scans x 4 rotations, the stop-13 pipeline): the 3 rigs turned round (122 to 166
+    degrees off) had both toes 7 to 10 cm behind and from 4 cm below to 4 cm above
+    the ankles; of the 597 others, none had both behind and level (8 rigs of 2
+    kneeling bodies had them behind, 11 to 17 cm down). With orientation run 7 the
+    check turns 3 val rigs round and changes no other (MODEL_CARD, stop 14)."""
     j = JOINT_INDEX
     ahead = np.array([joints[j[f"{s}_toe"], 2] - joints[j[f"{s}_ankle"], 2] for s in "lr"])
     down = np.array([joints[j[f"{s}_ankle"], 1] - joints[j[f"{s}_toe"], 1] for s in "lr"])
