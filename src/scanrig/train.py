@@ -32,6 +32,18 @@ def load_clouds(folder, split: str) -> list:
     return out
 
 
+def _train_and_val(data, load):
+    """The train samples of one dataset folder or several (`data`), the val samples of
+    the first, and the folders as one string to record with the weights. `load(folder,
+    split)` reads one split of one folder."""
+    folders = [data] if isinstance(data, (str, Path)) else list(data)
+    train = [sample for folder in folders for sample in load(folder, "train")]
+    val = load(folders[0], "val")
+    if not train or not val:
+        raise ValueError(f"{folders[0]} has no val samples, or no folder has train samples")
+    return train, val, " ".join(str(folder) for folder in folders)
+
+
 def _perturb(up, rng, degrees):
     """up turned by a random angle of about `degrees` (the up network's error)."""
     axis = np.cross(up, rng.normal(size=3))
@@ -55,12 +67,7 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
     rng = np.random.default_rng(seed)
     config = OrientConfig()
     up_net, facing_net, refine_net, flip_net = build_models(config)
-    folders = [data] if isinstance(data, (str, Path)) else list(data)
-    train = [cloud for folder in folders for cloud in load_clouds(folder, "train")]
-    val = load_clouds(folders[0], "val")
-    if not train or not val:
-        raise ValueError(f"{folders[0]} has no val samples, or no folder has train samples")
-    sources = " ".join(str(folder) for folder in folders)  # recorded with the weights
+    train, val, sources = _train_and_val(data, load_clouds)
     if init is not None:
         start = torch.load(init, map_location="cpu", weights_only=False)
         for net, key in ((up_net, "up"), (facing_net, "facing"), (refine_net, "refine"), (flip_net, "flip")):
@@ -319,12 +326,7 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
         config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in start_from["config"].items()})
         net = build_model(config)
         net.load_state_dict(start_from["net"])
-    folders = [data] if isinstance(data, (str, Path)) else list(data)
-    train = [s for folder in folders for s in load_segment_samples(folder, "train", config, rng)]
-    val = load_segment_samples(folders[0], "val", config, rng)
-    if not train or not val:
-        raise ValueError(f"{folders[0]} has no val samples, or no folder has train samples")
-    sources = " ".join(str(folder) for folder in folders)  # recorded with the weights
+    train, val, sources = _train_and_val(data, lambda folder, split: load_segment_samples(folder, split, config, rng))
     out = Path(out)
     checkpoint = out.with_suffix(".ckpt")
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
