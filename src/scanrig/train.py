@@ -521,8 +521,6 @@ def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 60
     import torch
     from tqdm import tqdm
 
-    from .io import atomic_write
-
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     start = time.time()
