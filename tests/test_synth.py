@@ -459,3 +459,16 @@ def test_train_frame_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
     model = {k: v for k, v in runs[0].items() if k != "meta"}
     up, facing = skeleton_frame(samples[0]["joints"], model)
     assert np.isclose(np.linalg.norm(up), 1) and abs(up @ facing) < 1e-6
+
+
+def test_train_frame_on_two_folders_turns_the_train_scans(tmp_path, tiny_data):
+    from scanrig.cli import main
+
+    other = tmp_path / "other"
+    synthesize(other, 3, seed=8, workers=0, progress=False)
+    out = tmp_path / "f.npz"
+    assert main(["train", "frame", "--data", str(tiny_data), str(other), "--out", str(out), "--turns", "2",
+                 "--epochs", "2", "--quiet"]) == 0
+    with np.load(out) as saved:
+        meta = json.loads(str(saved["meta"]))
+    assert meta["train"] == 4 and meta["val"] == 1 and meta["data"] == f"{tiny_data} {other}"

@@ -237,7 +237,7 @@ def _train(args) -> int:
         if not (Path(folder) / "manifest.json").exists():
             print(f"scanrig: error: {folder}: not a dataset from scanrig synth (no manifest.json)", file=sys.stderr)
             return EXIT_USAGE
-    if len(args.data) > 1 and args.model not in ("segment", "orient"):
+    if len(args.data) > 1 and args.model not in ("segment", "orient", "frame"):
         print(f"scanrig: error: train {args.model} takes one --data folder", file=sys.stderr)
         return EXIT_USAGE
     data = args.data[0]
@@ -253,8 +253,8 @@ def _train(args) -> int:
         metrics = train_refine(data, args.out, epochs=args.epochs or 40, seed=args.seed, lr=args.lr or 1e-3,
                                init=args.init, progress=not args.quiet)
     elif args.model == "frame":
-        metrics = train_skeleton_frame(data, args.out, epochs=args.epochs or 600, seed=args.seed,
-                                       lr=args.lr or 2e-3, progress=not args.quiet)
+        metrics = train_skeleton_frame(args.data, args.out, epochs=args.epochs or 600, seed=args.seed,
+                                       lr=args.lr or 2e-3, turns=args.turns, progress=not args.quiet)
     else:
         metrics = train_skin(data, args.out, epochs=args.epochs or 40, seed=args.seed,
                              predicted=args.predicted, progress=not args.quiet)
@@ -340,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train the models on a synthetic dataset")
     train.add_argument("model", choices=["orient", "segment", "refine", "frame", "skin"])
     train.add_argument("--data", required=True, nargs="+",
-                       help="a dataset folder from scanrig synth (segment, orient: several, trained on all, validated on the first)")
+                       help="a dataset folder from scanrig synth (segment, orient, frame: several, trained on all, validated on the first)")
     train.add_argument("--out", required=True, help="weights file (a checkpoint beside it resumes)")
     train.add_argument("--epochs-up", type=int, default=150)
     train.add_argument("--epochs-facing", type=int, default=180)
@@ -348,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--epochs-flip", type=int, default=80, help="orient: half-turn check epochs")
     train.add_argument("--epochs", type=int,
                        help="segment (default 20), refine and skin (default 40), frame (default 600): epochs")
+    train.add_argument("--turns", type=int, default=1,
+                       help="frame: each train scan through the pipeline this many times, randomly turned after the first")
     train.add_argument("--predicted", action="store_true",
                        help="skin: train on the pipeline's own sphere labels and joints, not the true ones")
     train.add_argument("--lr", type=float, help="peak learning rate, cosine decay (segment, refine: default 1e-3; "

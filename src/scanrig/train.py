@@ -815,17 +815,20 @@ def evaluate_frame(model, samples) -> dict:
 def train_skeleton_frame(data, out, *, epochs: int = 600, seed: int = 0, hidden: int = 256, lr: float = 2e-3,
                          turns: int = 1, tilt_deg: float = 8.0, max_scans: int | None = None,
                          progress: bool = True) -> dict:
-    """Train the skeleton-frame model (orient.skeleton_frame) on a synthetic dataset:
-    the shipped pipeline's refined joints on the train split, the true up and facing
-    as targets (loss: squared distance of the unit vectors); write `out` (.npz).
-    Fresh tilts and mirrors every epoch. Minutes on a CPU, the pipeline's joints
-    most of them; no checkpoint. Returns the validation metrics."""
+    """Train the skeleton-frame model (orient.skeleton_frame) on a synthetic dataset,
+    or several (`data`: train on all their train splits, `turns` times each, validate
+    on the first's val split once): the shipped pipeline's refined joints, the true up
+    and facing as targets (loss: squared distance of the unit vectors); write `out`
+    (.npz). Fresh tilts and mirrors every epoch. Minutes on a CPU, the pipeline's
+    joints most of them; no checkpoint. Returns the validation metrics."""
     start = time.time()
-    train = load_frame_samples(data, "train", turns=turns, seed=seed, max_scans=max_scans, progress=progress)
-    val = load_frame_samples(data, "val", max_scans=max_scans, progress=progress)
-    if not train or not val:
-        raise ValueError(f"{data} has no train or val samples")
-    meta = {"data": str(data), "train": len(train), "val": len(val), "turns": turns, "seed": seed, "epochs": epochs,
+
+    def load(folder, split):
+        return load_frame_samples(folder, split, turns=turns if split == "train" else 1, seed=seed,
+                                  max_scans=max_scans, progress=progress)
+
+    train, val, sources = _train_and_val(data, load)
+    meta = {"data": sources, "train": len(train), "val": len(val), "turns": turns, "seed": seed, "epochs": epochs,
             "hidden": hidden, "lr": lr}
     return fit_skeleton_frame(train, val, out, epochs=epochs, seed=seed, hidden=hidden, lr=lr, tilt_deg=tilt_deg,
                               progress=progress, meta=meta, start=start)
