@@ -47,6 +47,10 @@ LOPSIDED_ASYMMETRY = 0.3
 LOPSIDED_TILT_DEG = 20.0
 LOPSIDED_TURN_DEG = 45.0
 SYMMETRIC = 0.15
+# the skeleton check (see _skeleton_check) segments again where the skeleton frame
+# turns the facing by this much (degrees) up to SKELETON_RECHECK_MAX_DEG
+SKELETON_RECHECK_DEG = 20.0
+SKELETON_RECHECK_MAX_DEG = 90.0
 # a joint below this confidence is reported (and drawn) as a guess
 LOW_CONFIDENCE = 0.3
 # the spheres' volume over their convex hull's: up to 0.36 for synthetic bodies and
@@ -256,11 +260,14 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
                 found = _lopsided_check(cloud, options, clock, found, given_up=up is not None)
             if options.orient and options.turn_round_check:
                 found = _toes_check(cloud, options, clock, found)
-            frame, _, confidence, parts, joints = found
             # the skeleton frame reads whole skeletons: a joint placed from its
             # neighbours (no sphere had its label) would turn it
-            if options.orient and options.skeleton_frame and (confidence > MISSING_CONFIDENCE).all():
-                frame, joints = _skeleton_frame(frame, joints, given_up=up is not None)
+            if options.orient and options.skeleton_frame and (found[2] > MISSING_CONFIDENCE).all():
+                found = _skeleton_check(cloud, options, clock, found, given_up=up is not None)
+                frame, joints = _skeleton_frame(found[0], found[4], given_up=up is not None)
+            else:
+                frame, joints = found[0], found[4]
+            confidence, parts = found[2], found[3]
         else:
             frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
         labels = parts.labels
@@ -453,14 +460,37 @@ def _skeleton_frame(frame, joints, given_up: bool):
     (orient.skeleton_frame), unless that tilts it by more than MAX_SKELETON_TILT_DEG or
     turns its facing by more than MAX_SKELETON_TURN_DEG; a given up stands. Returns
     (frame, the joints in it)."""
+    turned, tilt, turn = _skeleton_reading(frame, joints, given_up)
+    if tilt > MAX_SKELETON_TILT_DEG or turn > MAX_SKELETON_TURN_DEG:
+        return frame, joints
+    return turned, turned.to_canonical(frame.to_input(joints))
+
+
+def _skeleton_reading(frame, joints, given_up: bool):
+    """The frame that orient.skeleton_frame reads from the refined joints (canonical),
+    a given up standing, and how far it tilts up and turns the facing (degrees)."""
     up, facing = skeleton_frame(joints)
     if given_up:
         up = np.array([0.0, 1.0, 0.0])
-    tilt, turn = angle_deg(up, [0, 1, 0]), angle_deg(facing, [0, 0, 1])
-    if tilt > MAX_SKELETON_TILT_DEG or turn > MAX_SKELETON_TURN_DEG:
-        return frame, joints
     turned = CanonicalFrame.from_orientation(frame.rotation.T @ up, frame.rotation.T @ facing, frame.origin)
-    return turned, turned.to_canonical(frame.to_input(joints))
+    return turned, angle_deg(up, [0, 1, 0]), angle_deg(facing, [0, 0, 1])
+
+
+def _skeleton_check(cloud, options, clock, found, given_up: bool):
+    """A skeleton read far from its frame's facing: when the skeleton frame turns it
+    by SKELETON_RECHECK_DEG to SKELETON_RECHECK_MAX_DEG (within the tilt limit),
+    segment the cloud in the turned frame and take that when the skeleton found there
+    agrees (turns it by less than SKELETON_RECHECK_DEG, every joint found).
+
+    A skeleton found in a frame 40 to 60 degrees off is read less surely than one found
+    near its own frame, which the segmenter was trained on."""
+    turned, tilt, turn = _skeleton_reading(found[0], found[4], given_up)
+    if tilt > MAX_SKELETON_TILT_DEG or not SKELETON_RECHECK_DEG < turn <= SKELETON_RECHECK_MAX_DEG:
+        return found
+    other = _segment_and_refine(cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
+    _, tilt, turn = _skeleton_reading(other[0], other[4], given_up)
+    agrees = tilt <= MAX_SKELETON_TILT_DEG and turn < SKELETON_RECHECK_DEG
+    return other if agrees and (other[2] > MISSING_CONFIDENCE).all() else found
 
 
 def template_joints(canonical, radii):
