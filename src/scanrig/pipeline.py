@@ -483,7 +483,10 @@ def _skeleton_check(cloud, options, clock, found, given_up: bool):
     agrees (turns it by less than SKELETON_RECHECK_DEG, every joint found).
 
     A skeleton found in a frame 40 to 60 degrees off is read less surely than one found
-    near its own frame, which the segmenter was trained on."""
+    near its own frame, which the segmenter was trained on. Chosen on the synthetic
+    val split (150 scans x 4 rotations, skeleton frame run 2): it set 000821/3 right
+    (44.1 -> 3.1 degrees; the first reading, 60.1 degrees, was over the turn limit) and
+    moved no other rig by 5 degrees; 4 % of the val skeletons are segmented again."""
     turned, tilt, turn = _skeleton_reading(found[0], found[4], given_up)
     if tilt > MAX_SKELETON_TILT_DEG or not SKELETON_RECHECK_DEG < turn <= SKELETON_RECHECK_MAX_DEG:
         return found
