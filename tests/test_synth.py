@@ -472,3 +472,23 @@ def test_train_frame_on_two_folders_turns_the_train_scans(tmp_path, tiny_data):
     with np.load(out) as saved:
         meta = json.loads(str(saved["meta"]))
     assert meta["train"] == 4 and meta["val"] == 1 and meta["data"] == f"{tiny_data} {other}"
+    assert len(list(tmp_path.glob("f.*.samples.npz"))) == 3  # train of each folder, val of the first
+
+
+def test_load_frame_samples_goes_on_from_its_file(tmp_path, tiny_data, monkeypatch):
+    """The samples kept so far are read back, not found again; a file made with other
+    arguments is ignored."""
+    from scanrig import pipeline, train
+
+    kept = tmp_path / "kept.npz"
+    first = train.load_frame_samples(tiny_data, "train", turns=2, resume=kept)
+    key = str(np.load(kept)["key"])
+    train._write_frame_samples(kept, key, first[:1], 1)  # as if stopped after the first scan
+    calls = []
+    real = pipeline.rig_cloud
+    monkeypatch.setattr(pipeline, "rig_cloud", lambda *a, **k: calls.append(1) or real(*a, **k))
+    again = train.load_frame_samples(tiny_data, "train", turns=2, resume=kept)
+    assert len(calls) == 1 and len(again) == 2
+    for a, b in zip(first, again):
+        assert np.allclose(a["joints"], b["joints"]) and np.allclose(a["facing"], b["facing"])
+    assert len(train.load_frame_samples(tiny_data, "train", turns=1, resume=kept)) == 1 and len(calls) == 2

@@ -8,6 +8,7 @@ engine precomputed (interior clouds) and never recomputes it.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -17,6 +18,7 @@ import numpy as np
 from .geometry import random_rotation, rotate, volume_centroid
 from .orient import (HALF_TURNS, CanonicalFrame, OrientConfig, build_models, flip_input, refine_input,
                      slice_images, turn_slices, up_input, yaw_of)
+from .skeleton import N_JOINTS
 from .synth.dataset import load_sample, split_of
 
 
@@ -742,12 +744,14 @@ def train_refine(data, out, *, epochs: int = 40, seed: int = 0, batch: int = 16,
 # ---------------------------------------------------------------- the skeleton's frame
 
 def load_frame_samples(folder, split: str, *, turns: int = 1, seed: int = 0, max_scans: int | None = None,
-                       progress: bool = False) -> list:
+                       progress: bool = False, resume=None) -> list:
     """Per scan of a split and per turn: its interior cloud through the shipped pipeline
     (without the skeleton frame), and in the pipeline's canonical frame its refined
     joints and the true up and facing. Turn 0 is the stored cloud; each further turn
     turns it by a random rotation first (seeded by `seed`, the scan and the turn), so
-    that the pipeline errs differently."""
+    that the pipeline errs differently. `resume`: a file that keeps the samples found
+    so far (every FRAME_SAVE_EVERY scans and at the end); a rerun with the same
+    arguments goes on from it (the whole seed-1 train split twice takes an hour)."""
     from tqdm import tqdm
 
     from .interior import InteriorCloud
@@ -756,9 +760,14 @@ def load_frame_samples(folder, split: str, *, turns: int = 1, seed: int = 0, max
 
     keys = ("interior_centers_m", "interior_radii_m", "up", "facing")
     paths = [p for p in sorted((Path(folder) / "samples").glob("*.npz")) if split_of(int(p.stem)) == split]
-    out = []
     runs = [(turn, path) for turn in range(turns) for path in paths[:max_scans]]
-    for turn, path in tqdm(runs, desc=f"frame inputs ({split})", disable=not progress):
+    key = json.dumps([str(Path(folder).resolve()), split, turns, seed, max_scans])
+    out, done = _read_frame_samples(resume, key)
+    for k, (turn, path) in enumerate(tqdm(runs, desc=f"frame inputs ({split})", disable=not progress)):
+        if k < done:
+            continue
+        if resume is not None and k > done and k % FRAME_SAVE_EVERY == 0:
+            _write_frame_samples(resume, key, out, k)  # the samples of the first k scans
         s = load_sample(path, keys)
         rotation = np.eye(3) if turn == 0 else random_rotation(np.random.default_rng([seed, int(path.stem), turn]))
         centers = s["interior_centers_m"].astype(np.float64) @ rotation.T
@@ -771,7 +780,33 @@ def load_frame_samples(folder, split: str, *, turns: int = 1, seed: int = 0, max
         to_canonical = rig.frame.rotation @ rotation
         out.append({"joints": rig.frame.to_canonical(rig.joints), "up": to_canonical @ s["up"].astype(np.float64),
                     "facing": to_canonical @ s["facing"].astype(np.float64)})
+    if resume is not None:
+        _write_frame_samples(resume, key, out, len(runs))
     return out
+
+
+FRAME_SAVE_EVERY = 100
+
+
+def _write_frame_samples(path, key: str, samples: list, done: int) -> None:
+    from .io import atomic_write
+
+    arrays = {name: np.array([s[name] for s in samples]).reshape(len(samples), *shape)
+              for name, shape in (("joints", (N_JOINTS, 3)), ("up", (3,)), ("facing", (3,)))}
+    with atomic_write(Path(path)) as file:
+        np.savez(file, key=np.array(key), done=np.array(done), **arrays)
+
+
+def _read_frame_samples(path, key: str):
+    """The samples kept in `path` and how many scans they came from, or ([], 0) when
+    there is no such file or it was made with other arguments."""
+    if path is None or not Path(path).exists():
+        return [], 0
+    with np.load(path) as saved:
+        if str(saved["key"]) != key:
+            return [], 0
+        samples = [{"joints": j, "up": u, "facing": f} for j, u, f in zip(saved["joints"], saved["up"], saved["facing"])]
+        return samples, int(saved["done"])
 
 
 def frame_batch(samples, rng, *, tilt_deg: float):
@@ -819,13 +854,18 @@ def train_skeleton_frame(data, out, *, epochs: int = 600, seed: int = 0, hidden:
     or several (`data`: train on all their train splits, `turns` times each, validate
     on the first's val split once): the shipped pipeline's refined joints, the true up
     and facing as targets (loss: squared distance of the unit vectors); write `out`
-    (.npz). Fresh tilts and mirrors every epoch. Minutes on a CPU, the pipeline's
-    joints most of them; no checkpoint. Returns the validation metrics."""
+    (.npz). Fresh tilts and mirrors every epoch. Most of the time goes to the
+    pipeline's joints (an hour for the seed-1 train split twice), which are kept beside
+    `out` as they come and resume a stopped run; the fit itself (minutes) has no
+    checkpoint. Returns the validation metrics."""
     start = time.time()
 
     def load(folder, split):
+        # the samples are kept beside `out` as they come, so that a stopped run goes on
+        tag = hashlib.sha1(str(Path(folder).resolve()).encode()).hexdigest()[:8]
         return load_frame_samples(folder, split, turns=turns if split == "train" else 1, seed=seed,
-                                  max_scans=max_scans, progress=progress)
+                                  max_scans=max_scans, progress=progress,
+                                  resume=Path(out).with_name(f"{Path(out).stem}.{tag}.{split}.samples.npz"))
 
     train, val, sources = _train_and_val(data, load)
     meta = {"data": sources, "train": len(train), "val": len(val), "turns": turns, "seed": seed, "epochs": epochs,
