@@ -99,6 +99,50 @@ def test_toes_tell_a_body_seen_from_behind(body):
     assert pipeline.toes_point(kneeling) is None
 
 
+def test_knees_tell_a_body_seen_from_behind(body):
+    """The test body's knees bent (each ankle moved 10 cm back, -Z) bend "back"; the
+    skeleton turned half round about up bends them "front"; one knee bent and one
+    straight says nothing."""
+    import scanrig
+    from scanrig import pipeline
+
+    rig = scanrig.rig(body, skin=False)
+    joints = rig.frame.to_canonical(rig.joints)
+    bent = joints.copy()
+    for side in "lr":
+        bent[JOINT_INDEX[f"{side}_ankle"], 2] -= 0.10
+    assert pipeline.knees_bend(bent) == "back"
+    assert pipeline.knees_bend(bent * [-1, 1, -1]) == "front"
+    one = bent.copy()
+    one[JOINT_INDEX["l_ankle"]] = one[JOINT_INDEX["l_knee"]] + (one[JOINT_INDEX["l_knee"]] - one[JOINT_INDEX["l_hip"]])
+    assert pipeline.knees_bend(one) is None
+
+
+def test_the_legs_check_turns_round_only_where_the_legs_agree(body, monkeypatch):
+    """Knees bending forwards send the skeleton to be segmented turned half round; that
+    frame is taken when its knees bend backwards, and not when its legs are straight."""
+    import scanrig
+    from scanrig import pipeline
+
+    rig = scanrig.rig(body, skin=False)
+    straight = rig.frame.to_canonical(rig.joints)
+    for side in "lr":  # legs straight, toes level with the ankles (the toes test says nothing)
+        hip, knee, ankle, toe = (JOINT_INDEX[f"{side}_{name}"] for name in ("hip", "knee", "ankle", "toe"))
+        straight[ankle] = straight[knee] + (straight[knee] - straight[hip])
+        straight[toe] = straight[ankle] + [0.0, -0.05, 0.0]
+    joints = straight.copy()
+    for side in "lr":
+        joints[JOINT_INDEX[f"{side}_ankle"], 2] -= 0.10
+        joints[JOINT_INDEX[f"{side}_toe"], 2] -= 0.10
+    behind = ("frame", None, None, None, joints * [-1, 1, -1])
+    ahead = ("turned", None, None, None, joints)
+    straight = ("straight", None, None, None, straight)
+    for turned, expected in ((ahead, "turned"), (straight, "frame")):
+        monkeypatch.setattr(pipeline, "_segment_turned_round", lambda *args, turned=turned: turned)
+        assert pipeline._legs_check(None, None, None, behind)[0] == expected
+    assert pipeline._legs_check(None, None, None, ahead)[0] == "turned"  # nothing to check
+
+
 @pytest.mark.parametrize("facing", [1.0, -1.0])
 def test_the_upside_down_check_turns_the_body_back_up(body, monkeypatch, facing):
     """The orientation stage answers 'up -Y' for a body standing up +Y and facing +Z,

@@ -34,6 +34,9 @@ TURN_MIN_GAIN = 0.02
 # kneeling body's feet)
 TOE_BEHIND_M = 0.04
 TOE_DOWN_M = 0.08
+# and its knees test: a knee bends forwards when its shin turns from the thigh's line
+# towards the front by more than this sine (about 6 degrees; see knees_bend)
+KNEE_FORWARD_SINE = 0.1
 # the upside-down check (see _upside_down_check) looks again at skeletons this lopsided
 # or this unsure, and takes a frame turned upside down when its joints are this much
 # more confident
@@ -259,7 +262,7 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
             if options.orient and options.lopsided_check:
                 found = _lopsided_check(cloud, options, clock, found, given_up=up is not None)
             if options.orient and options.turn_round_check:
-                found = _toes_check(cloud, options, clock, found)
+                found = _legs_check(cloud, options, clock, found)
             # the skeleton frame reads whole skeletons: a joint placed from its
             # neighbours (no sphere had its label) would turn it
             if options.orient and options.skeleton_frame and (found[2] > MISSING_CONFIDENCE).all():
@@ -359,15 +362,20 @@ def _turn_round_check(cloud, options, clock, found):
     return other if gain > TURN_MIN_GAIN and moves[1] < moves[0] else found
 
 
-def _toes_check(cloud, options, clock, found):
-    """The body still seen from behind, by its toes: when both point backwards
-    (toes_point), segment the cloud in the frame turned half round about up and take
-    it if both point forwards there. It comes after the other checks, since turning a
-    body back up can leave it facing backwards."""
-    if toes_point(found[4]) != "back":
-        return found
-    other = _segment_turned_round(cloud, options, clock, found[0])
-    return other if toes_point(other[4]) == "front" else found
+def _legs_check(cloud, options, clock, found):
+    """The body still seen from behind, by its legs: when both toes point backwards
+    (toes_point) or both knees bend forwards (knees_bend), segment the cloud in the
+    frame turned half round about up and take it if the same test reverses there. It
+    comes after the other checks, since turning a body back up can leave it facing
+    backwards."""
+    other = None
+    for test, behind, ahead in ((toes_point, "back", "front"), (knees_bend, "front", "back")):
+        if test(found[4]) == behind:
+            if other is None:
+                other = _segment_turned_round(cloud, options, clock, found[0])
+            if test(other[4]) == ahead:
+                return other
+    return found
 
 
 def toes_point(joints) -> str | None:
@@ -391,6 +399,34 @@ def toes_point(joints) -> str | None:
         return "back"
     if (ahead > TOE_BEHIND_M).all():
         return "front"
+    return None
+
+
+def knees_bend(joints) -> str | None:
+    """Where both knees of a skeleton (canonical joints) bend: "front" when each shin
+    turns from its thigh's line towards the facing by more than KNEE_FORWARD_SINE
+    (the sine of the angle, about the body's left-right axis), "back" when each turns
+    as far towards the back, else None (straight legs).
+
+    A knee only bends backwards, standing, sitting, kneeling or leaping (on the rigs
+    of standing bodies its sine is some 0.15: the knee joint sits in front of the
+    hip-ankle line), so a skeleton whose knees both bend forwards is seen from
+    behind. Chosen at stop 16 on the rigs of the stop-15 pipeline: test 000300/2, a
+    leap, ended turned 166 degrees round with its toes level with its ankles, where
+    the toes test says nothing, and both knees bending forwards (sines 0.12 and
+    0.25); of the 1,199 other synthetic val and test rigs none had both knees bend
+    forwards by more than 0.04, and none of realval's 200."""
+    j = JOINT_INDEX
+    sines = []
+    for s in "lr":
+        thigh = joints[j[f"{s}_knee"]] - joints[j[f"{s}_hip"]]
+        shin = joints[j[f"{s}_ankle"]] - joints[j[f"{s}_knee"]]
+        sines.append(np.cross(thigh, shin)[0] / max(np.linalg.norm(thigh) * np.linalg.norm(shin), 1e-9))
+    sines = np.array(sines)
+    if (sines < -KNEE_FORWARD_SINE).all():
+        return "front"
+    if (sines > KNEE_FORWARD_SINE).all():
+        return "back"
     return None
 
 
