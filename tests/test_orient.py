@@ -187,3 +187,27 @@ def test_skeleton_check_segments_again_where_the_skeleton_turns_far(monkeypatch)
         assert (out is not found) == taken
         if taken:
             assert np.allclose(out[0].rotation[2], yaw(first)[:, 2])
+
+
+def test_skeleton_frame_reads_a_skeleton_with_a_joint_missing(body, monkeypatch):
+    """A joint placed from its neighbours (no sphere had its label) does not keep the
+    skeleton frame from turning the rig's frame."""
+    import scanrig
+    from scanrig import pipeline
+    from scanrig.joints import MISSING_CONFIDENCE
+    from scanrig.skeleton import JOINT_INDEX
+
+    segment_and_refine = pipeline._segment_and_refine
+
+    def hand_missing(*args):
+        frame, joints, confidence, parts, refined = segment_and_refine(*args)
+        confidence = confidence.copy()
+        confidence[JOINT_INDEX["l_hand"]] = MISSING_CONFIDENCE
+        return frame, joints, confidence, parts, refined
+
+    read = []
+    skeleton_frame = pipeline._skeleton_frame
+    monkeypatch.setattr(pipeline, "_segment_and_refine", hand_missing)
+    monkeypatch.setattr(pipeline, "_skeleton_frame", lambda *a, **k: read.append(1) or skeleton_frame(*a, **k))
+    rig = scanrig.rig(body, skin=False)
+    assert read and rig.confidence[JOINT_INDEX["l_hand"]] == MISSING_CONFIDENCE

@@ -263,9 +263,9 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
                 found = _lopsided_check(cloud, options, clock, found, given_up=up is not None)
             if options.orient and options.turn_round_check:
                 found = _legs_check(cloud, options, clock, found)
-            # the skeleton frame reads whole skeletons: a joint placed from its
-            # neighbours (no sphere had its label) would turn it
-            if options.orient and options.skeleton_frame and (found[2] > MISSING_CONFIDENCE).all():
+            # also where a joint was placed from its neighbours (no sphere had its
+            # label): the skeleton frame was trained on such skeletons too (stop 16)
+            if options.orient and options.skeleton_frame:
                 found = _skeleton_check(cloud, options, clock, found, given_up=up is not None)
                 frame, joints = _skeleton_frame(found[0], found[4], given_up=up is not None)
             else:
@@ -516,7 +516,7 @@ def _skeleton_check(cloud, options, clock, found, given_up: bool):
     """A skeleton read far from its frame's facing: when the skeleton frame turns it
     by SKELETON_RECHECK_DEG to SKELETON_RECHECK_MAX_DEG (within the tilt limit),
     segment the cloud in the turned frame and take that when the skeleton found there
-    agrees (turns it by less than SKELETON_RECHECK_DEG, every joint found).
+    agrees (turns it by less than SKELETON_RECHECK_DEG).
 
     A skeleton found in a frame 40 to 60 degrees off is read less surely than one found
     near its own frame, which the segmenter was trained on. Chosen on the synthetic
@@ -529,7 +529,7 @@ def _skeleton_check(cloud, options, clock, found, given_up: bool):
     other = _segment_and_refine(cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
     _, tilt, turn = _skeleton_reading(other[0], other[4], given_up)
     agrees = tilt <= MAX_SKELETON_TILT_DEG and turn < SKELETON_RECHECK_DEG
-    return other if agrees and (other[2] > MISSING_CONFIDENCE).all() else found
+    return other if agrees else found
 
 
 def template_joints(canonical, radii):
