@@ -13,7 +13,7 @@ import numpy as np
 from .geometry import unit, volume_centroid
 from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
-from .joints import MISSING_CONFIDENCE, JointOptions, extract_joints
+from .joints import JointOptions, extract_joints
 from .metrics import angle_deg
 from .orient import (MAX_SKELETON_TILT_DEG, MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation, level_up,
                      estimate_orientation, skeleton_frame, upside_down)
