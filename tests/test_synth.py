@@ -492,3 +492,18 @@ def test_load_frame_samples_goes_on_from_its_file(tmp_path, tiny_data, monkeypat
     for a, b in zip(first, again):
         assert np.allclose(a["joints"], b["joints"]) and np.allclose(a["facing"], b["facing"])
     assert len(train.load_frame_samples(tiny_data, "train", turns=1, resume=kept)) == 1 and len(calls) == 2
+
+
+def test_a_vertex_belongs_to_the_sphere_it_lies_on():
+    """A vertex on a big sphere's surface is that sphere's, though a small sphere's centre
+    lies nearer it (a hand's sphere against the hips)."""
+    from scipy.spatial import cKDTree
+
+    from scanrig.skin import own_spheres
+
+    centers = np.array([[0.0, 0.0, 0.0], [0.08, 0.0, 0.0], [0.0, 0.3, 0.0]])
+    radii = np.array([0.1, 0.01, 0.1])
+    vertices = np.array([[0.1, 0.0, 0.0], [0.0, 0.4, 0.0]])
+    distance, index = cKDTree(centers).query(vertices, k=3)
+    assert index[0, 0] == 1  # the small sphere's centre is the nearest
+    assert own_spheres(distance, index, radii).tolist() == [0, 2]

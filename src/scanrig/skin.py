@@ -10,7 +10,9 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    segmentation's label k: the bones into and out of joint k), the nearest; the
    sphere follows that bone's start joint. The labels keep an arm resting on the
    torso from taking the torso's spheres.
-2. A vertex may only follow its nearest sphere's deformer, the joints one skeleton hop
+2. A vertex may only follow its own sphere's deformer (of its nearest spheres, the one
+   of least power distance, |v - c|^2 - r^2: skin over a big hip sphere belongs to it
+   even where a small hand sphere's centre lies nearer), the joints one skeleton hop
    from it and the deformer's grandparent: the inside of a thigh never follows the
    other leg, but the side of the chest, whose spheres the segmentation gives to the
    arm hanging beside it, may still follow the chest. And only joints whose part
@@ -225,6 +227,15 @@ def reach_weights(gap, reach, joints) -> np.ndarray:
     return np.clip(slack / REACH_FADE_M, 0.0, 1.0)
 
 
+def own_spheres(distance, index, radii) -> np.ndarray:
+    """(v,) int: each vertex's own sphere among its nearest ones (distance, index: (v, k)
+    from the k-d tree), the one of least power distance |v - c|^2 - r^2 (step 2). Chosen
+    at stop 16 on the skin benchmark's 300 cached rigs: posing violations 161 -> 153,
+    L1 0.2153 -> 0.2144 (by |v - c| - r: 155 and 0.2141); the benchmark itself then
+    gave 166 -> 160 and 0.212 -> 0.211."""
+    return index[np.arange(len(index)), np.argmin(distance ** 2 - radii[index] ** 2, axis=1)]
+
+
 def vertex_features(vertices, centers, radii, labels, joints):
     """The skin model's input per vertex, (v, f) float32, and how much each vertex
     may follow each joint, (v, 21) float32 in [0, 1], 0 for a joint it may not follow
@@ -236,7 +247,7 @@ def vertex_features(vertices, centers, radii, labels, joints):
     distance, index = distance.reshape(len(vertices), k), index.reshape(len(vertices), k)
     gap, t = bone_distances(vertices, joints)
     fade = reach_weights(gap, part_reach(centers, radii, labels, deformer, joints), joints)
-    allowed = NEIGHBOURHOOD[deformer[index[:, 0]]] & (fade > 0)
+    allowed = NEIGHBOURHOOD[deformer[own_spheres(distance, index, radii)]] & (fade > 0)
     lost = ~allowed.any(axis=1)
     if lost.any():  # no joint near its sphere's in reach: the in-reach joint of its nearest bone
         _, first, _ = bone_segments(joints)
