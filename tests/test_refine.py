@@ -21,6 +21,16 @@ def segmented(body):
     return frame.to_canonical(cloud.centers), cloud.radii, parts, joints
 
 
+@pytest.fixture(scope="module")
+def rigged_joints(body):
+    """The test body's rigged joints in the rig's canonical frame (a fresh copy each time)."""
+    import scanrig
+
+    rig = scanrig.rig(body, skin=False)
+    joints = rig.frame.to_canonical(rig.joints)
+    return lambda: joints.copy()
+
+
 def test_inputs_name_the_joint_the_points_look_at(segmented):
     canonical, radii, parts, joints = segmented
     points, context = refine_inputs(canonical, radii, parts.probabilities, parts.attention, parts.votes, joints)
@@ -81,15 +91,13 @@ def test_the_turn_round_check_keeps_the_front(body, monkeypatch, facing):
     assert angle_deg(unchecked.facing, [0, 0, facing]) < 1
 
 
-def test_toes_tell_a_body_seen_from_behind(body):
+def test_toes_tell_a_body_seen_from_behind(rigged_joints):
     """The test body facing +Z has its toes in front ("front"); turned half round about
     up they point back; a kneeling body's toes, behind but well below the ankles,
     say nothing."""
-    import scanrig
     from scanrig import pipeline
 
-    rig = scanrig.rig(body, skin=False)
-    joints = rig.frame.to_canonical(rig.joints)
+    joints = rigged_joints()
     assert pipeline.toes_point(joints) == "front"
     turned = joints * [-1, 1, -1]
     assert pipeline.toes_point(turned) == "back"
@@ -99,16 +107,13 @@ def test_toes_tell_a_body_seen_from_behind(body):
     assert pipeline.toes_point(kneeling) is None
 
 
-def test_knees_tell_a_body_seen_from_behind(body):
+def test_knees_tell_a_body_seen_from_behind(rigged_joints):
     """The test body's knees bent (each ankle moved 10 cm back, -Z) bend "back"; the
     skeleton turned half round about up bends them "front"; one knee bent and one
     straight says nothing."""
-    import scanrig
     from scanrig import pipeline
 
-    rig = scanrig.rig(body, skin=False)
-    joints = rig.frame.to_canonical(rig.joints)
-    bent = joints.copy()
+    bent = rigged_joints()
     for side in "lr":
         bent[JOINT_INDEX[f"{side}_ankle"], 2] -= 0.10
     assert pipeline.knees_bend(bent) == "back"
@@ -118,14 +123,12 @@ def test_knees_tell_a_body_seen_from_behind(body):
     assert pipeline.knees_bend(one) is None
 
 
-def test_the_legs_check_turns_round_only_where_the_legs_agree(body, monkeypatch):
+def test_the_legs_check_turns_round_only_where_the_legs_agree(rigged_joints, monkeypatch):
     """Knees bending forwards send the skeleton to be segmented turned half round; that
     frame is taken when its knees bend backwards, and not when its legs are straight."""
-    import scanrig
     from scanrig import pipeline
 
-    rig = scanrig.rig(body, skin=False)
-    straight = rig.frame.to_canonical(rig.joints)
+    straight = rigged_joints()
     for side in "lr":  # legs straight, toes level with the ankles (the toes test says nothing)
         hip, knee, ankle, toe = (JOINT_INDEX[f"{side}_{name}"] for name in ("hip", "knee", "ankle", "toe"))
         straight[ankle] = straight[knee] + (straight[knee] - straight[hip])
