@@ -507,3 +507,58 @@ def test_a_vertex_belongs_to_the_sphere_it_lies_on():
     distance, index = cKDTree(centers).query(vertices, k=3)
     assert index[0, 0] == 1  # the small sphere's centre is the nearest
     assert own_spheres(distance, index, radii).tolist() == [0, 2]
+
+
+def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(sample):
+    """After the averaging over the mesh's edges the fade is applied again: in the outer
+    half of each part's fade band the part carries less weight than with the fade's
+    mask alone (which let the averaging bring a hand's weight back onto the hips)."""
+    from scanrig import skin
+    from scanrig.runtime import mlp
+    from scanrig.skeleton import bone_distances, bone_segments
+
+    vertices, centers, radii, labels, joints = _skin_inputs(sample)
+    faces = sample["faces"]
+    features, fade, _ = skin.vertex_features(vertices, centers, radii, labels, joints)
+    masked = skin._faded(skin.masked_softmax(mlp(skin.shipped_model(), features), fade > 0), fade)
+    average = skin._edge_average(len(vertices), faces)
+    for _ in range(skin.SMOOTHING_ROUNDS):
+        masked = average @ masked
+    masked = skin._top(masked * (fade > 0), skin.MAX_INFLUENCES)
+    weights = skin_weights(vertices, faces, centers, radii, labels, joints)
+    assert np.allclose(weights.sum(axis=1), 1.0, atol=1e-5) and ((weights > 0).sum(axis=1) <= 4).all()
+    fixed = skin.plausible_labels(centers, radii, labels, joints)
+    reach = skin.part_reach(centers, radii, fixed, skin.sphere_deformers(centers, fixed, joints), joints)
+    _, first, last = bone_segments(joints)
+    slack = reach + skin.REACH_MARGIN_M - skin._part_distances(bone_distances(vertices, joints)[0], first, last)
+    body = ~skin.loose_vertices(vertices, faces, joints)
+    less = more = 0.0
+    for k in range(1, N_JOINTS):
+        edge = body & (slack[:, k] > 0) & (slack[:, k] < 0.5 * skin.REACH_FADE_M)
+        change = weights[edge][:, skin.SUBTREE[k]].sum() - masked[edge][:, skin.SUBTREE[k]].sum()
+        less, more = less + max(-change, 0), more + max(change, 0)
+    assert less > 1.0 and more < 0.1 * less, (less, more)
+
+
+def test_a_loose_piece_takes_the_weights_of_the_body_skin_nearest_it(sample):
+    """A piece of the mesh that holds no bone's nearest skin (a scrap beside the right
+    foot) follows the body's skin nearest it; the body's own weights do not change."""
+    from scanrig.skin import loose_vertices
+
+    vertices, centers, radii, labels, joints = _skin_inputs(sample)
+    faces = sample["faces"]
+    foot = np.argmin(np.linalg.norm(vertices - joints[JOINT_INDEX["r_toe"]], axis=1))
+    outward = vertices[foot] - joints[JOINT_INDEX["r_toe"]]
+    scrap = vertices[foot] + 0.005 * outward / np.linalg.norm(outward) + 0.003 * np.array(
+        [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    tetrahedron = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]) + len(vertices)
+    both = np.concatenate([vertices, scrap]), np.concatenate([faces, tetrahedron])
+    loose = loose_vertices(vertices, faces, joints)  # the sample's floor fragments and scraps
+    assert loose_vertices(*both, joints).tolist() == loose.tolist() + [True] * 4
+    alone = skin_weights(vertices, faces, centers, radii, labels, joints)
+    weights = skin_weights(*both, centers, radii, labels, joints)
+    assert np.array_equal(weights[:len(vertices)], alone)
+    body = np.flatnonzero(~loose)
+    nearest = body[np.argmin(np.linalg.norm(vertices[body][:, None] - scrap[None], axis=2), axis=0)]
+    assert np.allclose(weights[len(vertices):], alone[nearest], atol=1e-6)
+    assert alone[foot].argmax() in (JOINT_INDEX["r_toe"], JOINT_INDEX["r_ankle"])

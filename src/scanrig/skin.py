@@ -25,8 +25,13 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    the weights from where the vertex lies along and away from each bone and from the
    labels of its nearest spheres: it learns how wide each joint's blend is on real
    bodies (anny's artist-made weights), which no fixed falloff gets right.
-4. On meshes, two rounds of averaging over the mesh's edges smooth label seams; then
-   the 4 largest weights are kept and renormalised.
+4. On meshes, two rounds of averaging over the mesh's edges smooth label seams, and
+   step 2's fade is applied again (the averaging would carry a part's weight back out
+   to the edge of its reach); then the 4 largest weights are kept and renormalised.
+5. A loose piece of a mesh, one that holds none of the skin nearest any bone (a shoe
+   sole, a strap or a scrap of hair that the loader keeps beside the body), takes the
+   weights of the body's skin nearest it: its own nearest sphere may be another limb's
+   (a right shoe against the left shin of crossed legs).
 """
 from __future__ import annotations
 
@@ -35,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .runtime import mlp
@@ -67,6 +73,8 @@ REACH_FADE_M = 0.04
 # benchmark's 300 scans: violations 3,070 -> 349, L1 0.174 -> 0.207; 0.95: 165 and
 # 0.224; 0.9: 82 and 0.247; no limit, as at stop 12: 3,070 and 0.174)
 REACH_FIT_FACTOR = 1.0
+# step 5: points along each bone whose nearest vertex marks its piece as the body's
+BONE_SAMPLES = 8
 
 
 def _neighbourhood() -> np.ndarray:
@@ -237,9 +245,10 @@ def own_spheres(distance, index, radii) -> np.ndarray:
 
 
 def vertex_features(vertices, centers, radii, labels, joints):
-    """The skin model's input per vertex, (v, f) float32, and how much each vertex
-    may follow each joint, (v, 21) float32 in [0, 1], 0 for a joint it may not follow
-    (steps 0 to 2)."""
+    """The skin model's input per vertex, (v, f) float32; how much each vertex may
+    follow each joint, (v, 21) float32 in [0, 1], 0 for a joint it may not follow
+    (steps 0 to 2); and the reach's fade alone, (v, 21), without the rule of the
+    vertex's own sphere."""
     labels = plausible_labels(centers, radii, labels, joints)
     deformer = sphere_deformers(centers, labels, joints)
     k = min(NEAREST_SPHERES, len(centers))
@@ -259,7 +268,7 @@ def vertex_features(vertices, centers, radii, labels, joints):
     label_share = np.bincount(cell.ravel(), mix.ravel(), len(vertices) * N_JOINTS).reshape(-1, N_JOINTS)
     gap = gap / _mean_bone_length(joints)
     features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1)
-    return features.astype(np.float32), np.where(allowed, fade, 0.0).astype(np.float32)
+    return features.astype(np.float32), np.where(allowed, fade, 0.0).astype(np.float32), fade
 
 
 @functools.lru_cache(maxsize=1)
@@ -282,16 +291,48 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | 
     vertices (v, 3), centers (n, 3), radii (n,), joints (21, 3): one frame and unit
     (metres); faces (f, 3) or None (point cloud); labels (n,) the spheres' body parts.
     """
-    features, reach = vertex_features(vertices, centers, radii, labels, joints)
-    allowed = reach > 0
-    weights = masked_softmax(mlp(model or shipped_model(), features), allowed) * reach
-    weights /= weights.sum(axis=1, keepdims=True)
-    if faces is not None and len(faces):
-        average = _edge_average(len(vertices), faces)
-        for _ in range(SMOOTHING_ROUNDS):
-            weights = average @ weights
-        weights *= allowed
-    return _top(weights, MAX_INFLUENCES)
+    features, reach, fade = vertex_features(vertices, centers, radii, labels, joints)
+    weights = _faded(masked_softmax(mlp(model or shipped_model(), features), reach > 0), reach)
+    if faces is None or not len(faces):
+        return _top(weights, MAX_INFLUENCES)
+    average = _edge_average(len(vertices), faces)
+    for _ in range(SMOOTHING_ROUNDS):
+        weights = average @ weights
+    # the fade again, not only its mask (stop 17, the skin benchmark's 300 cached rigs:
+    # posing violations 153 -> 91, L1 0.214 -> 0.236; step 5 then 91 -> 62, L1 0.236)
+    weights = _top(_faded(weights, reach), MAX_INFLUENCES)
+    loose = np.flatnonzero(loose_vertices(vertices, faces, joints))
+    if len(loose):  # within the loose vertices' own reach (a piece far out keeps its own)
+        body = np.flatnonzero(~np.isin(np.arange(len(vertices)), loose))
+        _, nearest = cKDTree(vertices[body]).query(vertices[loose], workers=-1)
+        taken = weights[body[nearest]] * fade[loose]
+        total = taken.sum(axis=1)
+        weights[loose[total > 0]] = taken[total > 0] / total[total > 0, None]
+    return weights
+
+
+def _faded(weights, fade) -> np.ndarray:
+    """Weights times each joint's fade (step 2), renormalised."""
+    weights = weights * fade
+    return weights / weights.sum(axis=1, keepdims=True)
+
+
+def loose_vertices(vertices, faces, joints) -> np.ndarray:
+    """(v,) bool: the vertices of the mesh's loose pieces (step 5), those of its pieces
+    (connected over edges) that hold no vertex nearest one of BONE_SAMPLES points
+    along a bone."""
+    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    graph = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(vertices),) * 2)
+    count, piece = connected_components(graph, directed=False)
+    if count == 1:
+        return np.zeros(len(vertices), dtype=bool)
+    ends, _, _ = bone_segments(joints)
+    t = np.linspace(0.0, 1.0, BONE_SAMPLES)[None, :, None]
+    points = ends[:, :1] + t * (ends[:, 1:] - ends[:, :1])
+    _, nearest = cKDTree(vertices).query(points.reshape(-1, 3), workers=-1)
+    holds = np.zeros(count, dtype=bool)
+    holds[piece[nearest]] = True
+    return ~holds[piece]
 
 
 def _edge_average(n, faces) -> sp.csr_matrix:
