@@ -562,3 +562,26 @@ def test_a_loose_piece_takes_the_weights_of_the_body_skin_nearest_it(sample):
     nearest = body[np.argmin(np.linalg.norm(vertices[body][:, None] - scrap[None], axis=2), axis=0)]
     assert np.allclose(weights[len(vertices):], alone[nearest], atol=1e-6)
     assert alone[foot].argmax() in (JOINT_INDEX["r_toe"], JOINT_INDEX["r_ankle"])
+
+
+def test_a_mesh_cut_at_its_uv_seams_has_no_loose_pieces(sample):
+    """A mesh as given (kept for its UVs) repeats its vertices along the seams: its
+    pieces are the welded mesh's, so a UV island is no loose piece."""
+    from scanrig.skeleton import bone_distances
+    from scanrig.skin import loose_vertices
+
+    vertices, _, _, _, joints = _skin_inputs(sample)
+    faces = sample["faces"]
+    welded = loose_vertices(vertices, faces, joints)
+    # an island: the faces within 3 cm of the body's vertex farthest from its bones
+    body = np.flatnonzero(sample["is_body"] & ~welded)
+    far = body[bone_distances(vertices[body], joints)[0].min(axis=1).argmax()]
+    island = np.linalg.norm(vertices[faces].mean(axis=1) - vertices[far], axis=1) < 0.03
+    copies = np.unique(faces[island])
+    index = np.arange(len(vertices))
+    index[copies] = len(vertices) + np.arange(len(copies))
+    cut = faces.copy()
+    cut[island] = index[faces[island]]
+    loose = loose_vertices(np.concatenate([vertices, vertices[copies]]), cut, joints)
+    assert island.sum() > 10
+    assert loose.tolist() == welded.tolist() + welded[copies].tolist()

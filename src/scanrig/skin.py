@@ -319,11 +319,13 @@ def _faded(weights, fade) -> np.ndarray:
 
 def loose_vertices(vertices, faces, joints) -> np.ndarray:
     """(v,) bool: the vertices of the mesh's loose pieces (step 5), those of its pieces
-    (connected over edges) that hold no vertex nearest one of BONE_SAMPLES points
-    along a bone."""
-    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    graph = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(vertices),) * 2)
-    count, piece = connected_components(graph, directed=False)
+    (connected over edges, vertices at one position joined: a mesh as given is cut at
+    its UV seams) that hold no vertex nearest one of BONE_SAMPLES points along a bone."""
+    count, piece = _pieces(len(vertices), faces)
+    if count > 1:
+        _, same = np.unique(vertices, axis=0, return_inverse=True)
+        count, piece = _pieces(same.max() + 1, same.reshape(-1)[faces])
+        piece = piece[same.reshape(-1)]
     if count == 1:
         return np.zeros(len(vertices), dtype=bool)
     ends, _, _ = bone_segments(joints)
@@ -333,6 +335,13 @@ def loose_vertices(vertices, faces, joints) -> np.ndarray:
     holds = np.zeros(count, dtype=bool)
     holds[piece[nearest]] = True
     return ~holds[piece]
+
+
+def _pieces(n, faces):
+    """The number of connected pieces of a mesh of n vertices, and each vertex's piece."""
+    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    return connected_components(sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)),
+                                directed=False)
 
 
 def _edge_average(n, faces) -> sp.csr_matrix:
