@@ -585,3 +585,23 @@ def test_a_mesh_cut_at_its_uv_seams_has_no_loose_pieces(sample):
     loose = loose_vertices(np.concatenate([vertices, vertices[copies]]), cut, joints)
     assert island.sum() > 10
     assert loose.tolist() == welded.tolist() + welded[copies].tolist()
+
+
+def test_a_part_whose_label_is_mostly_another_parts_is_held_to_the_size_of_bodies(sample, monkeypatch):
+    """Where the segmentation gives a hand most of the hips it rests on, the hand's own
+    median would let those spheres keep the label; PART_SIZE_CAP (what parts measure on
+    the training bodies) gives them back and leaves the hand's own spheres alone."""
+    from scanrig import skin
+
+    _, centers, radii, labels, joints = _skin_inputs(sample)
+    j = JOINT_INDEX
+    hand = np.flatnonzero(labels == j["r_hand"])
+    trunk = np.flatnonzero(np.isin(labels, [j["hips"], j["spine"]]))
+    near = trunk[np.argsort(np.linalg.norm(centers[trunk] - joints[j["r_hand"]], axis=1))[:3 * len(hand)]]
+    wrong = labels.copy()
+    wrong[near] = j["r_hand"]
+    fixed = skin.plausible_labels(centers, radii, wrong, joints)
+    assert np.mean(fixed[near] != j["r_hand"]) > 0.8
+    assert np.mean(fixed[hand] == j["r_hand"]) > 0.8
+    monkeypatch.setattr(skin, "PART_SIZE_CAP", np.full(N_JOINTS, np.inf))
+    assert np.mean(skin.plausible_labels(centers, radii, wrong, joints)[near] != j["r_hand"]) < 0.5

@@ -56,6 +56,14 @@ WEIGHTS = Path(__file__).parent / "weights" / "skin.npz"
 # 10): posing violations 4,986 -> 705, L1 0.198 -> 0.189.
 PART_SIZE_FACTOR = 1.2
 PART_SIZE_MARGIN_M = 0.01
+# ... of that median, at most this many mean bone lengths per part (JOINT_NAMES order):
+# the 99th percentile over the seed-1 dataset's 2,700 train scans of the median with
+# the true labels (`python tools/part_sizes.py --data DIR`). Where the segmentation
+# gives the hips under a resting hand to the hand, most of the hand's label is hips
+# and its median would let them all stay (stop 17, the skin benchmark's 300 cached
+# rigs posed about three axes: violations 239 -> 36, L1 0.2327 -> 0.2338)
+PART_SIZE_CAP = np.array([0.851, 0.841, 0.824, 0.379, 0.552, 0.602, 0.455, 0.373, 0.407, 0.627, 0.512,
+                          0.347, 0.289, 0.587, 0.455, 0.367, 0.407, 0.622, 0.515, 0.346, 0.292])
 TRUNK = [JOINT_INDEX[name] for name in ("hips", "spine", "chest")]
 RELABEL_NEIGHBOURS = 5
 # a sphere this far out of its part (its size over the part's limit) is relabelled
@@ -148,15 +156,16 @@ def _part_bones(labels, joints) -> np.ndarray:
 def part_sizes(gap, radii, labels, joints):
     """Each sphere's size in every part, (n, 21): its distance to the part's bones plus
     its radius; and each part's limit, (21,): PART_SIZE_FACTOR x the median size of
-    the spheres labelled with it, + PART_SIZE_MARGIN_M (infinite for the trunk, which
-    takes any sphere, and for labels no sphere has). gap (n, s): the spheres'
-    distances to the bones of bone_segments."""
+    the spheres labelled with it (at most PART_SIZE_CAP mean bone lengths), +
+    PART_SIZE_MARGIN_M (infinite for the trunk, which takes any sphere, and for labels
+    no sphere has). gap (n, s): the spheres' distances to the bones of bone_segments."""
     sizes = np.stack([np.where(bones, gap, np.inf).min(axis=1) for bones in
                       _part_bones(np.arange(N_JOINTS), joints)], axis=1) + radii[:, None]
     size = sizes[np.arange(len(labels)), labels]
     limit = np.full(N_JOINTS, np.inf)
+    most = PART_SIZE_CAP * _mean_bone_length(joints)
     for part in np.setdiff1d(labels, TRUNK):
-        limit[part] = PART_SIZE_FACTOR * np.median(size[labels == part]) + PART_SIZE_MARGIN_M
+        limit[part] = PART_SIZE_FACTOR * min(np.median(size[labels == part]), most[part]) + PART_SIZE_MARGIN_M
     return sizes, limit
 
 
