@@ -2,10 +2,11 @@
 at it: the upper arm follows l_shoulder, the thigh l_hip).
 
 0. A sphere labelled as a limb, the neck or the head that is far bigger or farther
-   from that part's bones than the part's other spheres takes the label of its
-   nearest plausible neighbours: the segmentation gives a belly under a forearm held
-   across it to the forearm, or a shoulder to the head, and a whole patch of skin
-   would follow the wrong bone. One far out of it takes only a label it fits.
+   from that part's bones than the part's other spheres (or than the part is on the
+   training bodies) takes the label of its nearest plausible neighbours: the
+   segmentation gives a belly under a forearm held across it to the forearm, or a
+   shoulder to the head, and a whole patch of skin would follow the wrong bone. One
+   far out of it takes only a label it fits.
 1. Each interior sphere gets a deformer: of the bones next to its body part (the
    segmentation's label k: the bones into and out of joint k), the nearest; the
    sphere follows that bone's start joint. The labels keep an arm resting on the
