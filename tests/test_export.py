@@ -145,6 +145,18 @@ def test_glb_keeps_texture_and_colours(tmp_path, body, validator):
             assert document.images and document.materials[0].pbrMetallicRoughness.baseColorTexture is not None
 
 
+def test_a_coloured_mesh_with_a_vertex_not_finite_is_rigged_without_its_colours(tmp_path, body, validator):
+    """The mesh as given is kept for its look only when every vertex is finite: a NaN
+    vertex could be neither skinned nor written (it stopped the skin with scipy's error)."""
+    v = np.concatenate([np.asarray(body.vertices), [[np.nan, 0.0, 0.0]]])
+    faces = np.concatenate([np.asarray(body.faces), [[len(v) - 1, 0, 1]]])
+    mesh = trimesh.Trimesh(v, faces, vertex_colors=np.tile([200, 120, 90, 255], (len(v), 1)), process=False)
+    rig = scanrig.rig(mesh)
+    assert rig.original_weights is None and np.isfinite(rig.weights).all()
+    issues = validator(rig.save(tmp_path / "nan.rig.glb"))
+    assert issues["numErrors"] == 0, issues["messages"][:5]
+
+
 def test_posing_one_bone_moves_only_its_vertices(tmp_path, example):
     from scipy.spatial.transform import Rotation
 

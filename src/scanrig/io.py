@@ -134,8 +134,11 @@ def load_scan(source, units: str = "auto", *, max_faces: int = MAX_FACES,
 
 
 def _with_look(source) -> trimesh.Trimesh | None:
-    """The mesh as read when it carries UVs with a texture, or colours; else None."""
+    """The mesh as read when it carries UVs with a texture, or colours; else None (and
+    None when a vertex is not finite: it could be neither skinned nor written)."""
     if not isinstance(source, trimesh.Trimesh) or len(source.faces) == 0:
+        return None
+    if not np.isfinite(source.vertices).all():
         return None
     visual = source.visual
     if visual.kind == "texture" and getattr(visual, "uv", None) is not None and len(visual.uv) == len(source.vertices):
