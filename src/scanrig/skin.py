@@ -31,8 +31,8 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    to the edge of its reach); then the 4 largest weights are kept and renormalised.
 5. A loose piece of a mesh, one that holds none of the skin nearest any bone (a shoe
    sole, a strap or a scrap of hair that the loader keeps beside the body), takes the
-   weights of the body's skin nearest it: its own nearest sphere may be another limb's
-   (a right shoe against the left shin of crossed legs).
+   weights of the body's skin nearest it, within its own reach: its own nearest sphere
+   may be another limb's (a right shoe against the left shin of crossed legs).
 """
 from __future__ import annotations
 
@@ -311,13 +311,13 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | 
     # the fade again, not only its mask (stop 17, the skin benchmark's 300 cached rigs:
     # posing violations 153 -> 91, L1 0.214 -> 0.236; step 5 then 91 -> 62, L1 0.236)
     weights = _top(_faded(weights, reach), MAX_INFLUENCES)
-    loose = np.flatnonzero(loose_vertices(vertices, faces, joints))
-    if len(loose):  # within the loose vertices' own reach (a piece far out keeps its own)
-        body = np.flatnonzero(~np.isin(np.arange(len(vertices)), loose))
-        _, nearest = cKDTree(vertices[body]).query(vertices[loose], workers=-1)
-        taken = weights[body[nearest]] * fade[loose]
+    loose = loose_vertices(vertices, faces, joints)
+    if loose.any():  # within the loose vertices' own reach (a piece far out keeps its own)
+        body, stray = np.flatnonzero(~loose), np.flatnonzero(loose)
+        _, nearest = cKDTree(vertices[body]).query(vertices[stray], workers=-1)
+        taken = weights[body[nearest]] * fade[stray]
         total = taken.sum(axis=1)
-        weights[loose[total > 0]] = taken[total > 0] / total[total > 0, None]
+        weights[stray[total > 0]] = taken[total > 0] / total[total > 0, None]
     return weights
 
 
