@@ -206,13 +206,18 @@ def test_trunk_spheres_labelled_as_a_forearm_are_given_back_to_the_trunk(sample)
     assert np.isin(fixed[forearm], near).all()
 
 
-def test_no_vertex_follows_a_part_that_does_not_reach_it(sample):
+def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, monkeypatch):
     """The skin's reach rule on a fixed sample whose right ankle is placed on the left
     foot (a misplaced joint, as in a crouch): weights on a joint or any joint below it
     only within its part's reach (+ the margin), on every vertex, after the smoothing
-    too. Without the rule 14 of the 20 joints break it here, 2 to 389 vertices each."""
+    too. Without the rule 14 of the 20 joints break it here, 2 to 389 vertices each.
+    (Step 6 is left out: it gives fingers, which hold no spheres, their arm's weights
+    past the reach that the arm's spheres give.)"""
+    from scanrig import skin
     from scanrig.skeleton import bone_distances, bone_segments
     from scanrig.skin import REACH_MARGIN_M, SUBTREE, _part_distances, part_reach, sphere_deformers
+
+    monkeypatch.setattr(skin, "limb_islands", lambda vertices, faces, weights, joints: weights)
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     j = JOINT_INDEX
@@ -231,10 +236,12 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample):
 
 def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch):
     """Within REACH_FADE_M of the edge of a part's reach (+ the margin) the vertices
-    carry less of the part than with a hard edge, and beyond it none."""
+    carry less of the part than with a hard edge, and beyond it none (step 6, for
+    fingers, left out as above)."""
     from scanrig import skin
     from scanrig.skeleton import bone_distances, bone_segments
 
+    monkeypatch.setattr(skin, "limb_islands", lambda vertices, faces, weights, joints: weights)
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     args = (vertices, sample["faces"], centers, radii, labels, joints)
     fixed = skin.plausible_labels(centers, radii, labels, joints)
@@ -509,14 +516,16 @@ def test_a_vertex_belongs_to_the_sphere_it_lies_on():
     assert own_spheres(distance, index, radii).tolist() == [0, 2]
 
 
-def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(sample):
+def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(sample, monkeypatch):
     """After the averaging over the mesh's edges the fade is applied again: in the outer
     half of each part's fade band the part carries less weight than with the fade's
-    mask alone (which let the averaging bring a hand's weight back onto the hips)."""
+    mask alone (which let the averaging bring a hand's weight back onto the hips).
+    (Step 6, which mends fingers, is left out here.)"""
     from scanrig import skin
     from scanrig.runtime import mlp
     from scanrig.skeleton import bone_distances, bone_segments
 
+    monkeypatch.setattr(skin, "limb_islands", lambda vertices, faces, weights, joints: weights)
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     faces = sample["faces"]
     features, fade, _ = skin.vertex_features(vertices, centers, radii, labels, joints)
@@ -605,3 +614,51 @@ def test_a_part_whose_label_is_mostly_another_parts_is_held_to_the_size_of_bodie
     assert np.mean(fixed[hand] == j["r_hand"]) > 0.8
     monkeypatch.setattr(skin, "PART_SIZE_CAP", np.full(N_JOINTS, np.inf))
     assert np.mean(skin.plausible_labels(centers, radii, wrong, joints)[near] != j["r_hand"]) < 0.5
+
+
+def _fingertip_island(sample):
+    """The fixed sample's skin weights, and a patch of its right hand's fingertips (the
+    vertices within 2 cm of the end of the hand's virtual bone) made to follow the hips."""
+    from scanrig.skeleton import bone_segments
+
+    vertices, centers, radii, labels, joints = _skin_inputs(sample)
+    weights = skin_weights(vertices, sample["faces"], centers, radii, labels, joints)
+    ends, first, last = bone_segments(joints)
+    tip = ends[(first == JOINT_INDEX["r_hand"]) & (last < 0)][0, 1]
+    nearest = np.argmin(np.linalg.norm(vertices - tip, axis=1))
+    patch = np.flatnonzero(np.linalg.norm(vertices - vertices[nearest], axis=1) < 0.02)
+    stuck = weights.copy()
+    stuck[patch] = 0.0
+    stuck[patch, JOINT_INDEX["hips"]] = 1.0
+    return vertices, joints, weights, stuck, patch
+
+
+def test_fingers_that_follow_the_hips_take_their_arms_weights_again(sample):
+    """Fingers resting on the thigh hold no spheres of their own, so they may follow
+    the hips: such an island of a hand's skin takes the weights of the nearest skin
+    over the mesh that follows the arm; the rest of the weights do not change."""
+    from scanrig.skin import SUBTREE, limb_islands
+
+    vertices, joints, weights, stuck, patch = _fingertip_island(sample)
+    arm = SUBTREE[JOINT_INDEX["r_shoulder"]]
+    assert len(patch) > 3 and weights[patch][:, arm].sum(axis=1).min() > 0.5
+    mended = limb_islands(vertices, sample["faces"], stuck, joints)
+    assert mended[patch][:, arm].sum(axis=1).min() > 0.5
+    rest = np.setdiff1d(np.arange(len(vertices)), patch)
+    assert np.array_equal(mended[rest], stuck[rest])
+    assert np.allclose(mended.sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_an_island_by_the_other_hand_is_left_as_it_is(sample):
+    """Clasped hands: where skin of the other arm lies near the island, its labels
+    cannot be told apart, and the island keeps its weights."""
+    from scanrig.skin import limb_islands
+
+    vertices, joints, _, stuck, patch = _fingertip_island(sample)
+    centre = vertices[patch].mean(axis=0)
+    around = np.linalg.norm(vertices - centre, axis=1)
+    other_hand = np.flatnonzero((around > 0.04) & (around < 0.06))
+    stuck[other_hand] = 0.0
+    stuck[other_hand, JOINT_INDEX["l_shoulder"]] = 1.0
+    mended = limb_islands(vertices, sample["faces"], stuck, joints)
+    assert np.array_equal(mended[patch], stuck[patch])

@@ -21,7 +21,8 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    it (step 0's limit) reach (+ 2 cm), for the joint and each joint above it; its
    weight fades out over the last 4 cm. A joint placed far off (an ankle on the
    other foot) would otherwise drag skin that lies nowhere near its bones, and a
-   waist sphere labelled as the thigh would let the thigh drag the waist.
+   waist sphere labelled as the thigh would let the thigh drag the waist. (Step 6
+   lets fingers, which hold no spheres, follow their arm past that reach.)
 3. Within those, a small learned model (`scanrig train skin`, weights/skin.npz) gives
    the weights from where the vertex lies along and away from each bone and from the
    labels of its nearest spheres: it learns how wide each joint's blend is on real
@@ -33,6 +34,11 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    sole, a strap or a scrap of hair that the loader keeps beside the body), takes the
    weights of the body's skin nearest it, within its own reach: its own nearest sphere
    may be another limb's (a right shoe against the left shin of crossed legs).
+6. On meshes, an island of a hand's or foot's skin that follows no limb takes the
+   weights of the nearest skin over the mesh that follows that limb: fingers resting
+   on the thigh hold no spheres of their own (too thin), so their own sphere is the
+   thigh's and they would stay on the hips when the arm moves. Not where the other
+   hand or foot is near (clasped hands), whose labels cannot be told apart.
 """
 from __future__ import annotations
 
@@ -41,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from .runtime import mlp
@@ -84,6 +90,11 @@ REACH_FADE_M = 0.04
 REACH_FIT_FACTOR = 1.0
 # step 5: points along each bone whose nearest vertex marks its piece as the body's
 BONE_SAMPLES = 8
+# step 6: the extremities (their joint, the limb's first joint; left before right) and
+# how far an island may lie from the joint, in lengths of its virtual bone (stop 17,
+# the skin benchmark's cached rigs: L1 0.2338 -> 0.2302, violations unchanged)
+EXTREMITIES = (("l_hand", "l_shoulder"), ("r_hand", "r_shoulder"), ("l_toe", "l_hip"), ("r_toe", "r_hip"))
+ISLAND_REACH = 1.5
 
 
 def _neighbourhood() -> np.ndarray:
@@ -318,6 +329,57 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | 
         taken = weights[body[nearest]] * fade[stray]
         total = taken.sum(axis=1)
         weights[stray[total > 0]] = taken[total > 0] / total[total > 0, None]
+    return limb_islands(vertices, faces, weights, joints)
+
+
+def limb_islands(vertices, faces, weights, joints) -> np.ndarray:
+    """Step 6: the weights with each island of an extremity's skin given the weights of
+    the nearest skin over the mesh that follows the extremity's limb. An island: a piece
+    of the skin that follows no limb (under half its weight on any arm or leg), all of
+    it within ISLAND_REACH virtual bones of a hand or toe joint, bordered by the skin
+    of one limb only and with no skin of the other side's limb that near."""
+    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    shares = np.stack([weights[:, SUBTREE[JOINT_INDEX[root]]].sum(axis=1) for _, root in EXTREMITIES], axis=1)
+    limb = np.where(shares.max(axis=1) >= 0.5, shares.argmax(axis=1), -1)
+    ends, first, last = bone_segments(joints)
+    radius = [ISLAND_REACH * np.linalg.norm(np.diff(ends[(first == JOINT_INDEX[tip]) & (last < 0)][0], axis=0))
+              for tip, _ in EXTREMITIES]
+    near = np.zeros(len(vertices), dtype=bool)
+    for (tip, _), r in zip(EXTREMITIES, radius):
+        near |= np.linalg.norm(vertices - joints[JOINT_INDEX[tip]], axis=1) <= r
+    free = limb < 0
+    if not (near & free).any():
+        return weights
+    inner = edges[free[edges[:, 0]] & free[edges[:, 1]]]
+    count, piece = connected_components(sp.coo_matrix((np.ones(len(inner)), (inner[:, 0], inner[:, 1])),
+                                                       shape=(len(vertices),) * 2), directed=False)
+    reaches_out = np.zeros(count, dtype=bool)
+    reaches_out[piece[free & ~near]] = True
+    island = free & ~reaches_out[piece]
+    both = np.concatenate([edges, edges[:, ::-1]])
+    rim = both[island[both[:, 0]] & ~free[both[:, 1]]]
+    borders = np.zeros((count, len(EXTREMITIES)), dtype=bool)
+    borders[piece[rim[:, 0]], limb[rim[:, 1]]] = True
+    owner = np.where(borders.sum(axis=1) == 1, borders.argmax(axis=1), -1)
+    weights, graph = weights.copy(), None
+    for x, r in enumerate(radius):
+        mine = island & (owner[piece] == x)
+        other = np.flatnonzero(limb == (x ^ 1))  # the other side's hand or foot
+        if mine.any() and len(other):
+            gap, _ = cKDTree(vertices[other]).query(vertices[mine], workers=-1)
+            contact = np.zeros(count, dtype=bool)
+            contact[piece[np.flatnonzero(mine)[gap < r]]] = True
+            mine &= ~contact[piece]
+        sources = np.flatnonzero((limb == x) & near)
+        if not mine.any() or not len(sources):
+            continue
+        if graph is None:
+            length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1) + 1e-12
+            graph = sp.coo_matrix((length, (edges[:, 0], edges[:, 1])), shape=(len(vertices),) * 2).tocsr()
+        distance, _, origin = dijkstra(graph, directed=False, indices=sources, min_only=True, limit=r,
+                                       return_predecessors=True)
+        fixed = np.flatnonzero(mine & np.isfinite(distance))
+        weights[fixed] = weights[origin[fixed]]
     return weights
 
 
