@@ -33,6 +33,15 @@ def sample():
     return make_sample(seed=3, index=5)
 
 
+@pytest.fixture
+def without_step_6(monkeypatch):
+    """The skin without step 6 (skin.limb_islands), which gives fingers, holding no
+    spheres, their arm's weights past the reach that the arm's spheres give."""
+    from scanrig import skin
+
+    monkeypatch.setattr(skin, "limb_islands", lambda vertices, faces, weights, joints: weights)
+
+
 def _skin_inputs(sample):
     """A sample's skin inputs in metres: vertices, sphere centres and radii, labels, joints."""
     scale = UNIT_SCALE[str(sample["units"])]
@@ -206,18 +215,15 @@ def test_trunk_spheres_labelled_as_a_forearm_are_given_back_to_the_trunk(sample)
     assert np.isin(fixed[forearm], near).all()
 
 
-def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, monkeypatch):
+def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6):
     """The skin's reach rule on a fixed sample whose right ankle is placed on the left
     foot (a misplaced joint, as in a crouch): weights on a joint or any joint below it
     only within its part's reach (+ the margin), on every vertex, after the smoothing
     too. Without the rule 14 of the 20 joints break it here, 2 to 389 vertices each.
     (Step 6 is left out: it gives fingers, which hold no spheres, their arm's weights
     past the reach that the arm's spheres give.)"""
-    from scanrig import skin
     from scanrig.skeleton import bone_distances, bone_segments
     from scanrig.skin import REACH_MARGIN_M, SUBTREE, _part_distances, part_reach, sphere_deformers
-
-    monkeypatch.setattr(skin, "limb_islands", lambda vertices, faces, weights, joints: weights)
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     j = JOINT_INDEX
@@ -234,14 +240,13 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, monkeypatch):
     assert np.allclose(weights.sum(axis=1), 1.0, atol=1e-5)
 
 
-def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch):
+def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch, without_step_6):
     """Within REACH_FADE_M of the edge of a part's reach (+ the margin) the vertices
     carry less of the part than with a hard edge, and beyond it none (step 6, for
     fingers, left out as above)."""
     from scanrig import skin
     from scanrig.skeleton import bone_distances, bone_segments
 
-    monkeypatch.setattr(skin, "limb_islands", lambda vertices, faces, weights, joints: weights)
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     args = (vertices, sample["faces"], centers, radii, labels, joints)
     fixed = skin.plausible_labels(centers, radii, labels, joints)
@@ -516,7 +521,7 @@ def test_a_vertex_belongs_to_the_sphere_it_lies_on():
     assert own_spheres(distance, index, radii).tolist() == [0, 2]
 
 
-def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(sample, monkeypatch):
+def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(sample, without_step_6):
     """After the averaging over the mesh's edges the fade is applied again: in the outer
     half of each part's fade band the part carries less weight than with the fade's
     mask alone (which let the averaging bring a hand's weight back onto the hips).
@@ -525,7 +530,6 @@ def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(s
     from scanrig.runtime import mlp
     from scanrig.skeleton import bone_distances, bone_segments
 
-    monkeypatch.setattr(skin, "limb_islands", lambda vertices, faces, weights, joints: weights)
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     faces = sample["faces"]
     features, fade, _ = skin.vertex_features(vertices, centers, radii, labels, joints)

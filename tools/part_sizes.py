@@ -32,8 +32,8 @@ def main():
         centers, labels = s["interior_centers_m"].astype(np.float64), s["labels"].astype(np.int64)
         sizes, _ = part_sizes(bone_distances(centers, joints)[0], s["interior_radii_m"], labels, joints)
         size = sizes[np.arange(len(labels)), labels]
-        ratios.append([np.median(size[labels == k]) if (labels == k).any() else np.nan for k in range(N_JOINTS)])
-        ratios[-1] = np.array(ratios[-1]) / _mean_bone_length(joints)
+        medians = [np.median(size[labels == k]) if (labels == k).any() else np.nan for k in range(N_JOINTS)]
+        ratios.append(np.array(medians) / _mean_bone_length(joints))
     cap = np.nanpercentile(np.array(ratios), args.percentile, axis=0)
     print(f"# {len(ratios)} train scans of {args.data}, percentile {args.percentile:g}")
     print("PART_SIZE_CAP = np.array([" + ", ".join(f"{c:.3f}" for c in cap) + "])")

@@ -338,7 +338,7 @@ def limb_islands(vertices, faces, weights, joints) -> np.ndarray:
     of the skin that follows no limb (under half its weight on any arm or leg), all of
     it within ISLAND_REACH virtual bones of a hand or toe joint, bordered by the skin
     of one limb only and with no skin of the other side's limb that near."""
-    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    edges = _mesh_edges(faces)
     shares = np.stack([weights[:, SUBTREE[JOINT_INDEX[root]]].sum(axis=1) for _, root in EXTREMITIES], axis=1)
     limb = np.where(shares.max(axis=1) >= 0.5, shares.argmax(axis=1), -1)
     ends, first, last = bone_segments(joints)
@@ -350,9 +350,7 @@ def limb_islands(vertices, faces, weights, joints) -> np.ndarray:
     free = limb < 0
     if not (near & free).any():
         return weights
-    inner = edges[free[edges[:, 0]] & free[edges[:, 1]]]
-    count, piece = connected_components(sp.coo_matrix((np.ones(len(inner)), (inner[:, 0], inner[:, 1])),
-                                                       shape=(len(vertices),) * 2), directed=False)
+    count, piece = _pieces(len(vertices), edges[free[edges[:, 0]] & free[edges[:, 1]]])
     reaches_out = np.zeros(count, dtype=bool)
     reaches_out[piece[free & ~near]] = True
     island = free & ~reaches_out[piece]
@@ -393,10 +391,10 @@ def loose_vertices(vertices, faces, joints) -> np.ndarray:
     """(v,) bool: the vertices of the mesh's loose pieces (step 5), those of its pieces
     (connected over edges, vertices at one position joined: a mesh as given is cut at
     its UV seams) that hold no vertex nearest one of BONE_SAMPLES points along a bone."""
-    count, piece = _pieces(len(vertices), faces)
+    count, piece = _pieces(len(vertices), _mesh_edges(faces))
     if count > 1:
         _, same = np.unique(vertices, axis=0, return_inverse=True)
-        count, piece = _pieces(same.max() + 1, same.reshape(-1)[faces])
+        count, piece = _pieces(same.max() + 1, _mesh_edges(same.reshape(-1)[faces]))
         piece = piece[same.reshape(-1)]
     if count == 1:
         return np.zeros(len(vertices), dtype=bool)
@@ -409,9 +407,14 @@ def loose_vertices(vertices, faces, joints) -> np.ndarray:
     return ~holds[piece]
 
 
-def _pieces(n, faces):
-    """The number of connected pieces of a mesh of n vertices, and each vertex's piece."""
-    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+def _mesh_edges(faces) -> np.ndarray:
+    """(3f, 2): each face's three edges."""
+    return faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+
+
+def _pieces(n, edges):
+    """The number of connected pieces of a graph of n vertices and these edges, and each
+    vertex's piece."""
     return connected_components(sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)),
                                 directed=False)
 
