@@ -220,10 +220,11 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6)
     foot (a misplaced joint, as in a crouch): weights on a joint or any joint below it
     only within its part's reach (+ the margin), on every vertex, after the smoothing
     too. Without the rule 14 of the 20 joints break it here, 2 to 389 vertices each.
-    (Step 6 is left out: it gives fingers, which hold no spheres, their arm's weights
-    past the reach that the arm's spheres give.)"""
+    (Skin nearest the end bone of a hand, a foot or the head may lie PROTRUSION_M
+    farther out; step 6 is left out: it gives fingers, which hold no spheres, their
+    arm's weights past the reach that the arm's spheres give.)"""
     from scanrig.skeleton import bone_distances, bone_segments
-    from scanrig.skin import REACH_MARGIN_M, SUBTREE, _part_distances, part_reach, sphere_deformers
+    from scanrig.skin import PROTRUSION_M, REACH_MARGIN_M, SUBTREE, _part_distances, part_reach, sphere_deformers
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     j = JOINT_INDEX
@@ -232,9 +233,11 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6)
     fixed = plausible_labels(centers, radii, labels, joints)
     reach = part_reach(centers, radii, fixed, sphere_deformers(centers, fixed, joints), joints)
     _, first, last = bone_segments(joints)
-    near = _part_distances(bone_distances(vertices, joints)[0], first, last)
+    gap = bone_distances(vertices, joints)[0]
+    near = _part_distances(gap, first, last)
+    margin = REACH_MARGIN_M + PROTRUSION_M * (last[gap.argmin(axis=1)] < 0)  # a protrusion's
     for k in range(1, N_JOINTS):
-        beyond = near[:, k] > reach[k] + REACH_MARGIN_M
+        beyond = near[:, k] > reach[k] + margin
         assert weights[beyond][:, SUBTREE[k]].sum() == 0, k
     assert np.isfinite(reach).sum() == N_JOINTS - 1
     assert np.allclose(weights.sum(axis=1), 1.0, atol=1e-5)
@@ -242,8 +245,8 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6)
 
 def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch, without_step_6):
     """Within REACH_FADE_M of the edge of a part's reach (+ the margin) the vertices
-    carry less of the part than with a hard edge, and beyond it none (step 6, for
-    fingers, left out as above)."""
+    carry less of the part than with a hard edge, and beyond it none (but skin nearest
+    an end bone up to PROTRUSION_M past it; step 6, for fingers, left out as above)."""
     from scanrig import skin
     from scanrig.skeleton import bone_distances, bone_segments
 
@@ -252,7 +255,9 @@ def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch,
     fixed = skin.plausible_labels(centers, radii, labels, joints)
     reach = skin.part_reach(centers, radii, fixed, skin.sphere_deformers(centers, fixed, joints), joints)
     _, first, last = bone_segments(joints)
-    slack = reach + skin.REACH_MARGIN_M - skin._part_distances(bone_distances(vertices, joints)[0], first, last)
+    gap = bone_distances(vertices, joints)[0]
+    slack = reach + skin.REACH_MARGIN_M - skin._part_distances(gap, first, last)
+    out = slack + skin.PROTRUSION_M * (last[gap.argmin(axis=1)] < 0)[:, None] < 0  # a protrusion may lie farther
     faded, fade = skin_weights(*args), skin.REACH_FADE_M
     monkeypatch.setattr(skin, "REACH_FADE_M", 1e-9)
     hard = skin_weights(*args)
@@ -260,7 +265,7 @@ def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch,
     for k in range(1, N_JOINTS):
         band = (slack[:, k] > 0) & (slack[:, k] < 0.5 * fade)
         edge += hard[band][:, skin.SUBTREE[k]].sum() - faded[band][:, skin.SUBTREE[k]].sum()
-        beyond += faded[slack[:, k] < 0][:, skin.SUBTREE[k]].sum()
+        beyond += faded[out[:, k]][:, skin.SUBTREE[k]].sum()
     assert edge > 1.0 and beyond == 0
 
 
@@ -618,6 +623,29 @@ def test_a_part_whose_label_is_mostly_another_parts_is_held_to_the_size_of_bodie
     assert np.mean(fixed[hand] == j["r_hand"]) > 0.8
     monkeypatch.setattr(skin, "PART_SIZE_CAP", np.full(N_JOINTS, np.inf))
     assert np.mean(skin.plausible_labels(centers, radii, wrong, joints)[near] != j["r_hand"]) < 0.5
+
+
+def test_skin_past_a_hands_or_the_heads_reach_follows_it(sample, monkeypatch):
+    """A thumb, fingers or a nose hold no spheres: the body's skin nearest the end bone
+    of a hand, a foot or the head follows that end or the joint above it with at least
+    half its weight. Without the protrusion rule 829 of its vertices here follow the
+    joint two above (the shoulder, the chest) instead."""
+    from scanrig import skin
+    from scanrig.skeleton import bone_distances, bone_segments
+
+    vertices, centers, radii, labels, joints = _skin_inputs(sample)
+    _, first, last = bone_segments(joints)
+    nearest = bone_distances(vertices, joints)[0].argmin(axis=1)
+    end, rows = first[nearest], np.arange(len(vertices))
+    at_end = (last[nearest] < 0) & sample["is_body"]
+
+    def torn():
+        weights = skin_weights(vertices, sample["faces"], centers, radii, labels, joints)
+        return int((at_end & (weights[rows, end] + weights[rows, np.asarray(PARENTS)[end]] < 0.5)).sum())
+
+    assert torn() == 0
+    monkeypatch.setattr(skin, "PROTRUSION_M", -1.0)
+    assert torn() > 500
 
 
 def _fingertip_island(sample):

@@ -21,8 +21,13 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    it (step 0's limit) reach (+ 2 cm), for the joint and each joint above it; its
    weight fades out over the last 4 cm. A joint placed far off (an ankle on the
    other foot) would otherwise drag skin that lies nowhere near its bones, and a
-   waist sphere labelled as the thigh would let the thigh drag the waist. (Step 6
-   lets fingers, which hold no spheres, follow their arm past that reach.)
+   waist sphere labelled as the thigh would let the thigh drag the waist. But skin
+   nearest the end bone of a hand, foot or the head, on a sphere of that end or of
+   the joint above it, where the end's reach fades, follows the end alone, up to
+   PROTRUSION_M past its reach: a thumb or a nose is too thin to hold spheres, and
+   the joint two above (the shoulder, the chest), whose reach is the upper arm's or
+   the trunk's, took it, so that it tore away when the elbow or the neck bent.
+   (Step 6 lets fingers, which hold no spheres, follow their arm past that reach.)
 3. Within those, a small learned model (`scanrig train skin`, weights/skin.npz) gives
    the weights from where the vertex lies along and away from each bone and from the
    labels of its nearest spheres: it learns how wide each joint's blend is on real
@@ -95,6 +100,11 @@ BONE_SAMPLES = 8
 # the skin benchmark's cached rigs: L1 0.2338 -> 0.2302, violations unchanged)
 EXTREMITIES = (("l_hand", "l_shoulder"), ("r_hand", "r_shoulder"), ("l_toe", "l_hip"), ("r_toe", "r_hip"))
 ISLAND_REACH = 1.5
+# step 2: how far past its end joint's reach (+ the margin) a protrusion may lie
+# (metres; stop 18, the skin benchmark's 300 cached rigs posed about three axes: L1
+# 0.2302 -> 0.1920, violations 36 either way; 3 cm: 79 violations, 4 cm: 150; 1 cm:
+# L1 0.2019. Realval, posed by four MakeHuman poses: 29,310 -> 9,476 edges torn)
+PROTRUSION_M = 0.02
 
 
 def _neighbourhood() -> np.ndarray:
@@ -243,13 +253,13 @@ def part_reach(centers, radii, labels, deformer, joints) -> np.ndarray:
     return reach
 
 
-def reach_weights(gap, reach, joints) -> np.ndarray:
+def reach_weights(part_gap, reach) -> np.ndarray:
     """(v, 21) in [0, 1]: how much each joint's turn may move each vertex (step 2's
     reach): 1 up to REACH_FADE_M inside the joint's part's reach + REACH_MARGIN_M,
     falling linearly to 0 there; for the joint and each of its ancestors, the least.
-    gap (v, s): the vertices' distances to the bones, metres."""
-    _, first, last = bone_segments(joints)
-    slack = reach + REACH_MARGIN_M - _part_distances(gap, first, last)
+    part_gap (v, 21): the vertices' distances to each part's bones (_part_distances),
+    metres."""
+    slack = reach + REACH_MARGIN_M - part_gap
     for j in DEPTH_ORDER:  # parents first
         if PARENTS[j] >= 0:
             slack[:, j] = np.minimum(slack[:, j], slack[:, PARENTS[j]])
@@ -276,11 +286,19 @@ def vertex_features(vertices, centers, radii, labels, joints):
     distance, index = cKDTree(centers).query(vertices, k=k, workers=-1)
     distance, index = distance.reshape(len(vertices), k), index.reshape(len(vertices), k)
     gap, t = bone_distances(vertices, joints)
-    fade = reach_weights(gap, part_reach(centers, radii, labels, deformer, joints), joints)
-    allowed = NEIGHBOURHOOD[deformer[own_spheres(distance, index, radii)]] & (fade > 0)
+    _, first, last = bone_segments(joints)
+    part_gap = _part_distances(gap, first, last)
+    reach = part_reach(centers, radii, labels, deformer, joints)
+    fade = reach_weights(part_gap, reach)
+    own = deformer[own_spheres(distance, index, radii)]
+    allowed = NEIGHBOURHOOD[own] & (fade > 0)
+    end, rows = first[gap.argmin(axis=1)], np.arange(len(vertices))
+    protrusion = ((last[gap.argmin(axis=1)] < 0) & ((own == end) | (own == np.asarray(PARENTS)[end]))
+                  & (fade[rows, end] < 1) & (part_gap[rows, end] <= reach[end] + REACH_MARGIN_M + PROTRUSION_M))
+    allowed[protrusion] = False
+    allowed[protrusion, end[protrusion]] = True
     lost = ~allowed.any(axis=1)
     if lost.any():  # no joint near its sphere's in reach: the in-reach joint of its nearest bone
-        _, first, _ = bone_segments(joints)
         nearest = first[np.where(fade[lost][:, first] > 0, gap[lost], np.inf).argmin(axis=1)]
         allowed[np.flatnonzero(lost), nearest] = True
     mix = 1.0 / np.maximum(distance, 1e-4) ** 2
@@ -289,7 +307,9 @@ def vertex_features(vertices, centers, radii, labels, joints):
     label_share = np.bincount(cell.ravel(), mix.ravel(), len(vertices) * N_JOINTS).reshape(-1, N_JOINTS)
     gap = gap / _mean_bone_length(joints)
     features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1)
-    return features.astype(np.float32), np.where(allowed, fade, 0.0).astype(np.float32), fade
+    follow = np.where(allowed, fade, 0.0)
+    follow[protrusion, end[protrusion]] = 1.0
+    return features.astype(np.float32), follow.astype(np.float32), fade
 
 
 @functools.lru_cache(maxsize=1)
