@@ -627,17 +627,21 @@ def test_a_part_whose_label_is_mostly_another_parts_is_held_to_the_size_of_bodie
 
 def test_skin_past_a_hands_or_the_heads_reach_follows_it(sample, monkeypatch):
     """A thumb, fingers or a nose hold no spheres: the body's skin nearest the end bone
-    of a hand, a foot or the head follows that end or the joint above it with at least
-    half its weight. Without the protrusion rule 829 of its vertices here follow the
-    joint two above (the shoulder, the chest) instead."""
+    of a hand, a foot or the head (or the upper half of the neck's bone: the jaw)
+    follows that end or the joint above it with at least half its weight. Without the
+    protrusion rule 807 of its vertices here follow the joint two above (the shoulder,
+    the chest) instead."""
     from scanrig import skin
     from scanrig.skeleton import bone_distances, bone_segments
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     _, first, last = bone_segments(joints)
-    nearest = bone_distances(vertices, joints)[0].argmin(axis=1)
-    end, rows = first[nearest], np.arange(len(vertices))
-    at_end = (last[nearest] < 0) & sample["is_body"]
+    gap, t = bone_distances(vertices, joints)
+    nearest, rows = gap.argmin(axis=1), np.arange(len(vertices))
+    end = first[nearest]
+    jaw = (last[nearest] == JOINT_INDEX["head"]) & (t[rows, nearest] >= 0.5)
+    end[jaw] = JOINT_INDEX["head"]
+    at_end = ((last[nearest] < 0) | jaw) & sample["is_body"]
 
     def torn():
         weights = skin_weights(vertices, sample["faces"], centers, radii, labels, joints)

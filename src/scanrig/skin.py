@@ -22,11 +22,12 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    weight fades out over the last 4 cm. A joint placed far off (an ankle on the
    other foot) would otherwise drag skin that lies nowhere near its bones, and a
    waist sphere labelled as the thigh would let the thigh drag the waist. But skin
-   nearest the end bone of a hand, foot or the head, on a sphere of that end or of
-   the joint above it, where the end's reach fades, follows the end alone, up to
-   PROTRUSION_M past its reach: a thumb or a nose is too thin to hold spheres, and
-   the joint two above (the shoulder, the chest), whose reach is the upper arm's or
-   the trunk's, took it, so that it tore away when the elbow or the neck bent.
+   nearest the end bone of a hand, foot or the head (or the upper half of the neck's
+   bone: the jaw), on a sphere of that end or of the joint above it, where the end's
+   reach fades, follows the end alone, up to PROTRUSION_M past its reach: a thumb, a
+   nose or a chin is too thin or sticks out too far to hold spheres, and the joint two
+   above (the shoulder, the chest), whose reach is the upper arm's or the trunk's,
+   took it, so that it tore away when the elbow or the neck bent.
    (Step 6 lets fingers, which hold no spheres, follow their arm past that reach.)
 3. Within those, a small learned model (`scanrig train skin`, weights/skin.npz) gives
    the weights from where the vertex lies along and away from each bone and from the
@@ -77,6 +78,7 @@ PART_SIZE_MARGIN_M = 0.01
 PART_SIZE_CAP = np.array([0.851, 0.841, 0.824, 0.379, 0.552, 0.602, 0.455, 0.373, 0.407, 0.627, 0.512,
                           0.347, 0.289, 0.587, 0.455, 0.367, 0.407, 0.622, 0.515, 0.346, 0.292])
 TRUNK = [JOINT_INDEX[name] for name in ("hips", "spine", "chest")]
+HEAD = JOINT_INDEX["head"]
 RELABEL_NEIGHBOURS = 5
 # a sphere this far out of its part (its size over the part's limit) is relabelled
 # only with a label it fits, else the trunk's (stop 12: posing violations 4,172 ->
@@ -103,7 +105,8 @@ ISLAND_REACH = 1.5
 # step 2: how far past its end joint's reach (+ the margin) a protrusion may lie
 # (metres; stop 18, the skin benchmark's 300 cached rigs posed about three axes: L1
 # 0.2302 -> 0.1920, violations 36 either way; 3 cm: 79 violations, 4 cm: 150; 1 cm:
-# L1 0.2019. Realval, posed by four MakeHuman poses: 29,310 -> 9,476 edges torn)
+# L1 0.2019; benchmarks/tearing.py: 29,310 -> 9,476 torn edges; the jaw then L1
+# 0.1891, 8,571 torn edges)
 PROTRUSION_M = 0.02
 
 
@@ -292,8 +295,11 @@ def vertex_features(vertices, centers, radii, labels, joints):
     fade = reach_weights(part_gap, reach)
     own = deformer[own_spheres(distance, index, radii)]
     allowed = NEIGHBOURHOOD[own] & (fade > 0)
-    end, rows = first[gap.argmin(axis=1)], np.arange(len(vertices))
-    protrusion = ((last[gap.argmin(axis=1)] < 0) & ((own == end) | (own == np.asarray(PARENTS)[end]))
+    nearest, rows = gap.argmin(axis=1), np.arange(len(vertices))
+    end = first[nearest]
+    jaw = (last[nearest] == HEAD) & (t[rows, nearest] >= 0.5)  # the jaw hangs below the head joint
+    end[jaw] = HEAD
+    protrusion = (((last[nearest] < 0) | jaw) & ((own == end) | (own == np.asarray(PARENTS)[end]))
                   & (fade[rows, end] < 1) & (part_gap[rows, end] <= reach[end] + REACH_MARGIN_M + PROTRUSION_M))
     allowed[protrusion] = False
     allowed[protrusion, end[protrusion]] = True
