@@ -224,7 +224,8 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6)
     farther out; step 6 is left out: it gives fingers, which hold no spheres, their
     arm's weights past the reach that the arm's spheres give.)"""
     from scanrig.skeleton import bone_distances, bone_segments
-    from scanrig.skin import PROTRUSION_M, REACH_MARGIN_M, SUBTREE, _part_distances, part_reach, sphere_deformers
+    from scanrig.skin import (PROTRUSION_M, REACH_MARGIN_M, SUBTREE, _part_distances, nearest_ends, part_reach,
+                              sphere_deformers)
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     j = JOINT_INDEX
@@ -233,9 +234,9 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6)
     fixed = plausible_labels(centers, radii, labels, joints)
     reach = part_reach(centers, radii, fixed, sphere_deformers(centers, fixed, joints), joints)
     _, first, last = bone_segments(joints)
-    gap = bone_distances(vertices, joints)[0]
+    gap, t = bone_distances(vertices, joints)
     near = _part_distances(gap, first, last)
-    margin = REACH_MARGIN_M + PROTRUSION_M * (last[gap.argmin(axis=1)] < 0)  # a protrusion's
+    margin = REACH_MARGIN_M + PROTRUSION_M * (nearest_ends(gap, t, joints) >= 0)  # a protrusion's
     for k in range(1, N_JOINTS):
         beyond = near[:, k] > reach[k] + margin
         assert weights[beyond][:, SUBTREE[k]].sum() == 0, k
@@ -255,9 +256,9 @@ def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch,
     fixed = skin.plausible_labels(centers, radii, labels, joints)
     reach = skin.part_reach(centers, radii, fixed, skin.sphere_deformers(centers, fixed, joints), joints)
     _, first, last = bone_segments(joints)
-    gap = bone_distances(vertices, joints)[0]
+    gap, t = bone_distances(vertices, joints)
     slack = reach + skin.REACH_MARGIN_M - skin._part_distances(gap, first, last)
-    out = slack + skin.PROTRUSION_M * (last[gap.argmin(axis=1)] < 0)[:, None] < 0  # a protrusion may lie farther
+    out = slack + skin.PROTRUSION_M * (skin.nearest_ends(gap, t, joints) >= 0)[:, None] < 0  # protrusions: farther
     faded, fade = skin_weights(*args), skin.REACH_FADE_M
     monkeypatch.setattr(skin, "REACH_FADE_M", 1e-9)
     hard = skin_weights(*args)
@@ -632,16 +633,11 @@ def test_skin_past_a_hands_or_the_heads_reach_follows_it(sample, monkeypatch):
     protrusion rule 807 of its vertices here follow the joint two above (the shoulder,
     the chest) instead."""
     from scanrig import skin
-    from scanrig.skeleton import bone_distances, bone_segments
+    from scanrig.skeleton import bone_distances
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
-    _, first, last = bone_segments(joints)
-    gap, t = bone_distances(vertices, joints)
-    nearest, rows = gap.argmin(axis=1), np.arange(len(vertices))
-    end = first[nearest]
-    jaw = (last[nearest] == JOINT_INDEX["head"]) & (t[rows, nearest] >= 0.5)
-    end[jaw] = JOINT_INDEX["head"]
-    at_end = ((last[nearest] < 0) | jaw) & sample["is_body"]
+    end, rows = skin.nearest_ends(*bone_distances(vertices, joints), joints), np.arange(len(vertices))
+    at_end = (end >= 0) & sample["is_body"]
 
     def torn():
         weights = skin_weights(vertices, sample["faces"], centers, radii, labels, joints)

@@ -269,6 +269,16 @@ def reach_weights(part_gap, reach) -> np.ndarray:
     return np.clip(slack / REACH_FADE_M, 0.0, 1.0)
 
 
+def nearest_ends(gap, t, joints) -> np.ndarray:
+    """(v,) int: for each vertex whose nearest bone is the end bone of a hand, a foot or
+    the head, or the upper half of the neck's bone (the jaw hangs below the head
+    joint), that end's joint; else -1. gap, t (v, s): from bone_distances."""
+    _, first, last = bone_segments(joints)
+    nearest = gap.argmin(axis=1)
+    jaw = (last[nearest] == HEAD) & (t[np.arange(len(gap)), nearest] >= 0.5)
+    return np.where(jaw, HEAD, np.where(last[nearest] < 0, first[nearest], -1))
+
+
 def own_spheres(distance, index, radii) -> np.ndarray:
     """(v,) int: each vertex's own sphere among its nearest ones (distance, index: (v, k)
     from the k-d tree), the one of least power distance |v - c|^2 - r^2 (step 2). Chosen
@@ -295,11 +305,8 @@ def vertex_features(vertices, centers, radii, labels, joints):
     fade = reach_weights(part_gap, reach)
     own = deformer[own_spheres(distance, index, radii)]
     allowed = NEIGHBOURHOOD[own] & (fade > 0)
-    nearest, rows = gap.argmin(axis=1), np.arange(len(vertices))
-    end = first[nearest]
-    jaw = (last[nearest] == HEAD) & (t[rows, nearest] >= 0.5)  # the jaw hangs below the head joint
-    end[jaw] = HEAD
-    protrusion = (((last[nearest] < 0) | jaw) & ((own == end) | (own == np.asarray(PARENTS)[end]))
+    end, rows = nearest_ends(gap, t, joints), np.arange(len(vertices))
+    protrusion = ((end >= 0) & ((own == end) | (own == np.asarray(PARENTS)[end]))
                   & (fade[rows, end] < 1) & (part_gap[rows, end] <= reach[end] + REACH_MARGIN_M + PROTRUSION_M))
     allowed[protrusion] = False
     allowed[protrusion, end[protrusion]] = True
