@@ -86,8 +86,11 @@ RELABEL_NEIGHBOURS = 5
 FAR_FACTOR = 1.6
 # step 2: a vertex may follow a joint only within this much of its part's reach
 # (metres; stop 12, same scans: violations 6,433 -> 4,172, L1 0.159 -> 0.164; 1 cm:
-# 3,830 and 0.173; 0: 3,196 and 0.213)
-REACH_MARGIN_M = 0.02
+# 3,830 and 0.173; 0: 3,196 and 0.213. Stop 18, 2 cm -> 1.5 cm once protrusions had
+# lowered the L1: the skin benchmark's 300 cached rigs posed about three axes,
+# violations 36 -> 22, L1 0.1891 -> 0.2063 with PROTRUSION_M 2 -> 2.5 cm; 1 cm: 18 and
+# 0.2360, recall 85.6 %)
+REACH_MARGIN_M = 0.015
 # and its weight fades out over this much before that (metres; stop 13, same scans:
 # violations 349 -> 161, L1 0.207 -> 0.215; 2 cm: 231 and 0.210; 6 cm: 132 and 0.225)
 REACH_FADE_M = 0.04
@@ -106,8 +109,9 @@ ISLAND_REACH = 1.5
 # (metres; stop 18, the skin benchmark's 300 cached rigs posed about three axes: L1
 # 0.2302 -> 0.1920, violations 36 either way; 3 cm: 79 violations, 4 cm: 150; 1 cm:
 # L1 0.2019; benchmarks/tearing.py: 29,310 -> 9,476 torn edges; the jaw then L1
-# 0.1891, 8,571 torn edges)
-PROTRUSION_M = 0.02
+# 0.1891, 8,571 torn edges. With the 1.5 cm margin 2.5 cm, for the same 4 cm in all:
+# 9,009 torn edges, 2 cm: 10,213)
+PROTRUSION_M = 0.025
 
 
 def _neighbourhood() -> np.ndarray:
