@@ -1,4 +1,5 @@
-"""Small vector and rotation helpers shared by posing, orientation and training."""
+"""Small vector, rotation and point helpers shared by loading, posing, orientation,
+skinning and training."""
 from __future__ import annotations
 
 import numpy as np
@@ -55,3 +56,19 @@ def volume_centroid(centers, radii) -> np.ndarray:
     so that the trunk outweighs the limbs, as the body's mass does."""
     weights = np.asarray(radii, float) ** 3
     return weights @ np.asarray(centers, float) / weights.sum()
+
+
+def same_position(points) -> np.ndarray:
+    """(n,) int: each point's position among the distinct ones, numbered in the order
+    of their first copies (so that it does not depend on where the points sit)."""
+    order = np.lexsort((points[:, 2], points[:, 1], points[:, 0]))
+    ordered = points[order]
+    new = np.ones(len(order), bool)
+    new[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
+    group = np.empty(len(order), np.int64)
+    group[order] = np.cumsum(new) - 1
+    first = np.full(new.sum(), len(order), np.int64)
+    np.minimum.at(first, group, np.arange(len(order)))
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return rank[group]

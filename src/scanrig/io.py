@@ -21,7 +21,7 @@ import scipy.sparse.csgraph
 import trimesh
 from scipy.spatial import cKDTree
 
-from .geometry import unit
+from .geometry import same_position, unit
 from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
@@ -313,17 +313,10 @@ def _weld(vertices, faces):
     The first copy of each vertex is kept, in the input's order, so the result does not
     depend on where the scan sits in space.
     """
-    order = np.lexsort((vertices[:, 2], vertices[:, 1], vertices[:, 0]))
-    ordered = vertices[order]
-    new = np.ones(len(order), bool)
-    new[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
-    group = np.empty(len(order), np.int64)
-    group[order] = np.cumsum(new) - 1
-    first = np.full(new.sum(), len(order), np.int64)
-    np.minimum.at(first, group, np.arange(len(order)))
-    rank = np.empty(len(first), np.int64)
-    rank[np.argsort(first)] = np.arange(len(first))
-    return vertices[np.sort(first)], rank[group][faces]
+    index = same_position(vertices)
+    first = np.full(index.max() + 1 if len(index) else 0, len(index), np.int64)
+    np.minimum.at(first, index, np.arange(len(index)))
+    return vertices[first], index[faces]
 
 
 def _face_areas(vertices, faces):

@@ -56,6 +56,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
+from .geometry import same_position
 from .runtime import mlp
 from .skeleton import JOINT_INDEX, N_JOINTS, PARENTS, bone_distances, bone_segments
 
@@ -430,9 +431,9 @@ def loose_vertices(vertices, faces, joints) -> np.ndarray:
     its UV seams) that hold no vertex nearest one of BONE_SAMPLES points along a bone."""
     count, piece = _pieces(len(vertices), _mesh_edges(faces))
     if count > 1:
-        _, same = np.unique(vertices, axis=0, return_inverse=True)
-        count, piece = _pieces(same.max() + 1, _mesh_edges(same.reshape(-1)[faces]))
-        piece = piece[same.reshape(-1)]
+        same = same_position(vertices)
+        count, piece = _pieces(same.max() + 1, _mesh_edges(same[faces]))
+        piece = piece[same]
     if count == 1:
         return np.zeros(len(vertices), dtype=bool)
     ends, _, _ = bone_segments(joints)
