@@ -27,6 +27,7 @@ import scanrig  # noqa: E402
 from scanrig import animate  # noqa: E402
 from scanrig.export.glb import write_glb  # noqa: E402
 from scanrig.skeleton import JOINT_NAMES  # noqa: E402
+from scanrig.skin import _mesh_edges  # noqa: E402
 
 POSES = ("mh_pose_fight01", "mh_pose_sit01", "mh_pose_run01", "mh_pose_gym01")
 
@@ -39,7 +40,7 @@ def torn_edges(rig_glb: Path, posed_glb: Path, motion: Path):
     rest = animate.accessor_array(rig.document, primitive.attributes.POSITION).astype(float) @ rig.root[:3, :3].T
     posed = animate.posed_vertices(rig, 0)
     faces = animate.accessor_array(rig.document, primitive.indices).reshape(-1, 3).astype(int)
-    edges = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    edges = np.unique(np.sort(_mesh_edges(faces), axis=1), axis=0)
     before = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
     after = np.linalg.norm(posed[edges[:, 0]] - posed[edges[:, 1]], axis=1)
     joints = animate.accessor_array(rig.document, primitive.attributes.JOINTS_0).astype(int)

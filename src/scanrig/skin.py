@@ -18,8 +18,8 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    other leg, but the side of the chest, whose spheres the segmentation gives to the
    arm hanging beside it, may still follow the chest. And only joints whose part
    reaches it: no farther from the part's bones than the part's own spheres that fit
-   it (step 0's limit) reach (+ 2 cm), for the joint and each joint above it; its
-   weight fades out over the last 4 cm. A joint placed far off (an ankle on the
+   it (step 0's limit) reach (+ 1.5 cm, REACH_MARGIN_M), for the joint and each joint
+   above it; its weight fades out over the last 4 cm. A joint placed far off (an ankle on the
    other foot) would otherwise drag skin that lies nowhere near its bones, and a
    waist sphere labelled as the thigh would let the thigh drag the waist. But skin
    nearest the end bone of a hand, foot or the head (or the upper half of the neck's
