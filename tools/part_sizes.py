@@ -1,6 +1,8 @@
-"""Print skin.PART_SIZE_CAP from a synthetic dataset's train split: for each body part,
-the 99th percentile over the scans of its spheres' median size (distance to the part's
-bones plus radius; the true labels and joints) over the mean bone length.
+"""Print skin.PART_SIZE_CAP and skin.REACH_CAP from a synthetic dataset's train split,
+with the true labels and joints: for each body part, the 99th percentile over the
+scans of its spheres' median size (distance to the part's bones plus radius), and of
+its reach (skin.part_reach), each over the mean bone length. REACH_CAP depends on
+PART_SIZE_CAP (a part's reach counts the spheres that fit it): set that first.
 
     python tools/part_sizes.py --data DIR [--percentile 99]
 """
@@ -11,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+from scanrig import skin  # noqa: E402
 from scanrig.skeleton import JOINT_NAMES, N_JOINTS, bone_distances  # noqa: E402
-from scanrig.skin import _mean_bone_length, part_sizes  # noqa: E402
 from scanrig.synth.dataset import load_sample, split_of  # noqa: E402
 from scanrig.units import UNIT_SCALE  # noqa: E402
 
@@ -23,21 +25,31 @@ def main():
     parser.add_argument("--percentile", type=float, default=99.0)
     args = parser.parse_args()
     keys = ("units", "joints", "interior_centers_m", "interior_radii_m", "labels")
-    ratios = []
+    sizes_of, reaches = [], []
+    skin.REACH_CAP = np.full(N_JOINTS, np.inf)  # the reach as it is, not as capped
     for path in sorted((Path(args.data) / "samples").glob("*.npz")):
         if split_of(int(path.stem)) != "train":
             continue
         s = load_sample(path, keys)
         joints = s["joints"].astype(np.float64) * UNIT_SCALE[s["units"]]
-        centers, labels = s["interior_centers_m"].astype(np.float64), s["labels"].astype(np.int64)
-        sizes, _ = part_sizes(bone_distances(centers, joints)[0], s["interior_radii_m"], labels, joints)
+        centers, radii = s["interior_centers_m"].astype(np.float64), s["interior_radii_m"].astype(np.float64)
+        labels = s["labels"].astype(np.int64)
+        sizes, _ = skin.part_sizes(bone_distances(centers, joints)[0], radii, labels, joints)
         size = sizes[np.arange(len(labels)), labels]
         medians = [np.median(size[labels == k]) if (labels == k).any() else np.nan for k in range(N_JOINTS)]
-        ratios.append(np.array(medians) / _mean_bone_length(joints))
-    cap = np.nanpercentile(np.array(ratios), args.percentile, axis=0)
-    print(f"# {len(ratios)} train scans of {args.data}, percentile {args.percentile:g}")
-    print("PART_SIZE_CAP = np.array([" + ", ".join(f"{c:.3f}" for c in cap) + "])")
-    print("# " + ", ".join(f"{name} {c:.3f}" for name, c in zip(JOINT_NAMES, cap)))
+        bone = skin._mean_bone_length(joints)
+        sizes_of.append(np.array(medians) / bone)
+        labels = skin.plausible_labels(centers, radii, labels, joints)
+        deformer = skin.sphere_deformers(centers, labels, joints)
+        reaches.append(skin.part_reach(centers, radii, labels, deformer, joints) / bone)
+    print(f"# {len(sizes_of)} train scans of {args.data}, percentile {args.percentile:g}")
+    for name, ratios in (("PART_SIZE_CAP", sizes_of), ("REACH_CAP", reaches)):
+        ratios = np.array(ratios)
+        finite = ~np.isinf(ratios).any(axis=0)  # the root's reach is infinite
+        cap = np.full(N_JOINTS, np.inf)
+        cap[finite] = np.nanpercentile(ratios[:, finite], args.percentile, axis=0)
+        print(f"{name} = np.array([" + ", ".join("np.inf" if np.isinf(c) else f"{c:.3f}" for c in cap) + "])")
+        print("# " + ", ".join(f"{name} {c:.3f}" for name, c in zip(JOINT_NAMES, cap)))
 
 
 if __name__ == "__main__":

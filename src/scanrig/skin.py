@@ -66,7 +66,7 @@ SMOOTHING_ROUNDS = 2
 WEIGHTS = Path(__file__).parent / "weights" / "skin.npz"
 # step 0: a sphere is out of its part when its distance to the part's bones plus its
 # radius exceeds the part's median of that by this factor and margin (metres); the
-# trunk's labels (hips, spine, chest) are kept. Chosen on 60 benchmark scans (stop
+# hips' and chest's labels are kept (UNLIMITED). Chosen on 60 benchmark scans (stop
 # 10): posing violations 4,986 -> 705, L1 0.198 -> 0.189.
 PART_SIZE_FACTOR = 1.2
 PART_SIZE_MARGIN_M = 0.01
@@ -79,6 +79,14 @@ PART_SIZE_MARGIN_M = 0.01
 PART_SIZE_CAP = np.array([0.851, 0.841, 0.824, 0.379, 0.552, 0.602, 0.455, 0.373, 0.407, 0.627, 0.512,
                           0.347, 0.289, 0.587, 0.455, 0.367, 0.407, 0.622, 0.515, 0.346, 0.292])
 TRUNK = [JOINT_INDEX[name] for name in ("hips", "spine", "chest")]
+UNLIMITED = [JOINT_INDEX[name] for name in ("hips", "chest")]
+# the spine's limit comes from its cap alone, not its median: a big belly's spheres lie
+# far out past the median, but a thigh pressed into the belly in a deep sit, whose
+# spheres the segmentation gives to the spine, lies farther still (stop 19, the skin
+# benchmark's 300 cached rigs, with REACH_CAP: posing violations 11 -> 8, L1 0.2070 ->
+# 0.2072; no limit, as the hips and chest: the thighs follow the spine; its median, as
+# the limbs: belly skin by a resting hand takes the hand's label and follows it)
+SPINE = JOINT_INDEX["spine"]
 HEAD = JOINT_INDEX["head"]
 RELABEL_NEIGHBOURS = 5
 # a sphere this far out of its part (its size over the part's limit) is relabelled
@@ -99,6 +107,14 @@ REACH_FADE_M = 0.04
 # benchmark's 300 scans: violations 3,070 -> 349, L1 0.174 -> 0.207; 0.95: 165 and
 # 0.224; 0.9: 82 and 0.247; no limit, as at stop 12: 3,070 and 0.174)
 REACH_FIT_FACTOR = 1.0
+# ... and at most this many mean bone lengths (JOINT_NAMES order; the root's is
+# infinite): the 99th percentile over the seed-1 dataset's 2,700 train scans of the
+# reach with the true labels and joints (`python tools/part_sizes.py --data DIR`). A
+# hand resting on the hips whose label spreads over them would reach them all (stop
+# 19, the skin benchmark's 300 cached rigs: posing violations 15 -> 11, L1 0.2066 ->
+# 0.2070; the acrobatic set's 70 test and val rigs: 346 -> 269, L1 0.2959 -> 0.2964)
+REACH_CAP = np.array([np.inf, 1.096, 1.013, 0.717, 0.717, 0.744, 0.570, 0.477, 0.449, 0.787, 0.628,
+                      0.447, 0.363, 0.727, 0.569, 0.447, 0.419, 0.776, 0.637, 0.447, 0.363])
 # step 5: points along each bone whose nearest vertex marks its piece as the body's
 BONE_SAMPLES = 8
 # step 6: the extremities (their joint, the limb's first joint; left before right) and
@@ -186,16 +202,17 @@ def _part_bones(labels, joints) -> np.ndarray:
 def part_sizes(gap, radii, labels, joints):
     """Each sphere's size in every part, (n, 21): its distance to the part's bones plus
     its radius; and each part's limit, (21,): PART_SIZE_FACTOR x the median size of
-    the spheres labelled with it (at most PART_SIZE_CAP mean bone lengths), +
-    PART_SIZE_MARGIN_M (infinite for the trunk, which takes any sphere, and for labels
-    no sphere has). gap (n, s): the spheres' distances to the bones of bone_segments."""
+    the spheres labelled with it (at most PART_SIZE_CAP mean bone lengths; the spine's:
+    that cap), + PART_SIZE_MARGIN_M (infinite for the hips and chest, which take any
+    sphere, and for labels no sphere has). gap (n, s): the spheres' distances to the bones of bone_segments."""
     sizes = np.stack([np.where(bones, gap, np.inf).min(axis=1) for bones in
                       _part_bones(np.arange(N_JOINTS), joints)], axis=1) + radii[:, None]
     size = sizes[np.arange(len(labels)), labels]
     limit = np.full(N_JOINTS, np.inf)
     most = PART_SIZE_CAP * _mean_bone_length(joints)
-    for part in np.setdiff1d(labels, TRUNK):
-        limit[part] = PART_SIZE_FACTOR * min(np.median(size[labels == part]), most[part]) + PART_SIZE_MARGIN_M
+    for part in np.setdiff1d(labels, UNLIMITED):
+        median = most[part] if part == SPINE else min(np.median(size[labels == part]), most[part])
+        limit[part] = PART_SIZE_FACTOR * median + PART_SIZE_MARGIN_M
     return sizes, limit
 
 
@@ -241,8 +258,8 @@ def part_reach(centers, radii, labels, deformer, joints) -> np.ndarray:
     """(21,) metres: how far each joint's part reaches from its bones (_part_distances):
     the largest distance plus radius of the spheres that follow the joint or one below
     it and fit their own part (size within REACH_FIT_FACTOR x its limit, part_sizes; a
-    part none of whose spheres fit takes them all). The root's is infinite (it moves
-    everything). A sphere out of its part that kept its label (its neighbours have it)
+    part none of whose spheres fit takes them all), at most REACH_CAP mean bone
+    lengths. The root's is infinite (it moves everything). A sphere out of its part that kept its label (its neighbours have it)
     would stretch the reach over skin that does not follow the part: a waist sphere
     labelled as the thigh. (Tried and dropped: only the spheres that sit on the part's
     bones; that reach falls 2 to 9 cm short of anny's blends.)"""
@@ -258,7 +275,7 @@ def part_reach(centers, radii, labels, deformer, joints) -> np.ndarray:
             if (mine & fits).any():
                 mine &= fits
             reach[j] = size[mine, j].max() if mine.any() else 0.0
-    return reach
+    return np.minimum(reach, REACH_CAP * _mean_bone_length(joints))
 
 
 def reach_weights(part_gap, reach) -> np.ndarray:
