@@ -296,6 +296,53 @@ def test_spheres_out_of_their_part_do_not_stretch_its_reach(sample, monkeypatch)
     assert reach(*more) > truth + 0.05
 
 
+
+def test_a_part_reaches_no_farther_than_on_the_training_bodies(sample, monkeypatch):
+    """Spheres labelled as the right hand that lie farther out than any hand on the
+    training bodies reaches (the hips under a resting hand, which the size limit may
+    let through) would let the hand drag them: a part reaches at most REACH_CAP mean
+    bone lengths from its bones."""
+    from scanrig import skin
+
+    _, centers, radii, labels, joints = _skin_inputs(sample)
+    hand = JOINT_INDEX["r_hand"]
+    most = skin.REACH_CAP[hand] * skin._mean_bone_length(joints)
+
+    def reach(centers, radii, labels):
+        return skin.part_reach(centers, radii, labels, skin.sphere_deformers(centers, labels, joints), joints)[hand]
+
+    forearm = joints[hand] - joints[JOINT_INDEX["r_elbow"]]
+    side = np.cross(forearm, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    out = joints[hand] + (most + 0.03) * side  # a 2 cm sphere whose far side lies 5 cm past the cap
+    more = (np.vstack([centers, out]), np.append(radii, 0.02), np.append(labels, hand))
+    monkeypatch.setattr(skin, "REACH_FIT_FACTOR", np.inf)  # the size limit lets it through
+    assert reach(*more) <= most + 1e-9
+    monkeypatch.setattr(skin, "REACH_CAP", np.full(N_JOINTS, np.inf))  # without the cap
+    assert reach(*more) >= most + 0.04
+
+
+def test_thigh_spheres_labelled_as_the_spine_are_given_back_to_the_thigh(sample, monkeypatch):
+    """In a deep sit the segmentation gives the thigh pressed into the belly to the
+    spine. The spine's labels are held to the size of the spine on the training bodies
+    (its cap), so spheres that far out take their neighbours' label, the thigh's (or
+    the shin's, next to it); without a limit, as for the hips and chest, they would stay the spine's."""
+    from scanrig import skin
+
+    _, centers, radii, labels, joints = _skin_inputs(sample)
+    j = JOINT_INDEX
+    hip, knee = joints[j["l_hip"]], joints[j["l_knee"]]
+    t = np.clip((centers - hip) @ (knee - hip) / np.sum((knee - hip) ** 2), 0, 1)
+    thigh = np.flatnonzero((labels == j["l_hip"]) & (t > 0.4) & (t < 0.8))[::3]
+    assert len(thigh) >= 5
+    wrong = labels.copy()
+    wrong[thigh] = j["spine"]
+    fixed = skin.plausible_labels(centers, radii, wrong, joints)[thigh]
+    assert np.isin(fixed, [j["l_hip"], j["l_knee"]]).all() and np.mean(fixed == j["l_hip"]) > 0.5, fixed
+    monkeypatch.setattr(skin, "UNLIMITED", skin.TRUNK)
+    assert np.mean(skin.plausible_labels(centers, radii, wrong, joints)[thigh] == j["spine"]) == 1.0
+
+
 # ---------------------------------------------------------------- datasets
 
 def test_dataset_resume_and_manifest(tmp_path):
