@@ -343,6 +343,33 @@ def test_thigh_spheres_labelled_as_the_spine_are_given_back_to_the_thigh(sample,
     assert np.mean(skin.plausible_labels(centers, radii, wrong, joints)[thigh] == j["spine"]) == 1.0
 
 
+
+def test_a_few_spheres_left_of_a_part_cut_away_are_not_the_part(sample, monkeypatch):
+    """Where the damage cut a forearm and hand away, the few spheres left at the stump
+    that keep the forearm's label are not a forearm: they take their neighbours'
+    labels, so the elbow reaches nothing and the stump follows the upper arm."""
+    from scanrig import skin
+
+    _, centers, radii, labels, joints = _skin_inputs(sample)
+    j = JOINT_INDEX
+    arm = np.isin(labels, [j["r_elbow"], j["r_hand"]])
+    stump = np.flatnonzero(labels == j["r_elbow"])
+    stump = stump[np.argsort(np.linalg.norm(centers[stump] - joints[j["r_elbow"]], axis=1))[:skin.MIN_PART_SPHERES - 1]]
+    keep = ~arm
+    keep[stump] = True
+    centers, radii, labels = centers[keep], radii[keep], labels[keep]
+
+    def elbow_reach():
+        fixed = skin.plausible_labels(centers, radii, labels, joints)
+        return fixed, skin.part_reach(centers, radii, fixed, skin.sphere_deformers(centers, fixed, joints), joints)[j["r_elbow"]]
+
+    fixed, reach = elbow_reach()
+    assert not np.isin(fixed, [j["r_elbow"], j["r_hand"]]).any() and reach == 0.0
+    monkeypatch.setattr(skin, "MIN_PART_SPHERES", 1)  # without the rule
+    fixed, reach = elbow_reach()
+    assert (fixed == j["r_elbow"]).sum() == len(stump) and reach > 0.02
+
+
 # ---------------------------------------------------------------- datasets
 
 def test_dataset_resume_and_manifest(tmp_path):

@@ -88,6 +88,13 @@ UNLIMITED = [JOINT_INDEX[name] for name in ("hips", "chest")]
 # the limbs: belly skin by a resting hand takes the hand's label and follows it)
 SPINE = JOINT_INDEX["spine"]
 HEAD = JOINT_INDEX["head"]
+# a part of fewer spheres than this (but the hips and chest) is a few stray labels where
+# the scan lacks the part, not the part: they all take their neighbours' labels. Where
+# the damage cut a forearm away, three spheres at the stump kept its label and the
+# stump followed the elbow (stop 19, the skin benchmark's 300 cached rigs: posing
+# violations 8 -> 5, L1 0.2073 -> 0.2072). A part has 28 spheres or more in the
+# benchmark's median scan, a limb's end 5 or more where the scan has it.
+MIN_PART_SPHERES = 4
 RELABEL_NEIGHBOURS = 5
 # a sphere this far out of its part (its size over the part's limit) is relabelled
 # only with a label it fits, else the trunk's (stop 12: posing violations 4,172 ->
@@ -204,15 +211,16 @@ def part_sizes(gap, radii, labels, joints):
     its radius; and each part's limit, (21,): PART_SIZE_FACTOR x the median size of
     the spheres labelled with it (at most PART_SIZE_CAP mean bone lengths; the spine's:
     that cap), + PART_SIZE_MARGIN_M (infinite for the hips and chest, which take any
-    sphere, and for labels no sphere has). gap (n, s): the spheres' distances to the bones of bone_segments."""
+    sphere, and for labels no sphere has; 0 for a part of under MIN_PART_SPHERES). gap (n, s): the spheres' distances to the bones of bone_segments."""
     sizes = np.stack([np.where(bones, gap, np.inf).min(axis=1) for bones in
                       _part_bones(np.arange(N_JOINTS), joints)], axis=1) + radii[:, None]
     size = sizes[np.arange(len(labels)), labels]
     limit = np.full(N_JOINTS, np.inf)
     most = PART_SIZE_CAP * _mean_bone_length(joints)
+    count = np.bincount(labels, minlength=N_JOINTS)
     for part in np.setdiff1d(labels, UNLIMITED):
         median = most[part] if part == SPINE else min(np.median(size[labels == part]), most[part])
-        limit[part] = PART_SIZE_FACTOR * median + PART_SIZE_MARGIN_M
+        limit[part] = PART_SIZE_FACTOR * median + PART_SIZE_MARGIN_M if count[part] >= MIN_PART_SPHERES else 0.0
     return sizes, limit
 
 
