@@ -175,17 +175,19 @@ DEPTH_ORDER = sorted(range(N_JOINTS), key=lambda k: int(SUBTREE[:, k].sum()))
 def _part_distances(gap, first, last) -> np.ndarray:
     """(n, 21): each point's distance to the bones that move when joint j turns and
     the bone into j (the root: every bone), from its distances gap (n, s) to the bones
-    of bone_segments (start joints first, end joints last)."""
-    below = np.full((len(gap), N_JOINTS), np.inf)  # the bones that start at j or under it
+    of bone_segments (start joints first, end joints last). Worked out one joint's row
+    at a time over the points (21, n), then turned: a column of an (n, 21) array is
+    strided, and this runs on every vertex of the scan."""
+    gap = np.ascontiguousarray(gap.T)
+    below = np.full((N_JOINTS, gap.shape[1]), np.inf)  # the bones that start at j or under it
     for j in reversed(DEPTH_ORDER):  # children before parents
-        own = first == j
-        if own.any():
-            below[:, j] = np.minimum(below[:, j], gap[:, own].min(axis=1))
+        for bone in np.flatnonzero(first == j):
+            np.minimum(below[j], gap[bone], out=below[j])
         if PARENTS[j] >= 0:
-            below[:, PARENTS[j]] = np.minimum(below[:, PARENTS[j]], below[:, j])
-    into = np.full((len(gap), N_JOINTS), np.inf)
-    into[:, last[last >= 0]] = gap[:, last >= 0]
-    return np.minimum(below, into)
+            np.minimum(below[PARENTS[j]], below[j], out=below[PARENTS[j]])
+    for bone in np.flatnonzero(last >= 0):
+        np.minimum(below[last[bone]], gap[bone], out=below[last[bone]])
+    return below.T
 
 
 def _mean_bone_length(joints) -> float:
@@ -376,7 +378,11 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | 
     (metres); faces (f, 3) or None (point cloud); labels (n,) the spheres' body parts.
     """
     features, reach, fade = vertex_features(vertices, centers, radii, labels, joints)
-    weights = _faded(masked_softmax(mlp(model or shipped_model(), features), reach > 0), reach)
+    allowed = reach > 0
+    logits = np.zeros(allowed.shape, dtype=np.float32)
+    several = allowed.sum(axis=1) > 1  # about half the skin may follow one joint only: no model needed
+    logits[several] = mlp(model or shipped_model(), features[several])
+    weights = _faded(masked_softmax(logits, allowed), reach)
     if faces is None or not len(faces):
         return _top(weights, MAX_INFLUENCES)
     average = _edge_average(len(vertices), faces)
@@ -402,14 +408,15 @@ def limb_islands(vertices, faces, weights, joints) -> np.ndarray:
     it within ISLAND_REACH virtual bones of a hand or toe joint, bordered by the skin
     of one limb only and with no skin of the other side's limb that near."""
     edges = _mesh_edges(faces)
-    shares = np.stack([weights[:, SUBTREE[JOINT_INDEX[root]]].sum(axis=1) for _, root in EXTREMITIES], axis=1)
+    limbs = SUBTREE[[JOINT_INDEX[root] for _, root in EXTREMITIES]]
+    shares = weights @ limbs.T.astype(weights.dtype)
     limb = np.where(shares.max(axis=1) >= 0.5, shares.argmax(axis=1), -1)
     ends, first, last = bone_segments(joints)
     radius = [ISLAND_REACH * np.linalg.norm(np.diff(ends[(first == JOINT_INDEX[tip]) & (last < 0)][0], axis=0))
               for tip, _ in EXTREMITIES]
     near = np.zeros(len(vertices), dtype=bool)
     for (tip, _), r in zip(EXTREMITIES, radius):
-        near |= np.linalg.norm(vertices - joints[JOINT_INDEX[tip]], axis=1) <= r
+        near |= ((vertices - joints[JOINT_INDEX[tip]]) ** 2).sum(axis=1) <= r * r
     free = limb < 0
     if not (near & free).any():
         return weights
@@ -417,8 +424,8 @@ def limb_islands(vertices, faces, weights, joints) -> np.ndarray:
     reaches_out = np.zeros(count, dtype=bool)
     reaches_out[piece[free & ~near]] = True
     island = free & ~reaches_out[piece]
-    both = np.concatenate([edges, edges[:, ::-1]])
-    rim = both[island[both[:, 0]] & ~free[both[:, 1]]]
+    rim = np.concatenate([edges[island[edges[:, 0]] & ~free[edges[:, 1]]],  # (island vertex, limb vertex)
+                          edges[island[edges[:, 1]] & ~free[edges[:, 0]]][:, ::-1]])
     borders = np.zeros((count, len(EXTREMITIES)), dtype=bool)
     borders[piece[rim[:, 0]], limb[rim[:, 1]]] = True
     owner = np.where(borders.sum(axis=1) == 1, borders.argmax(axis=1), -1)
@@ -493,8 +500,8 @@ def _edge_average(n, faces) -> sp.csr_matrix:
 
 def _top(weights, count) -> np.ndarray:
     """Keep the `count` largest weights per row, renormalised to sum to 1."""
-    order = np.argsort(-weights, axis=1)
     weights = weights.copy()
-    np.put_along_axis(weights, order[:, count:], 0.0, axis=1)
+    if weights.shape[1] > count:  # the rest, in any order (a partition, not a sort)
+        np.put_along_axis(weights, np.argpartition(-weights, count - 1, axis=1)[:, count:], 0.0, axis=1)
     total = weights.sum(axis=1, keepdims=True)
     return (weights / np.where(total > 0, total, 1.0)).astype(np.float32)
