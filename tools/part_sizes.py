@@ -43,12 +43,12 @@ def main():
         deformer = skin.sphere_deformers(centers, labels, joints)
         reaches.append(skin.part_reach(centers, radii, labels, deformer, joints) / bone)
     print(f"# {len(sizes_of)} train scans of {args.data}, percentile {args.percentile:g}")
-    for name, ratios in (("PART_SIZE_CAP", sizes_of), ("REACH_CAP", reaches)):
+    for constant, ratios in (("PART_SIZE_CAP", sizes_of), ("REACH_CAP", reaches)):
         ratios = np.array(ratios)
         finite = ~np.isinf(ratios).any(axis=0)  # the root's reach is infinite
         cap = np.full(N_JOINTS, np.inf)
         cap[finite] = np.nanpercentile(ratios[:, finite], args.percentile, axis=0)
-        print(f"{name} = np.array([" + ", ".join("np.inf" if np.isinf(c) else f"{c:.3f}" for c in cap) + "])")
+        print(f"{constant} = np.array([" + ", ".join("np.inf" if np.isinf(c) else f"{c:.3f}" for c in cap) + "])")
         print("# " + ", ".join(f"{name} {c:.3f}" for name, c in zip(JOINT_NAMES, cap)))
 
 

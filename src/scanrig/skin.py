@@ -6,7 +6,10 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    training bodies) takes the label of its nearest plausible neighbours: the
    segmentation gives a belly under a forearm held across it to the forearm, or a
    shoulder to the head, and a whole patch of skin would follow the wrong bone. One
-   far out of it takes only a label it fits.
+   far out of it takes only a label it fits. The spine's labels are held to the
+   spine's size on the training bodies (a thigh pressed into the belly in a deep sit),
+   and a part of under MIN_PART_SPHERES spheres (the stump of a forearm cut away)
+   gives them all up.
 1. Each interior sphere gets a deformer: of the bones next to its body part (the
    segmentation's label k: the bones into and out of joint k), the nearest; the
    sphere follows that bone's start joint. The labels keep an arm resting on the
@@ -18,8 +21,10 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    other leg, but the side of the chest, whose spheres the segmentation gives to the
    arm hanging beside it, may still follow the chest. And only joints whose part
    reaches it: no farther from the part's bones than the part's own spheres that fit
-   it (step 0's limit) reach (+ 1.5 cm, REACH_MARGIN_M), for the joint and each joint
-   above it; its weight fades out over the last 4 cm. A joint placed far off (an ankle on the
+   it (step 0's limit) reach, and than the part reaches on 99 % of the training bodies
+   (REACH_CAP: a hand resting on the hips whose label spreads over them), + 1.5 cm
+   (REACH_MARGIN_M), for the joint and each joint above it; its weight fades out over
+   the last 4 cm. A joint placed far off (an ankle on the
    other foot) would otherwise drag skin that lies nowhere near its bones, and a
    waist sphere labelled as the thigh would let the thigh drag the waist. But skin
    nearest the end bone of a hand, foot or the head (or the upper half of the neck's
@@ -88,12 +93,14 @@ UNLIMITED = [JOINT_INDEX[name] for name in ("hips", "chest")]
 # the limbs: belly skin by a resting hand takes the hand's label and follows it)
 SPINE = JOINT_INDEX["spine"]
 HEAD = JOINT_INDEX["head"]
-# a part of fewer spheres than this (but the hips and chest) is a few stray labels where
-# the scan lacks the part, not the part: they all take their neighbours' labels. Where
-# the damage cut a forearm away, three spheres at the stump kept its label and the
-# stump followed the elbow (stop 19, the skin benchmark's 300 cached rigs: posing
-# violations 8 -> 5, L1 0.2073 -> 0.2072). A part has 28 spheres or more in the
-# benchmark's median scan, a limb's end 5 or more where the scan has it.
+# a part of fewer spheres than this (but the hips and chest) is a few stray labels, not
+# the part: they all take their neighbours' labels. Where the damage cut a forearm
+# away, three spheres at the stump kept its label and the stump followed the elbow
+# (stop 19, the skin benchmark's 300 cached rigs: posing violations 8 -> 5, L1 0.2073
+# -> 0.2072; the acrobatic set's 70: unchanged). The median scan gives each part 28
+# spheres or more; the other parts of 1 to 3 on those 370 rigs were ones that the
+# segmentation all but missed (a toe, a forearm, a head), whose few spheres give no
+# better a reach than none.
 MIN_PART_SPHERES = 4
 RELABEL_NEIGHBOURS = 5
 # a sphere this far out of its part (its size over the part's limit) is relabelled
@@ -213,7 +220,8 @@ def part_sizes(gap, radii, labels, joints):
     its radius; and each part's limit, (21,): PART_SIZE_FACTOR x the median size of
     the spheres labelled with it (at most PART_SIZE_CAP mean bone lengths; the spine's:
     that cap), + PART_SIZE_MARGIN_M (infinite for the hips and chest, which take any
-    sphere, and for labels no sphere has; 0 for a part of under MIN_PART_SPHERES). gap (n, s): the spheres' distances to the bones of bone_segments."""
+    sphere, and for labels no sphere has; 0 for a part of under MIN_PART_SPHERES).
+    gap (n, s): the spheres' distances to the bones of bone_segments."""
     sizes = np.stack([np.where(bones, gap, np.inf).min(axis=1) for bones in
                       _part_bones(np.arange(N_JOINTS), joints)], axis=1) + radii[:, None]
     size = sizes[np.arange(len(labels)), labels]
@@ -269,9 +277,9 @@ def part_reach(centers, radii, labels, deformer, joints) -> np.ndarray:
     the largest distance plus radius of the spheres that follow the joint or one below
     it and fit their own part (size within REACH_FIT_FACTOR x its limit, part_sizes; a
     part none of whose spheres fit takes them all), at most REACH_CAP mean bone
-    lengths. The root's is infinite (it moves everything). A sphere out of its part that kept its label (its neighbours have it)
-    would stretch the reach over skin that does not follow the part: a waist sphere
-    labelled as the thigh. (Tried and dropped: only the spheres that sit on the part's
+    lengths. The root's is infinite (it moves everything). A sphere out of its part
+    that kept its label (its neighbours have it) would stretch the reach over skin that
+    does not follow the part: a waist sphere labelled as the thigh. (Tried and dropped: only the spheres that sit on the part's
     bones; that reach falls 2 to 9 cm short of anny's blends.)"""
     _, first, last = bone_segments(joints)
     gap = bone_distances(centers, joints)[0]
