@@ -1,6 +1,11 @@
 """Skinning weights against the ground truth of a synthetic dataset, and the posing test.
 
-    python benchmarks/skin.py --data DIR [--rotations 2] [--seed 0]
+    python benchmarks/skin.py --data DIR [--rotations 2] [--seed 0] [--rigs FOLDER]
+
+--rigs keeps each rig's skin inputs in FOLDER (one .npz per scan and turn) and skins
+those where FOLDER holds them rather than rigging again: a change to the skin alone is
+then measured in about a minute and a half rather than eight (the skin stage's time is
+then the skin call's own; 1.2 GB for the 300 test and val scans at one turn each).
 
 Scans: the test and val splits, each under --rotations uniform SO(3) rotations. The
 true weights (anny's, carried to the damaged scan by nearest skin point) are compared
@@ -27,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 import scanrig  # noqa: E402
 from scanrig.geometry import random_rotation  # noqa: E402
+from scanrig.skin import skin_weights  # noqa: E402
 from scanrig.skeleton import PARENTS, bone_distances, bone_segments  # noqa: E402
 from scanrig.synth.dataset import load_sample, split_of  # noqa: E402
 from scanrig.synth.sample import dense_weights  # noqa: E402
@@ -68,33 +74,55 @@ def main():
     parser.add_argument("--data", required=True)
     parser.add_argument("--rotations", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--rigs", help="a folder to keep the rigs' skin inputs in and reuse them from")
     args = parser.parse_args()
+    if args.rigs:
+        Path(args.rigs).mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(args.seed)
     l1, tp, fp, fn, seconds, violations, n, failed = [], 0, 0, 0, [], 0, 0, 0
     pairs, worst = 0, []
     for path in sorted((Path(args.data) / "samples").glob("*.npz")):
         if split_of(int(path.stem)) not in ("test", "val"):
             continue
-        s = load_sample(path)
-        truth = dense_weights(s)
-        for _ in range(args.rotations):
+        s = truth = None  # loaded only to rig it
+        for k in range(args.rotations):
             turn = random_rotation(rng)
-            vertices = s["vertices"].astype(np.float64) @ turn.T
-            try:
-                rig = scanrig.rig((vertices, s["faces"]), units=str(s["units"]))
-            except scanrig.ScanError as error:
-                print(f"{path.stem}: {error}")
-                failed += 1
-                continue
-            seconds.append(rig.timings["skin"])
-            # the cleaned scan's vertices: compare at each one's nearest input vertex
-            _, nearest = cKDTree(vertices).query(rig.scan.vertices)
-            t, p = truth[nearest], rig.weights
+            kept = Path(args.rigs) / f"{path.stem}_{k}.npz" if args.rigs else None
+            if kept is not None and kept.exists():
+                with np.load(kept) as rig:
+                    rig = dict(rig)
+                start = time.perf_counter()
+                p = skin_weights(rig["canonical"], rig["faces"], rig["centers"], rig["radii"], rig["labels"],
+                                 rig["canonical_joints"])
+                seconds.append(time.perf_counter() - start)
+            else:
+                if s is None:
+                    s = load_sample(path)
+                    truth = dense_weights(s)
+                vertices = s["vertices"].astype(np.float64) @ turn.T
+                try:
+                    result = scanrig.rig((vertices, s["faces"]), units=str(s["units"]))
+                except scanrig.ScanError as error:
+                    print(f"{path.stem}: {error}")
+                    failed += 1
+                    continue
+                seconds.append(result.timings["skin"])
+                # the cleaned scan's vertices: compare at each one's nearest input vertex
+                _, nearest = cKDTree(vertices).query(result.scan.vertices)
+                f = result.frame
+                rig = dict(vertices=result.scan.vertices, faces=result.scan.faces, scale=result.scan.scale,
+                           joints=result.joints, truth=truth[nearest], canonical=f.to_canonical(result.scan.vertices),
+                           canonical_joints=f.to_canonical(result.joints), centers=result.centers,
+                           radii=result.radii, labels=result.labels)
+                if kept is not None:
+                    np.savez(kept, **rig)
+                p = result.weights
+            t = rig["truth"]
             l1.append(np.abs(t - p).sum(1).mean())
             tp += int(((t >= 0.05) & (p >= 0.05)).sum())
             fp += int(((t < 0.05) & (p >= 0.05)).sum())
             fn += int(((t >= 0.05) & (p < 0.05)).sum())
-            bad = posing_violations(rig.scan.vertices, rig.weights, t, rig.joints, rig.scan.scale)
+            bad = posing_violations(rig["vertices"], p, t, rig["joints"], float(rig["scale"]))
             violations += bad
             pairs += 20 * len(t)
             worst.append((bad, path.stem))
