@@ -2,10 +2,12 @@
 
     python benchmarks/skin.py --data DIR [--rotations 2] [--seed 0] [--rigs FOLDER]
 
---rigs keeps each rig's skin inputs in FOLDER (one .npz per scan and turn) and skins
+--rigs keeps each rig's skin inputs in FOLDER (one .npz per scan, seed and turn) and skins
 those where FOLDER holds them rather than rigging again: a change to the skin alone is
 then measured in about a minute and a half rather than eight (the skin stage's time is
 then the skin call's own; 1.2 GB for the 300 test and val scans at one turn each).
+The rigs are of the pipeline that wrote them: empty FOLDER after a change upstream of
+the skin.
 
 Scans: the test and val splits, each under --rotations uniform SO(3) rotations. The
 true weights (anny's, carried to the damaged scan by nearest skin point) are compared
@@ -87,7 +89,7 @@ def main():
         s = truth = None  # loaded only to rig it
         for k in range(args.rotations):
             turn = random_rotation(rng)
-            kept = Path(args.rigs) / f"{path.stem}_{k}.npz" if args.rigs else None
+            kept = Path(args.rigs) / f"{path.stem}_seed{args.seed}_{k}.npz" if args.rigs else None
             if kept is not None and kept.exists():
                 with np.load(kept) as rig:
                     rig = dict(rig)

@@ -314,8 +314,7 @@ def _weld(vertices, faces):
     depend on where the scan sits in space.
     """
     index = same_position(vertices)
-    first = np.full(index.max() + 1 if len(index) else 0, len(index), np.int64)
-    np.minimum.at(first, index, np.arange(len(index)))
+    _, first = np.unique(index, return_index=True)  # numbered in the order of first copies
     return vertices[first], index[faces]
 
 

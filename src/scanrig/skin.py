@@ -279,8 +279,9 @@ def part_reach(centers, radii, labels, deformer, joints) -> np.ndarray:
     part none of whose spheres fit takes them all), at most REACH_CAP mean bone
     lengths. The root's is infinite (it moves everything). A sphere out of its part
     that kept its label (its neighbours have it) would stretch the reach over skin that
-    does not follow the part: a waist sphere labelled as the thigh. (Tried and dropped: only the spheres that sit on the part's
-    bones; that reach falls 2 to 9 cm short of anny's blends.)"""
+    does not follow the part: a waist sphere labelled as the thigh. (Tried and dropped:
+    only the spheres that sit on the part's bones; that reach falls 2 to 9 cm short of
+    anny's blends.)"""
     _, first, last = bone_segments(joints)
     gap = bone_distances(centers, joints)[0]
     size = _part_distances(gap, first, last) + radii[:, None]
