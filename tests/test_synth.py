@@ -8,7 +8,7 @@ import trimesh
 
 pytest.importorskip("anny")
 
-from scanrig.skeleton import JOINT_INDEX, N_JOINTS, PARENTS, part_labels  # noqa: E402
+from scanrig.skeleton import JOINT_INDEX, N_JOINTS, PARENTS, bone_distances, part_labels  # noqa: E402
 from scanrig.synth import damage  # noqa: E402
 from scanrig.skin import plausible_labels, skin_weights  # noqa: E402
 from scanrig.synth.body import rest_body, rig_joints, sample_phenotype  # noqa: E402
@@ -279,6 +279,7 @@ def test_spheres_out_of_their_part_do_not_stretch_its_reach(sample, monkeypatch)
 
     _, centers, radii, labels, joints = _skin_inputs(sample)
     thigh = JOINT_INDEX["l_hip"]
+    monkeypatch.setattr(skin, "REACH_SIZE_CAP", np.full(N_JOINTS, np.inf))  # a cap of its own, tested below
 
     def reach(centers, radii, labels):
         return skin.part_reach(centers, radii, labels, skin.sphere_deformers(centers, labels, joints), joints)[thigh]
@@ -307,6 +308,7 @@ def test_a_part_reaches_no_farther_than_on_the_training_bodies(sample, monkeypat
     _, centers, radii, labels, joints = _skin_inputs(sample)
     hand = JOINT_INDEX["r_hand"]
     most = skin.REACH_CAP[hand] * skin._mean_bone_length(joints)
+    monkeypatch.setattr(skin, "REACH_SIZE_CAP", np.full(N_JOINTS, np.inf))  # the other cap, tested below
 
     def reach(centers, radii, labels):
         return skin.part_reach(centers, radii, labels, skin.sphere_deformers(centers, labels, joints), joints)[hand]
@@ -320,6 +322,35 @@ def test_a_part_reaches_no_farther_than_on_the_training_bodies(sample, monkeypat
     assert reach(*more) <= most + 1e-9
     monkeypatch.setattr(skin, "REACH_CAP", np.full(N_JOINTS, np.inf))  # without the cap
     assert reach(*more) >= most + 0.04
+
+
+def test_a_part_reaches_no_farther_than_its_thickness_allows(sample, monkeypatch):
+    """A thin forearm whose label spread over the hips under it reaches less far than
+    REACH_CAP (a skeleton's size) allows: a part reaches at most REACH_SIZE_CAP times
+    the median size of its own spheres."""
+    from scanrig import skin
+
+    _, centers, radii, labels, joints = _skin_inputs(sample)
+    j = JOINT_INDEX
+    elbow, hand = joints[j["r_elbow"]], joints[j["r_hand"]]
+    fixed = skin.plausible_labels(centers, radii, labels, joints)
+    sizes, _ = skin.part_sizes(bone_distances(centers, joints)[0], radii, fixed, joints)
+    median = skin.part_medians(sizes[np.arange(len(fixed)), fixed], fixed)[j["r_elbow"]]
+    most = skin.REACH_SIZE_CAP[j["r_elbow"]] * median
+    assert most + 0.03 < skin.REACH_CAP[j["r_elbow"]] * skin._mean_bone_length(joints)  # the tighter cap here
+
+    def reach(centers, radii, labels):
+        deformer = skin.sphere_deformers(centers, labels, joints)
+        return skin.part_reach(centers, radii, labels, deformer, joints)[j["r_elbow"]]
+
+    side = np.cross(hand - elbow, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    out = (elbow + hand) / 2 + (most + 0.01) * side  # a 1 cm sphere whose far side lies 2 cm past the cap
+    more = (np.vstack([centers, out]), np.append(radii, 0.01), np.append(fixed, j["r_elbow"]))
+    monkeypatch.setattr(skin, "REACH_FIT_FACTOR", np.inf)  # the size limit lets it through
+    assert reach(*more) <= most + 1e-3  # (the sphere moves the median a little)
+    monkeypatch.setattr(skin, "REACH_SIZE_CAP", np.full(N_JOINTS, np.inf))  # without the cap
+    assert reach(*more) >= most + 0.015
 
 
 def test_thigh_spheres_labelled_as_the_spine_are_given_back_to_the_thigh(sample, monkeypatch):

@@ -1,8 +1,9 @@
-"""Print skin.PART_SIZE_CAP and skin.REACH_CAP from a synthetic dataset's train split,
-with the true labels and joints: for each body part, the 99th percentile over the
-scans of its spheres' median size (distance to the part's bones plus radius), and of
-its reach (skin.part_reach), each over the mean bone length. REACH_CAP depends on
-PART_SIZE_CAP (a part's reach counts the spheres that fit it): set that first.
+"""Print skin.PART_SIZE_CAP, skin.REACH_CAP and skin.REACH_SIZE_CAP from a synthetic
+dataset's train split, with the true labels and joints: for each body part, the 99th
+percentile over the scans of its spheres' median size (distance to the part's bones
+plus radius) and of its reach (skin.part_reach), each over the mean bone length, and
+of its reach over that median size. The reach depends on PART_SIZE_CAP (a part's
+reach counts the spheres that fit it): set that first.
 
     python tools/part_sizes.py --data DIR [--percentile 99]
 """
@@ -25,8 +26,8 @@ def main():
     parser.add_argument("--percentile", type=float, default=99.0)
     args = parser.parse_args()
     keys = ("units", "joints", "interior_centers_m", "interior_radii_m", "labels")
-    sizes_of, reaches = [], []
-    skin.REACH_CAP = np.full(N_JOINTS, np.inf)  # the reach as it is, not as capped
+    sizes_of, reaches, per_size = [], [], []
+    skin.REACH_CAP = skin.REACH_SIZE_CAP = np.full(N_JOINTS, np.inf)  # the reach as it is, not as capped
     for path in sorted((Path(args.data) / "samples").glob("*.npz")):
         if split_of(int(path.stem)) != "train":
             continue
@@ -41,9 +42,13 @@ def main():
         sizes_of.append(np.array(medians) / bone)
         labels = skin.plausible_labels(centers, radii, labels, joints)
         deformer = skin.sphere_deformers(centers, labels, joints)
-        reaches.append(skin.part_reach(centers, radii, labels, deformer, joints) / bone)
+        reach = skin.part_reach(centers, radii, labels, deformer, joints)
+        reaches.append(reach / bone)
+        size = skin.part_sizes(bone_distances(centers, joints)[0], radii, labels, joints)[0]
+        per_size.append(reach / skin.part_medians(size[np.arange(len(labels)), labels], labels))
     print(f"# {len(sizes_of)} train scans of {args.data}, percentile {args.percentile:g}")
-    for constant, ratios in (("PART_SIZE_CAP", sizes_of), ("REACH_CAP", reaches)):
+    constants = (("PART_SIZE_CAP", sizes_of), ("REACH_CAP", reaches), ("REACH_SIZE_CAP", per_size))
+    for constant, ratios in constants:
         ratios = np.array(ratios)
         finite = ~np.isinf(ratios).any(axis=0)  # the root's reach is infinite
         cap = np.full(N_JOINTS, np.inf)

@@ -21,8 +21,9 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    other leg, but the side of the chest, whose spheres the segmentation gives to the
    arm hanging beside it, may still follow the chest. And only joints whose part
    reaches it: no farther from the part's bones than the part's own spheres that fit
-   it (step 0's limit) reach, and than the part reaches on 99 % of the training bodies
-   (REACH_CAP: a hand resting on the hips whose label spreads over them), + 1.5 cm
+   it (step 0's limit) reach, and than the part reaches on 99 % of the training bodies,
+   for its skeleton's size and for its own thickness (REACH_CAP, REACH_SIZE_CAP: a
+   hand resting on the hips whose label spreads over them), + 1.5 cm
    (REACH_MARGIN_M), for the joint and each joint above it; its weight fades out over
    the last 4 cm. A joint placed far off (an ankle on the
    other foot) would otherwise drag skin that lies nowhere near its bones, and a
@@ -129,6 +130,16 @@ REACH_FIT_FACTOR = 1.0
 # 0.2070; the acrobatic set's 70 test and val rigs: 346 -> 269, L1 0.2959 -> 0.2964)
 REACH_CAP = np.array([np.inf, 1.096, 1.013, 0.717, 0.717, 0.744, 0.570, 0.477, 0.449, 0.787, 0.628,
                       0.447, 0.363, 0.727, 0.569, 0.447, 0.419, 0.776, 0.637, 0.447, 0.363])
+# ... and at most this many times the median size of the part's own spheres (their
+# distance to its bones plus radius; JOINT_NAMES order): the 99th percentile over the
+# same scans of the reach over that median (same command). A forearm's reach follows
+# its thickness more closely than the skeleton's size (spread over the train scans
+# 0.03 to 0.21 of the mean, against 0.10 to 0.24), so this holds a thin forearm whose
+# label spread over the hips under it, which REACH_CAP lets through (stop 20, the skin
+# benchmark's 300 cached rigs: posing violations 5 -> 4, over three axes 17 -> 12, L1
+# 0.2072 -> 0.2075)
+REACH_SIZE_CAP = np.array([np.inf, 1.974, 1.388, 2.371, 1.358, 1.429, 1.621, 2.075, 1.620, 1.343, 1.378,
+                           1.585, 1.491, 1.458, 1.424, 1.822, 1.615, 1.340, 1.380, 1.560, 1.493])
 # step 5: points along each bone whose nearest vertex marks its piece as the body's
 BONE_SAMPLES = 8
 # step 6: the extremities (their joint, the limb's first joint; left before right) and
@@ -277,16 +288,18 @@ def part_reach(centers, radii, labels, deformer, joints) -> np.ndarray:
     the largest distance plus radius of the spheres that follow the joint or one below
     it and fit their own part (size within REACH_FIT_FACTOR x its limit, part_sizes; a
     part none of whose spheres fit takes them all), at most REACH_CAP mean bone
-    lengths. The root's is infinite (it moves everything). A sphere out of its part
-    that kept its label (its neighbours have it) would stretch the reach over skin that
-    does not follow the part: a waist sphere labelled as the thigh. (Tried and dropped:
-    only the spheres that sit on the part's bones; that reach falls 2 to 9 cm short of
-    anny's blends.)"""
+    lengths and REACH_SIZE_CAP times the median size of the part's spheres
+    (part_medians). The root's is infinite (it moves everything). A sphere out of its
+    part that kept its label (its neighbours have it) would stretch the reach over skin
+    that does not follow the part: a waist sphere labelled as the thigh. (Tried and
+    dropped: only the spheres that sit on the part's bones; that reach falls 2 to 9 cm
+    short of anny's blends.)"""
     _, first, last = bone_segments(joints)
     gap = bone_distances(centers, joints)[0]
     size = _part_distances(gap, first, last) + radii[:, None]
     own, limit = part_sizes(gap, radii, labels, joints)
-    fits = own[np.arange(len(labels)), labels] <= REACH_FIT_FACTOR * limit[labels]
+    own = own[np.arange(len(labels)), labels]
+    fits = own <= REACH_FIT_FACTOR * limit[labels]
     reach = np.full(N_JOINTS, np.inf)
     for j in range(N_JOINTS):
         if PARENTS[j] >= 0:
@@ -294,7 +307,17 @@ def part_reach(centers, radii, labels, deformer, joints) -> np.ndarray:
             if (mine & fits).any():
                 mine &= fits
             reach[j] = size[mine, j].max() if mine.any() else 0.0
-    return np.minimum(reach, REACH_CAP * _mean_bone_length(joints))
+    median = part_medians(own, labels)
+    most = np.where(np.isnan(median), np.inf, REACH_SIZE_CAP * median)
+    return np.minimum(reach, np.minimum(REACH_CAP * _mean_bone_length(joints), most))
+
+
+def part_medians(size, labels) -> np.ndarray:
+    """(21,): the median size of each part's spheres (size (n,): each sphere's in its
+    own part, part_sizes), NaN for a part of under MIN_PART_SPHERES."""
+    count = np.bincount(labels, minlength=N_JOINTS)
+    return np.array([np.median(size[labels == k]) if count[k] >= MIN_PART_SPHERES else np.nan
+                     for k in range(N_JOINTS)])
 
 
 def reach_weights(part_gap, reach) -> np.ndarray:
