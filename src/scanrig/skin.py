@@ -132,12 +132,12 @@ REACH_CAP = np.array([np.inf, 1.096, 1.013, 0.717, 0.717, 0.744, 0.570, 0.477, 0
                       0.447, 0.363, 0.727, 0.569, 0.447, 0.419, 0.776, 0.637, 0.447, 0.363])
 # ... and at most this many times the median size of the part's own spheres (their
 # distance to its bones plus radius; JOINT_NAMES order): the 99th percentile over the
-# same scans of the reach over that median (same command). A forearm's reach follows
-# its thickness more closely than the skeleton's size (spread over the train scans
-# 0.03 to 0.21 of the mean, against 0.10 to 0.24), so this holds a thin forearm whose
-# label spread over the hips under it, which REACH_CAP lets through (stop 20, the skin
-# benchmark's 300 cached rigs: posing violations 5 -> 4, over three axes 17 -> 12, L1
-# 0.2072 -> 0.2075)
+# same scans of the reach over that median (same command). A part's reach follows its
+# thickness more closely than the skeleton's size (coefficient of variation over every
+# fifth train scan 0.02 to 0.21 by part, against 0.09 to 0.24), so this holds a thin
+# forearm whose label spread over the hips under it, which REACH_CAP lets through
+# (stop 20, the skin benchmark's 300 cached rigs: posing violations 5 -> 4, over three
+# axes 17 -> 12, L1 0.2072 -> 0.2075)
 REACH_SIZE_CAP = np.array([np.inf, 1.974, 1.388, 2.371, 1.358, 1.429, 1.621, 2.075, 1.620, 1.343, 1.378,
                            1.585, 1.491, 1.458, 1.424, 1.822, 1.615, 1.340, 1.380, 1.560, 1.493])
 # step 5: points along each bone whose nearest vertex marks its piece as the body's
