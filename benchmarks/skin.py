@@ -93,9 +93,11 @@ def main():
             if kept is not None and kept.exists():
                 with np.load(kept) as rig:
                     rig = dict(rig)
+                if "probabilities" not in rig:
+                    sys.exit(f"{kept}: a rig of an earlier benchmark (no probabilities): empty {args.rigs}")
                 start = time.perf_counter()
                 p = skin_weights(rig["canonical"], rig["faces"], rig["centers"], rig["radii"], rig["labels"],
-                                 rig["canonical_joints"])
+                                 rig["canonical_joints"], probabilities=rig["probabilities"])
                 seconds.append(time.perf_counter() - start)
             else:
                 if s is None:
@@ -115,7 +117,7 @@ def main():
                 rig = dict(vertices=result.scan.vertices, faces=result.scan.faces, scale=result.scan.scale,
                            joints=result.joints, truth=truth[nearest], canonical=f.to_canonical(result.scan.vertices),
                            canonical_joints=f.to_canonical(result.joints), centers=result.centers,
-                           radii=result.radii, labels=result.labels)
+                           radii=result.radii, labels=result.labels, probabilities=result.probabilities)
                 if kept is not None:
                     np.savez(kept, **rig)
                 p = result.weights

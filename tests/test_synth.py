@@ -353,6 +353,46 @@ def test_a_part_reaches_no_farther_than_its_thickness_allows(sample, monkeypatch
     assert reach(*more) >= most + 0.015
 
 
+def test_a_sphere_just_out_of_its_part_keeps_the_label_the_segmentation_is_sure_of(sample):
+    """A thigh pressed into the belly in a deep crouch lies just past the thigh's size
+    limit among the trunk's spheres: within NEAR_FACTOR of its limit, its neighbours'
+    votes are weighed by the segmentation's probabilities, so it stays the thigh's. Far
+    more out, or with no probabilities, the neighbours' majority decides."""
+    from scipy.spatial import cKDTree
+
+    from scanrig import skin
+
+    _, centers, radii, labels, joints = _skin_inputs(sample)
+    thigh, hips = JOINT_INDEX["l_hip"], JOINT_INDEX["hips"]
+    labels = skin.plausible_labels(centers, radii, labels, joints)
+
+    def with_sphere(excess):
+        """The cloud plus one thigh sphere whose size is `excess` times the thigh's
+        limit, beside a thigh sphere, three of its five nearest kept spheres the hips'."""
+        inside = np.flatnonzero(labels == thigh)[0]
+        sizes, limit = skin.part_sizes(bone_distances(centers, joints)[0], radii, labels, joints)
+        centre = centers[inside] + 0.002
+        gap = sizes[inside, thigh] - radii[inside]  # its distance to the thigh's bones, about
+        more_c, more_r = np.vstack([centers, centre]), np.append(radii, excess * limit[thigh] - gap)
+        more_l = np.append(labels, thigh)
+        sizes, limit = skin.part_sizes(bone_distances(more_c, joints)[0], more_r, more_l, joints)
+        size = sizes[np.arange(len(more_l)), more_l]
+        kept = np.flatnonzero(size <= limit[more_l])
+        _, near = cKDTree(more_c[kept]).query(centre, k=skin.RELABEL_NEIGHBOURS)
+        more_l[kept[near[:3]]] = hips
+        return more_c, more_r, more_l
+
+    probabilities = np.full((len(labels) + 1, N_JOINTS), 0.01)
+    probabilities[:, thigh] = 0.6
+    for excess, expected in ((1.02, thigh), (1.3, hips)):
+        more = with_sphere(excess)
+        sizes, limit = skin.part_sizes(bone_distances(more[0], joints)[0], more[1], more[2], joints)
+        ratio = sizes[-1, thigh] / limit[thigh]
+        assert 1.0 < ratio <= skin.NEAR_FACTOR if expected == thigh else ratio > skin.NEAR_FACTOR
+        assert skin.plausible_labels(*more, joints, probabilities)[-1] == expected
+        assert skin.plausible_labels(*more, joints)[-1] == hips  # without the segmentation's view
+
+
 def test_thigh_spheres_labelled_as_the_spine_are_given_back_to_the_thigh(sample, monkeypatch):
     """In a deep sit the segmentation gives the thigh pressed into the belly to the
     spine. The spine's labels are held to the size of the spine on the training bodies

@@ -97,6 +97,7 @@ class Rig:
     centers: np.ndarray | None = None   # (n, 3) the interior spheres, canonical metres
     radii: np.ndarray | None = None     # (n,) their radii, metres
     labels: np.ndarray | None = None    # (n,) their body parts (the skin follows them)
+    probabilities: np.ndarray | None = None  # (n, 21) the segmentation's for them (None: the template's)
     up_from: str = "networks"           # or "given", "floor", "pole", "input axes" (no orientation)
     names: tuple = JOINT_NAMES
     parents: tuple = PARENTS
@@ -122,7 +123,7 @@ class Rig:
             joints[JOINT_INDEX[name]] = position
             confidence[JOINT_INDEX[name]] = 1.0
         weights, original_weights = skin_scan(self.scan, self.frame, self.centers, self.radii,
-                                              self.labels, self.frame.to_canonical(joints))
+                                              self.labels, self.frame.to_canonical(joints), self.probabilities)
         return dataclasses.replace(self, joints=joints, confidence=confidence, weights=weights,
                                    original_weights=original_weights)
 
@@ -250,7 +251,7 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
                                             volume_centroid(cloud.centers, cloud.radii))
     if options.method == "template":
         joints, confidence = template_joints(frame.to_canonical(cloud.centers), cloud.radii)
-        labels = part_labels(frame.to_canonical(cloud.centers), joints)
+        labels, probabilities = part_labels(frame.to_canonical(cloud.centers), joints), None
         clock.lap("joints")
     else:
         if options.refine_joints:
@@ -273,7 +274,7 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
             confidence, parts = found[2], found[3]
         else:
             frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
-        labels = parts.labels
+        labels, probabilities = parts.labels, parts.probabilities
         if float(np.mean(confidence)) < MIN_CONFIDENCE:
             raise ScanError(f"does not look like a human body (joint confidence {np.mean(confidence):.2f})")
     # so far the frame took metres in the scan's axes; the rig's frame takes input units
@@ -281,24 +282,28 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
     centers = frame.to_canonical(cloud.centers)
     weights = original_weights = None
     if options.skin:
-        weights, original_weights = skin_scan(scan, input_frame, centers, cloud.radii, labels, joints)
+        weights, original_weights = skin_scan(scan, input_frame, centers, cloud.radii, labels, joints,
+                                              probabilities)
         clock.lap("skin")
     return Rig(joints=input_frame.to_input(joints), confidence=confidence, up=frame.rotation[1],
                facing=frame.rotation[2], units=scan.units, scan=scan, frame=input_frame,
                timings=clock.timings, weights=weights, original_weights=original_weights,
-               source=scan.source, centers=centers, radii=cloud.radii, labels=labels, up_from=up_from)
+               source=scan.source, centers=centers, radii=cloud.radii, labels=labels,
+               probabilities=probabilities, up_from=up_from)
 
 
-def skin_scan(scan: Scan, frame: CanonicalFrame, centers, radii, labels, joints):
+def skin_scan(scan: Scan, frame: CanonicalFrame, centers, radii, labels, joints, probabilities=None):
     """Skin weights of the cleaned scan's vertices and of the mesh as given (None
     unless kept for its UVs or colours). frame: input units <-> canonical; centers,
-    radii, joints: canonical metres."""
-    weights = skin_weights(frame.to_canonical(scan.vertices), scan.faces, centers, radii, labels, joints)
+    radii, joints: canonical metres; probabilities: the segmentation's for the labels."""
+    weights = skin_weights(frame.to_canonical(scan.vertices), scan.faces, centers, radii, labels, joints,
+                           probabilities=probabilities)
     original_weights = None
     if scan.original is not None:
         original = scan.original
         original_weights = skin_weights(frame.to_canonical(np.asarray(original.vertices)),
-                                        np.asarray(original.faces), centers, radii, labels, joints)
+                                        np.asarray(original.faces), centers, radii, labels, joints,
+                                        probabilities=probabilities)
     return weights, original_weights
 
 

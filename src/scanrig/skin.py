@@ -6,10 +6,12 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    training bodies) takes the label of its nearest plausible neighbours: the
    segmentation gives a belly under a forearm held across it to the forearm, or a
    shoulder to the head, and a whole patch of skin would follow the wrong bone. One
-   far out of it takes only a label it fits. The spine's labels are held to the
-   spine's size on the training bodies (a thigh pressed into the belly in a deep sit),
-   and a part of under MIN_PART_SPHERES spheres (the stump of a forearm cut away)
-   gives them all up.
+   far out of it takes only a label it fits; one only just out of it weighs its
+   neighbours' labels by the segmentation's own probabilities for it (a thigh
+   pressed into the belly in a deep crouch, among spine spheres). The spine's labels
+   are held to the spine's size on the training bodies (a thigh pressed into the
+   belly in a deep sit), and a part of under MIN_PART_SPHERES spheres (the stump of a
+   forearm cut away) gives them all up.
 1. Each interior sphere gets a deformer: of the bones next to its body part (the
    segmentation's label k: the bones into and out of joint k), the nearest; the
    sphere follows that bone's start joint. The labels keep an arm resting on the
@@ -108,6 +110,14 @@ RELABEL_NEIGHBOURS = 5
 # only with a label it fits, else the trunk's (stop 12: posing violations 4,172 ->
 # 3,380, L1 0.164 -> 0.175 on the skin benchmark's 300 scans; 2.0: 3,722 and 0.167)
 FAR_FACTOR = 1.6
+# a sphere this little out of its part weighs its neighbours' labels by the
+# segmentation's own probabilities for it: so near its part the segmentation is seldom
+# wrong, and a thigh pressed into the belly in a deep crouch lies just past the thigh's
+# limit among spine spheres (stop 20, the skin benchmark's 300 cached rigs: posing
+# violations 4 -> 2, L1 0.2075 -> 0.2074; the acrobatic set's 70: unchanged, L1 0.2973
+# -> 0.2971; 1.1 the same, 1.2: acrobatic 340 -> 377; for every out sphere: acrobatic
+# 406, the belly under a resting hand given back to the hand)
+NEAR_FACTOR = 1.05
 # step 2: a vertex may follow a joint only within this much of its part's reach
 # (metres; stop 12, same scans: violations 6,433 -> 4,172, L1 0.159 -> 0.164; 1 cm:
 # 3,830 and 0.173; 0: 3,196 and 0.213. Stop 18, 2 cm -> 1.5 cm once protrusions had
@@ -245,11 +255,13 @@ def part_sizes(gap, radii, labels, joints):
     return sizes, limit
 
 
-def plausible_labels(centers, radii, labels, joints) -> np.ndarray:
+def plausible_labels(centers, radii, labels, joints, probabilities=None) -> np.ndarray:
     """(n,) int: the spheres' labels with those out of their part relabelled (step 0):
     each takes the label most of its nearest kept spheres have among the labels it
     would be in, else the label of its nearest kept trunk sphere. (A web of clothing
-    between a forearm and the belly lies among forearm spheres, out of the forearm.)"""
+    between a forearm and the belly lies among forearm spheres, out of the forearm.)
+    probabilities (n, 21): the segmentation's, if known; a sphere within NEAR_FACTOR
+    of its limit weighs its neighbours' votes by them."""
     sizes, limit = part_sizes(bone_distances(centers, joints)[0], radii, labels, joints)
     size = sizes[np.arange(len(labels)), labels]
     out = size > limit[labels]
@@ -261,13 +273,15 @@ def plausible_labels(centers, radii, labels, joints) -> np.ndarray:
     votes = labels[kept][index.reshape(-1, k)]
     fits = sizes[out] <= limit
     far = (size > FAR_FACTOR * limit[labels])[out]
+    near = (size <= NEAR_FACTOR * limit[labels])[out] & (probabilities is not None)
     trunk = kept[np.isin(labels[kept], TRUNK)]
     fixed = labels.copy()
     for row, (sphere, candidates) in enumerate(zip(np.flatnonzero(out), votes)):
         if far[row]:
             candidates = candidates[fits[row, candidates]]
         if len(candidates):
-            fixed[sphere] = np.bincount(candidates).argmax()
+            count = np.bincount(candidates, minlength=N_JOINTS)
+            fixed[sphere] = (count * probabilities[sphere] if near[row] else count).argmax()
         elif len(trunk):
             fixed[sphere] = labels[trunk[np.argmin(((centers[trunk] - centers[sphere]) ** 2).sum(1))]]
     return fixed
@@ -352,12 +366,12 @@ def own_spheres(distance, index, radii) -> np.ndarray:
     return index[np.arange(len(index)), np.argmin(distance ** 2 - radii[index] ** 2, axis=1)]
 
 
-def vertex_features(vertices, centers, radii, labels, joints):
+def vertex_features(vertices, centers, radii, labels, joints, probabilities=None):
     """The skin model's input per vertex, (v, f) float32; how much each vertex may
     follow each joint, (v, 21) float32 in [0, 1], 0 for a joint it may not follow
     (steps 0 to 2); and the reach's fade alone, (v, 21), without the rule of the
-    vertex's own sphere."""
-    labels = plausible_labels(centers, radii, labels, joints)
+    vertex's own sphere. probabilities: the segmentation's, for step 0 (or None)."""
+    labels = plausible_labels(centers, radii, labels, joints, probabilities)
     deformer = sphere_deformers(centers, labels, joints)
     k = min(NEAREST_SPHERES, len(centers))
     distance, index = cKDTree(centers).query(vertices, k=k, workers=-1)
@@ -403,13 +417,15 @@ def masked_softmax(logits, allowed) -> np.ndarray:
     return weights / weights.sum(axis=1, keepdims=True)
 
 
-def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | None = None) -> np.ndarray:
+def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | None = None,
+                 probabilities=None) -> np.ndarray:
     """(v, 21) float32 weights: non-negative, rows summing to 1, at most 4 non-zero.
 
     vertices (v, 3), centers (n, 3), radii (n,), joints (21, 3): one frame and unit
-    (metres); faces (f, 3) or None (point cloud); labels (n,) the spheres' body parts.
+    (metres); faces (f, 3) or None (point cloud); labels (n,) the spheres' body parts,
+    and probabilities (n, 21) the segmentation's for them, if known (step 0).
     """
-    features, reach, fade = vertex_features(vertices, centers, radii, labels, joints)
+    features, reach, fade = vertex_features(vertices, centers, radii, labels, joints, probabilities)
     allowed = reach > 0
     logits = np.zeros(allowed.shape, dtype=np.float32)
     several = allowed.sum(axis=1) > 1  # about half the skin may follow one joint only: no model needed

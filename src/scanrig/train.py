@@ -492,6 +492,7 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
         vertices = s["vertices"][pick].astype(np.float64) * scale
         centers, labels = s["interior_centers_m"].astype(np.float64), s["labels"].astype(np.int64)
         radii = s["interior_radii_m"].astype(np.float64)
+        probabilities = None  # the true labels': no segmentation to weigh them
         if predicted:
             scan = Scan(vertices, None, units="m")  # (only its units are read: no skinning)
             cloud = InteriorCloud(centers, radii)
@@ -500,11 +501,11 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
             except ScanError:
                 continue
             vertices, centers, labels = rig.frame.to_canonical(vertices), rig.centers, rig.labels
-            joints = rig.frame.to_canonical(rig.joints)
+            joints, probabilities = rig.frame.to_canonical(rig.joints), rig.probabilities
         else:
             joints = s["joints"].astype(np.float64) * scale
             joints = joints + rng.normal(0, joint_noise_m, joints.shape)
-        f, reach, _ = vertex_features(vertices, centers, radii, labels, joints)
+        f, reach, _ = vertex_features(vertices, centers, radii, labels, joints, probabilities)
         features.append(f)
         allowed.append(reach > 0)
         truth.append(dense_weights({k: s[k][pick] for k in ("skin_index", "skin_weight")}))
