@@ -672,6 +672,28 @@ def test_a_vertex_belongs_to_the_sphere_it_lies_on():
     assert own_spheres(distance, index, radii).tolist() == [0, 2]
 
 
+def test_skin_at_the_edge_of_every_reach_is_not_pushed_onto_the_joints_that_barely_reach_it(sample, monkeypatch):
+    """A vertex that each joint it may follow reaches only faintly (a clasped hand's
+    skin given the other hand's label, at the edge of that arm's reach) keeps its
+    weights' fade; the rest goes to a joint above that fully reaches it, where the
+    renormalisation would bind it wholly to the arm."""
+    from scanrig import skin
+
+    vertices, centers, radii, labels, joints = _skin_inputs(sample)
+    _, follow, fade, edge_joint = skin.vertex_features(vertices, centers, radii, labels, joints)
+    assert np.all(fade[np.arange(len(vertices)), edge_joint] == 1.0)  # it fully reaches the vertex
+    clavicle, chest = JOINT_INDEX["r_clavicle"], JOINT_INDEX["chest"]
+    weights, reach = np.zeros((2, N_JOINTS)), np.zeros((2, N_JOINTS))
+    weights[:, clavicle] = 1.0
+    reach[:, clavicle] = [0.09, 0.6]  # at the edge of the arm's reach; well inside it
+    faded = skin._faded(weights, reach, np.array([chest, chest]))
+    assert np.allclose(faded.sum(axis=1), 1.0)
+    assert np.isclose(faded[0, clavicle], 0.09) and np.isclose(faded[0, chest], 0.91)
+    assert faded[1, clavicle] == 1.0
+    monkeypatch.setattr(skin, "EDGE_FADE", 0.0)  # without the rule
+    assert skin._faded(weights, reach, np.array([chest, chest]))[0, clavicle] == 1.0
+
+
 def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(sample, without_step_6):
     """After the averaging over the mesh's edges the fade is applied again: in the outer
     half of each part's fade band the part carries less weight than with the fade's
@@ -683,8 +705,8 @@ def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(s
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     faces = sample["faces"]
-    features, fade, _ = skin.vertex_features(vertices, centers, radii, labels, joints)
-    masked = skin._faded(skin.masked_softmax(mlp(skin.shipped_model(), features), fade > 0), fade)
+    features, fade, _, edge_joint = skin.vertex_features(vertices, centers, radii, labels, joints)
+    masked = skin._faded(skin.masked_softmax(mlp(skin.shipped_model(), features), fade > 0), fade, edge_joint)
     average = skin._edge_average(len(vertices), faces)
     for _ in range(skin.SMOOTHING_ROUNDS):
         masked = average @ masked

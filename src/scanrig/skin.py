@@ -27,7 +27,10 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    for its skeleton's size and for its own thickness (REACH_CAP, REACH_SIZE_CAP: a
    hand resting on the hips whose label spreads over them), + 1.5 cm
    (REACH_MARGIN_M), for the joint and each joint above it; its weight fades out over
-   the last 4 cm. A joint placed far off (an ankle on the
+   the last 4 cm; where every such joint's fade is under EDGE_FADE, what the fade
+   takes goes to the nearest-boned joint above the deformer that fully reaches the
+   vertex (a clasped hand's skin given the other hand's label would otherwise follow
+   that arm wholly). A joint placed far off (an ankle on the
    other foot) would otherwise drag skin that lies nowhere near its bones, and a
    waist sphere labelled as the thigh would let the thigh drag the waist. But skin
    nearest the end bone of a hand, foot or the head (or the upper half of the neck's
@@ -164,6 +167,14 @@ ISLAND_REACH = 1.5
 # 0.1891, 8,571 torn edges. With the 1.5 cm margin 2.5 cm, for the same 4 cm in all:
 # 9,009 torn edges, 2 cm: 10,213)
 PROTRUSION_M = 0.025
+# step 2: a vertex that every joint it may follow reaches this faintly or less (the
+# most of their fades) is at the edge of all their reaches: its weights keep their
+# fade, and the rest goes to the nearest-boned joint above its sphere's deformer that
+# fully reaches it, rather than renormalised onto the joints that barely reach it (stop
+# 20, the skin benchmark's 300 rigs: posing violations 2 -> 0, L1 0.2074 -> 0.2056; the
+# acrobatic set's 70: 340 -> 55, L1 0.2972 -> 0.2943; 0.2: 0 and 0.2065, 340; 0.3: 0
+# and 0.2062, 53; every vertex (1.0): L1 0.3585)
+EDGE_FADE = 0.5
 
 
 def _neighbourhood() -> np.ndarray:
@@ -370,7 +381,9 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
     """The skin model's input per vertex, (v, f) float32; how much each vertex may
     follow each joint, (v, 21) float32 in [0, 1], 0 for a joint it may not follow
     (steps 0 to 2); and the reach's fade alone, (v, 21), without the rule of the
-    vertex's own sphere. probabilities: the segmentation's, for step 0 (or None)."""
+    vertex's own sphere; and for each vertex the joint that takes what the fade leaves
+    at the edge of the reach (EDGE_FADE), (v,) int. probabilities: the segmentation's,
+    for step 0 (or None)."""
     labels = plausible_labels(centers, radii, labels, joints, probabilities)
     deformer = sphere_deformers(centers, labels, joints)
     k = min(NEAREST_SPHERES, len(centers))
@@ -392,6 +405,10 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
     if lost.any():  # no joint near its sphere's in reach: the in-reach joint of its nearest bone
         nearest = first[np.where(fade[lost][:, first] > 0, gap[lost], np.inf).argmin(axis=1)]
         allowed[np.flatnonzero(lost), nearest] = True
+    # the nearest bone that starts at the deformer or above it and fully reaches the vertex
+    # (there is one: the root's reach is infinite)
+    above = SUBTREE.T[own][:, first] & (fade[:, first] >= 1)
+    edge_joint = first[np.where(above, gap, np.inf).argmin(axis=1)]
     mix = 1.0 / np.maximum(distance, 1e-4) ** 2
     mix /= mix.sum(axis=1, keepdims=True)
     cell = np.arange(len(vertices))[:, None] * N_JOINTS + labels[index]
@@ -400,7 +417,7 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
     features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1)
     follow = np.where(allowed, fade, 0.0)
     follow[protrusion, end[protrusion]] = 1.0
-    return features.astype(np.float32), follow.astype(np.float32), fade
+    return features.astype(np.float32), follow.astype(np.float32), fade, edge_joint
 
 
 @functools.lru_cache(maxsize=1)
@@ -425,12 +442,12 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | 
     (metres); faces (f, 3) or None (point cloud); labels (n,) the spheres' body parts,
     and probabilities (n, 21) the segmentation's for them, if known (step 0).
     """
-    features, reach, fade = vertex_features(vertices, centers, radii, labels, joints, probabilities)
+    features, reach, fade, edge_joint = vertex_features(vertices, centers, radii, labels, joints, probabilities)
     allowed = reach > 0
     logits = np.zeros(allowed.shape, dtype=np.float32)
     several = allowed.sum(axis=1) > 1  # about half the skin may follow one joint only: no model needed
     logits[several] = mlp(model or shipped_model(), features[several])
-    weights = _faded(masked_softmax(logits, allowed), reach)
+    weights = _faded(masked_softmax(logits, allowed), reach, edge_joint)
     if faces is None or not len(faces):
         return _top(weights, MAX_INFLUENCES)
     average = _edge_average(len(vertices), faces)
@@ -438,7 +455,7 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | 
         weights = average @ weights
     # the fade again, not only its mask (stop 17, the skin benchmark's 300 cached rigs:
     # posing violations 153 -> 91, L1 0.214 -> 0.236; step 5 then 91 -> 62, L1 0.236)
-    weights = _top(_faded(weights, reach), MAX_INFLUENCES)
+    weights = _top(_faded(weights, reach, edge_joint), MAX_INFLUENCES)
     loose = loose_vertices(vertices, faces, joints)
     if loose.any():  # within the loose vertices' own reach (a piece far out keeps its own)
         body, stray = np.flatnonzero(~loose), np.flatnonzero(loose)
@@ -499,10 +516,15 @@ def limb_islands(vertices, faces, weights, joints) -> np.ndarray:
     return weights
 
 
-def _faded(weights, fade) -> np.ndarray:
-    """Weights times each joint's fade (step 2), renormalised."""
+def _faded(weights, fade, edge_joint) -> np.ndarray:
+    """Weights times each joint's fade (step 2), renormalised; but where no joint's fade
+    reaches EDGE_FADE, what the fade took goes to the vertex's edge_joint."""
     weights = weights * fade
-    return weights / weights.sum(axis=1, keepdims=True)
+    total = weights.sum(axis=1, keepdims=True)
+    edge = fade.max(axis=1) < EDGE_FADE
+    weights[~edge] /= total[~edge]
+    weights[edge, edge_joint[edge]] += 1.0 - total[edge, 0]
+    return weights
 
 
 def loose_vertices(vertices, faces, joints) -> np.ndarray:

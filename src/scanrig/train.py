@@ -505,7 +505,7 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
         else:
             joints = s["joints"].astype(np.float64) * scale
             joints = joints + rng.normal(0, joint_noise_m, joints.shape)
-        f, reach, _ = vertex_features(vertices, centers, radii, labels, joints, probabilities)
+        f, reach, _, _ = vertex_features(vertices, centers, radii, labels, joints, probabilities)
         features.append(f)
         allowed.append(reach > 0)
         truth.append(dense_weights({k: s[k][pick] for k in ("skin_index", "skin_weight")}))
