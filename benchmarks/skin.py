@@ -6,8 +6,9 @@
 those where FOLDER holds them rather than rigging again: a change to the skin alone is
 then measured in about a minute and a half rather than eight (the skin stage's time is
 then the skin call's own; 1.2 GB for the 300 test and val scans at one turn each).
-The rigs are of the pipeline that wrote them: empty FOLDER after a change upstream of
-the skin.
+The rigs are of the pipeline that wrote them (sphere labels, the segmentation's
+probabilities, joints): empty FOLDER after a change upstream of the skin; one written
+before the rigs kept probabilities is refused.
 
 Scans: the test and val splits, each under --rotations uniform SO(3) rotations. The
 true weights (anny's, carried to the damaged scan by nearest skin point) are compared
