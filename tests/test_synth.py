@@ -681,7 +681,9 @@ def test_skin_at_the_edge_of_every_reach_is_not_pushed_onto_the_joints_that_bare
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     _, follow, fade, edge_joint = skin.vertex_features(vertices, centers, radii, labels, joints)
-    assert np.all(fade[np.arange(len(vertices)), edge_joint] == 1.0)  # it fully reaches the vertex
+    edge = np.flatnonzero(follow.max(axis=1) < skin.EDGE_FADE)
+    assert np.array_equal(np.flatnonzero(edge_joint >= 0), edge)  # given where it is used
+    assert np.all(fade[edge, edge_joint[edge]] == 1.0)  # it fully reaches the vertex
     clavicle, chest = JOINT_INDEX["r_clavicle"], JOINT_INDEX["chest"]
     weights, reach = np.zeros((2, N_JOINTS)), np.zeros((2, N_JOINTS))
     weights[:, clavicle] = 1.0

@@ -35,7 +35,8 @@ def main():
         joints = s["joints"].astype(np.float64) * UNIT_SCALE[s["units"]]
         centers, radii = s["interior_centers_m"].astype(np.float64), s["interior_radii_m"].astype(np.float64)
         labels = s["labels"].astype(np.int64)
-        sizes, _ = skin.part_sizes(bone_distances(centers, joints)[0], radii, labels, joints)
+        gap = bone_distances(centers, joints)[0]
+        sizes, _ = skin.part_sizes(gap, radii, labels, joints)
         size = sizes[np.arange(len(labels)), labels]
         medians = [np.median(size[labels == k]) if (labels == k).any() else np.nan for k in range(N_JOINTS)]
         bone = skin._mean_bone_length(joints)
@@ -44,7 +45,7 @@ def main():
         deformer = skin.sphere_deformers(centers, labels, joints)
         reach = skin.part_reach(centers, radii, labels, deformer, joints)
         reaches.append(reach / bone)
-        size = skin.part_sizes(bone_distances(centers, joints)[0], radii, labels, joints)[0]
+        size = skin.part_sizes(gap, radii, labels, joints)[0]
         per_size.append(reach / skin.part_medians(size[np.arange(len(labels)), labels], labels))
     print(f"# {len(sizes_of)} train scans of {args.data}, percentile {args.percentile:g}")
     constants = (("PART_SIZE_CAP", sizes_of), ("REACH_CAP", reaches), ("REACH_SIZE_CAP", per_size))

@@ -382,8 +382,8 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
     follow each joint, (v, 21) float32 in [0, 1], 0 for a joint it may not follow
     (steps 0 to 2); and the reach's fade alone, (v, 21), without the rule of the
     vertex's own sphere; and for each vertex the joint that takes what the fade leaves
-    at the edge of the reach (EDGE_FADE), (v,) int. probabilities: the segmentation's,
-    for step 0 (or None)."""
+    at the edge of the reach (EDGE_FADE), (v,) int, -1 away from that edge.
+    probabilities: the segmentation's, for step 0 (or None)."""
     labels = plausible_labels(centers, radii, labels, joints, probabilities)
     deformer = sphere_deformers(centers, labels, joints)
     k = min(NEAREST_SPHERES, len(centers))
@@ -405,10 +405,6 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
     if lost.any():  # no joint near its sphere's in reach: the in-reach joint of its nearest bone
         nearest = first[np.where(fade[lost][:, first] > 0, gap[lost], np.inf).argmin(axis=1)]
         allowed[np.flatnonzero(lost), nearest] = True
-    # the nearest bone that starts at the deformer or above it and fully reaches the vertex
-    # (there is one: the root's reach is infinite)
-    above = SUBTREE.T[own][:, first] & (fade[:, first] >= 1)
-    edge_joint = first[np.where(above, gap, np.inf).argmin(axis=1)]
     mix = 1.0 / np.maximum(distance, 1e-4) ** 2
     mix /= mix.sum(axis=1, keepdims=True)
     cell = np.arange(len(vertices))[:, None] * N_JOINTS + labels[index]
@@ -417,6 +413,13 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
     features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1)
     follow = np.where(allowed, fade, 0.0)
     follow[protrusion, end[protrusion]] = 1.0
+    # at the edge of every reach (a few vertices a scan): the nearest bone that starts at
+    # the deformer or above it and fully reaches the vertex (there is one: the root's
+    # reach is infinite)
+    edge = np.flatnonzero(follow.max(axis=1) < EDGE_FADE)
+    above = SUBTREE.T[own[edge]][:, first] & (fade[edge][:, first] >= 1)
+    edge_joint = np.full(len(vertices), -1)
+    edge_joint[edge] = first[np.where(above, gap[edge], np.inf).argmin(axis=1)]
     return features.astype(np.float32), follow.astype(np.float32), fade, edge_joint
 
 
