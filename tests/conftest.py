@@ -13,6 +13,18 @@ TOOLS = ROOT / "tools" / "gltf"
 WEB = ROOT / "src" / "scanrig" / "web"
 
 
+# the quick tier (-m "not slow") leaves out the tests that need npm, a browser, the
+# data engine (anny) or a cluster: those that use these fixtures, and whole modules
+# marked slow (pytestmark)
+SLOW_FIXTURES = {"validator", "viewer_assets", "fixed_scans"}
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 def npm_ci(folder):
     """Install a folder's locked npm packages (first use only)."""
     if shutil.which("node") is None or shutil.which("npm") is None:

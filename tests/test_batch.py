@@ -12,6 +12,7 @@ import pytest
 
 from scanrig.batch import collect_inputs, plan, run_batch
 
+pytestmark = pytest.mark.slow  # Dask clusters and worker processes
 EXAMPLE = Path(__file__).parents[1] / "examples" / "scan.ply"
 
 

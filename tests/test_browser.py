@@ -14,6 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # a browser and a server
+
+
 EXAMPLE = Path(__file__).parents[1] / "examples" / "scan.ply"
 CHROMIUM, DRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 

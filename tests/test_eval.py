@@ -3,12 +3,15 @@ the left/right swap check."""
 import json
 
 import numpy as np
+import pytest
 import trimesh
 
 from scanrig.cli import main
 from scanrig.eval import Case, load_cases, score
 from scanrig.skeleton import JOINT_NAMES, MIRROR
 from scanrig.units import UNIT_SCALE
+
+pytestmark = pytest.mark.slow  # rigging whole evaluation sets
 
 
 def _realval_folder(root, fixed_scans):

@@ -81,3 +81,18 @@ def test_point_cloud_input(body, with_normals):
     inside = np.mean(winding(body, cloud.centers) > 0.5)
     assert inside >= (0.98 if with_normals else 0.95)
     assert 1800 <= len(cloud) <= 2600
+
+
+def test_takes_whatever_load_scan_takes(body, tmp_path):
+    """A trimesh, (V, F) arrays, a point array or a path give the cloud of the loaded scan."""
+    expected = interior_cloud(load_scan(body), n_spheres=300)
+    path = tmp_path / "body.ply"
+    body.export(path)
+    for source in (body, (np.asarray(body.vertices), np.asarray(body.faces)), path):
+        cloud = interior_cloud(source, n_spheres=300)
+        assert np.allclose(cloud.centers, expected.centers, atol=1e-6)
+    points = np.asarray(body.sample(20000, seed=0))
+    assert np.allclose(interior_cloud(points, n_spheres=300).centers,
+                       interior_cloud(load_scan(points), n_spheres=300).centers, atol=1e-6)
+    with pytest.raises(ValueError, match="n_spheres"):
+        interior_cloud(body, n_spheres=0)

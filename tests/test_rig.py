@@ -90,6 +90,7 @@ def test_non_human_objects_are_refused(tmp_path, capsys, shape):
     assert not (tmp_path / f"{shape}.rig.json").exists()
 
 
+@pytest.mark.slow  # a process per bad option
 def test_bad_options_exit_2():
     for args in (["--up", "sideways"], ["--format", "fbx"], ["--units", "km"]):
         result = subprocess.run([sys.executable, "-m", "scanrig", "rig", str(EXAMPLE), *args],

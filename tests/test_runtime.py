@@ -114,6 +114,7 @@ def test_turn_slices_samples_as_torch_grid_sample():
                                           -np.sin(a) * yaws[:, :1] + np.cos(a) * yaws[:, 1:]]), atol=1e-6)
 
 
+@pytest.mark.slow  # a fresh interpreter
 def test_rigging_never_imports_torch(tmp_path):
     """The command rigs the bundled example with torch made unimportable."""
     script = ("import sys; sys.modules['torch'] = None\n"

@@ -11,6 +11,9 @@ import trimesh
 from scanrig.animate import accessor_array, load_rig_glb
 from scanrig.serve import check_content, create_app, display_name
 
+pytestmark = pytest.mark.slow  # a server with worker processes
+
+
 EXAMPLE = Path(__file__).parents[1] / "examples" / "scan.ply"
 LIMIT = 2 * 2 ** 20  # the example scan is 0.7 MB
 

@@ -20,6 +20,9 @@ from scanrig.units import UNIT_SCALE  # noqa: E402
 from conftest import winding  # noqa: E402
 
 
+pytestmark = pytest.mark.slow  # the data engine (anny)
+
+
 @pytest.fixture(scope="module")
 def posed():
     """An average body in the A-pose: (rest body, vertices, joints)."""
@@ -745,7 +748,9 @@ def test_a_loose_piece_takes_the_weights_of_the_body_skin_nearest_it(sample):
     assert loose_vertices(*both, joints).tolist() == loose.tolist() + [True] * 4
     alone = skin_weights(vertices, faces, centers, radii, labels, joints)
     weights = skin_weights(*both, centers, radii, labels, joints)
-    assert np.array_equal(weights[:len(vertices)], alone)
+    # equal up to float32 rounding: the skin model's matrix products run over the four
+    # extra rows too, and BLAS blocks a product by its row count, so the last bits move
+    assert np.allclose(weights[:len(vertices)], alone, rtol=0, atol=1e-5)
     body = np.flatnonzero(~loose)
     nearest = body[np.argmin(np.linalg.norm(vertices[body][:, None] - scrap[None], axis=2), axis=0)]
     assert np.allclose(weights[len(vertices):], alone[nearest], atol=1e-6)

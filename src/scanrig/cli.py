@@ -193,7 +193,7 @@ def _lacks_extra(command: str, modules) -> bool:
 
 
 def _synth(args) -> int:
-    if _lacks_extra("synth", ("anny", "skimage", "fast_simplification")):
+    if _lacks_extra("synth", ("anny", "torch")):
         return EXIT_USAGE
     from .synth.dataset import DatasetError, synthesize
     from .synth.sample import MOTIONS

@@ -33,7 +33,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 from scipy.spatial import ConvexHull, cKDTree
 
-from .io import Scan, triangle_areas
+from .io import Scan, load_scan, triangle_areas
 
 MAX_WINDING_FACES = 60_000   # larger meshes are grid-clustered for the inside test...
 WINDING_SPACING = 0.007       # ...on a 7 mm grid (about 60k faces for an adult)
@@ -67,14 +67,15 @@ class InteriorCloud:
         return len(self.radii)
 
 
-def interior_cloud(scan: Scan, *, n_spheres: int = 2200,
+def interior_cloud(scan, *, n_spheres: int = 2200,
                    cell_size: float = 0.01) -> InteriorCloud:
     """Build the interior point cloud of a scan.
 
     Parameters
     ----------
-    scan : Scan
-      a loaded scan (mesh or point cloud)
+    scan : Scan, or anything load_scan takes
+      a loaded scan (mesh or point cloud), or a path, a trimesh geometry, (V, F)
+      arrays or an (n, 3|6) point array, loaded and cleaned first
     n_spheres : int
       about how many sphere centres to return
     cell_size : float
@@ -88,6 +89,8 @@ def interior_cloud(scan: Scan, *, n_spheres: int = 2200,
         raise ValueError(f"n_spheres must be >= 1, got {n_spheres}")
     if not 0 < cell_size < 1:
         raise ValueError(f"cell_size must be in (0, 1) metres, got {cell_size}")
+    if not isinstance(scan, Scan):
+        scan = load_scan(scan)
     points_m = scan.vertices * scan.scale
     if scan.is_point_cloud:
         surface = _PointSurface(points_m, scan.normals)
