@@ -1,6 +1,9 @@
 """Evaluation end to end on a two-subject folder in the realval format, the report, and
 the left/right swap check."""
 import json
+import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -53,6 +56,40 @@ def test_eval_command_and_report(tmp_path, fixed_scans, capsys):
     assert "| scanrig | 2 |" in text and "## Per joint" in text and "| l_knee |" in text
     for image in ("eval_per_joint.png", "eval_vs_rotation.png", "eval_worst.png"):
         assert (report.parent / image).stat().st_size > 5000
+
+
+def _modules_of_extras(*extras):
+    """The top-level modules of the packages that only these extras of scanrig bring."""
+    from importlib.metadata import packages_distributions, requires
+
+    def name(requirement):
+        return re.match(r"[A-Za-z0-9_.-]+", requirement).group(0).lower().replace("_", "-").replace(".", "-")
+    only = {name(r) for r in requires("scanrig") if any(f'extra == "{e}"' in r for e in extras)}
+    only -= {name(r) for r in requires("scanrig") if "extra ==" not in r}
+    return sorted(m for m, dists in packages_distributions().items()
+                  if any(name(d) in only for d in dists) and m.isidentifier())
+
+
+def test_eval_with_scan_damage_needs_no_extra(tmp_path, fixed_scans):
+    """eval --damage scan runs on the base install: every module of the synth and
+    train extras unimportable, the data engine's damage (re-meshing, decimation,
+    holes, floors) all the same."""
+    folder = _realval_folder(tmp_path / "data", fixed_scans[:1])
+    missing = _modules_of_extras("synth", "train")
+    assert {"anny", "torch"} <= set(missing)
+    script = ("import sys\n"
+              "class Missing:\n"  # as if not installed (scipy looks into sys.modules for torch)
+              "    def find_spec(self, name, path=None, target=None):\n"
+              f"        if name.partition('.')[0] in {missing!r}: raise ImportError(name)\n"
+              "sys.meta_path.insert(0, Missing())\n"
+              "from scanrig.cli import main\n"
+              f"code = main(['eval', '--data', {str(folder)!r}, '--damage', 'scan', '--repeats', '2', '--quiet'])\n"
+              "assert 'skimage' in sys.modules, 'no case was re-meshed'\n"
+              "sys.exit(code)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(done.stdout[:done.stdout.rindex("}") + 1])
+    assert summary["scanrig"]["n"] == 2 and summary["scanrig"]["failed"] == 0
 
 
 def test_score_flags_a_left_right_swap(fixed_scans):
