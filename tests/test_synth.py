@@ -473,7 +473,8 @@ def test_dask_path_on_a_local_cluster(tmp_path):
     assert summary["made"] == 2 and not summary["failed"]
     local = make_sample(9, 1)
     remote = load_sample(sample_path(tmp_path / "ds", 1))
-    assert np.array_equal(local["joints"], remote["joints"])
+    # the same sample; another process may run its products with other BLAS threads
+    assert np.allclose(local["joints"], remote["joints"], rtol=0, atol=1e-6)
 
 
 @pytest.mark.skipif(not MOTIONS.is_dir(), reason="needs ../shared/data/motions")
