@@ -178,7 +178,7 @@ def main():
               f"{v['moved_max_mm']:.4f} | {v['moved_p99_mm']:.4f} |")
 
     print("\npoint clouds (100k points sampled from the 26.7k-face body; damaged = 2 mm noise and"
-          " six holes removing 15 % of the points); inside test = oriented-point vote")
+          " six holes removing 15 % of the points); inside test = winding number of the oriented points")
     print("| damaged | normals | time (s) | centres | inside % | radius err p95 (mm) |")
     print("|:---:|:---:|---:|---:|---:|---:|")
     for r in cloud_rows:

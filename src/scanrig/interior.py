@@ -17,7 +17,7 @@ The paper's first stage, made fast and robust to raw scans:
 4. Inside test, once, on every leaf: the generalized winding number of the triangle
    soup (Barnes-Hut fast winding numbers, point-cloud-utils' build of libigl's; the
    fastest of those measured in benchmarks/inside_libs.py), which needs no watertight
-   mesh; point clouds use the sign of (q - p) . n over the nearest oriented points.
+   mesh; point clouds the winding number of their oriented points (libigl's).
 5. Sphere packing, largest first: a leaf becomes a sphere unless it lies within
    `overlap` x (r_i + r_j) of a bigger accepted sphere (overlap ~0.85: nearly disjoint
    spheres); `overlap` is tuned in a pass or two to give about `n_spheres` spheres.
@@ -26,12 +26,13 @@ from __future__ import annotations
 
 import dataclasses
 
+import igl
 import numpy as np
 import point_cloud_utils as pcu
 import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.csgraph
-from scipy.spatial import ConvexHull, cKDTree
+from scipy.spatial import cKDTree
 
 from .io import Scan, load_scan, triangle_areas
 
@@ -155,14 +156,16 @@ class _MeshSurface:
 class _PointSurface:
     """An oriented point cloud in its principal frame.
 
-    Inside test: the mean of sign((q - p) . n) over the k nearest oriented points is
-    negative (Hoppe et al. 1992). Robust to holes far from q and needs no mesh; we
-    measured it against the mesh winding number (see benchmarks/interior.py).
+    Inside test: the generalized winding number of the oriented points (libigl's
+    fast winding number for point clouds, Barill et al. 2018), each point standing for
+    the disc its K nearest neighbours span, is over 1/2. Being a sum over the whole
+    surface, a mis-oriented patch or a hole shifts it only near them; a local vote of
+    the nearest normals is fooled far from the surface.
     """
 
     K = 8
-    NORMAL_SPACING = 0.006  # normals are estimated and voted on a 6 mm grid
-    FAR = 0.12
+    NORMAL_SPACING = 0.006  # normals are estimated and averaged on a 6 mm grid
+    LAYER_GAP = 0.008  # a point deeper than this under another layer is not the skin
 
     def __init__(self, points, normals):
         self.origin, self.rotation = _principal_frame(points)
@@ -178,24 +181,41 @@ class _PointSurface:
             self.normals = _oriented_normals(self.points)
         else:
             self.points, self.normals = _voxel_means(points, self.NORMAL_SPACING, normals @ self.rotation)
-        self.vote_tree = cKDTree(self.points)
+        self.areas = self._areas(self.points)
+        outer = self._settle_layers()
+        if not outer.all():  # the distances and the winding number from the outer layer alone
+            _, voxel = cKDTree(self.points).query(distance_points, workers=-1)
+            self.tree = cKDTree(distance_points[outer[voxel]])
+            self.points, self.normals = self.points[outer], self.normals[outer]
+            self.areas = self._areas(self.points)
+
+    def _areas(self, points):
+        """Each point's share of the surface: the disc its K nearest neighbours span."""
+        spacing, _ = cKDTree(points).query(points, k=self.K + 1, workers=-1)
+        return np.pi * spacing[:, -1] ** 2 / (self.K + 1)
+
+    def _winding(self, queries):
+        return igl.fast_winding_number(np.ascontiguousarray(self.points), np.ascontiguousarray(self.normals),
+                                       self.areas, np.ascontiguousarray(queries, dtype=np.float64))
+
+    def _settle_layers(self):
+        """Check each point against the winding number of all: a step LAYER_GAP out
+        along its normal should leave the body and a step in should not. Where both
+        steps stay inside, the point lies under another layer (a body under its
+        clothes, eyes in the head); where they swap, its normal points in and is
+        flipped. Returns the outer points' mask."""
+        out = self._winding(self.points + self.LAYER_GAP * self.normals) > 0.5
+        inward = self._winding(self.points - self.LAYER_GAP * self.normals) > 0.5
+        flip = out & ~inward
+        self.normals[flip] *= -1
+        return ~(out & inward)
 
     def inside(self, queries):
         if len(queries) == 0:
             return np.zeros(0, bool)
-        _, index = self.vote_tree.query(queries, k=self.K, workers=-1)
-        offset = queries[:, None, :] - self.points[index]
-        offset /= np.maximum(np.linalg.norm(offset, axis=2, keepdims=True), 1e-12)
-        inside = np.einsum("qkd,qkd->q", offset, self.normals[index]) < 0
-        # far from every point, the local vote can be fooled by one mis-oriented patch
-        # and call a cell in the open inside; no human has an empty ball of 12 cm
-        # radius, or any point outside its own convex hull, so test those against it
-        far = inside & (self.tree.query(queries, workers=-1)[0] > self.FAR)
-        if far.any():
-            hull = ConvexHull(self.points)
-            outside = (queries[far] @ hull.equations[:, :3].T + hull.equations[:, 3]).max(axis=1) > 0
-            inside[np.flatnonzero(far)[outside]] = False
-        return inside
+        winding = igl.fast_winding_number(np.ascontiguousarray(self.points), np.ascontiguousarray(self.normals),
+                                          self.areas, np.ascontiguousarray(queries, dtype=np.float64))
+        return winding > 0.5
 
 
 def _hole_caps(vertices, faces):

@@ -42,6 +42,8 @@ PART_MIN_LENGTH = 0.06
 PART_MIN_AREA = 0.015
 PART_MAX_GAP = 0.12
 POLE_MIN_LENGTH = 0.15  # a scanner's pole: a dropped rod this long (share of the body's size)
+# the widest crack zipped (io._zip_cracks), a share of the scan's size: 7 mm on a body
+CRACK_WIDTH = 0.004
 
 
 class ScanError(ValueError):
@@ -281,6 +283,7 @@ def _clean_mesh(vertices, faces):
     faces = faces[finite[faces].all(axis=1)]
     vertices, faces = _weld(vertices, faces)
     finite = np.isfinite(vertices).all(axis=1)
+    vertices, faces = _zip_cracks(vertices, faces, CRACK_WIDTH * np.ptp(vertices[finite], axis=0).max())
     # degenerate: a repeated index or (numerically) zero area
     faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
                   & (faces[:, 0] != faces[:, 2])]
@@ -316,6 +319,55 @@ def _weld(vertices, faces):
     index = same_position(vertices)
     _, first = np.unique(index, return_index=True)  # numbered in the order of first copies
     return vertices[first], index[faces]
+
+
+def _zip_cracks(vertices, faces, width):
+    """Merge the vertices of open boundaries that lie within a crack's width of each
+    other and within half their shortest edge: the copies of one vertex moved apart (a
+    seam whose copies were noised on their own, a triangle soup whose corners were).
+    Each merged vertex goes to its copies' mean. A closed surface is left as it is, the
+    half-edge bound keeps a boundary from being merged along itself, and a group that
+    would join two corners of one face (near copies of distinct vertices chained
+    together) is left open."""
+    n = len(vertices)
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    keys, count = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)
+    boundary = np.unique(np.concatenate([keys[count == 1] // n, keys[count == 1] % n]))
+    if not len(boundary):
+        return vertices, faces
+    length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    shortest = np.full(n, np.inf)
+    np.minimum.at(shortest, edges[:, 0], length)
+    np.minimum.at(shortest, edges[:, 1], length)
+    reach = np.minimum(width, 0.5 * shortest[boundary])
+    points = vertices[boundary]
+    pairs = cKDTree(points).query_pairs(float(reach.max()), output_type="ndarray")
+    gap = np.linalg.norm(points[pairs[:, 0]] - points[pairs[:, 1]], axis=1)
+    pairs = pairs[gap < np.minimum(reach[pairs[:, 0]], reach[pairs[:, 1]])]
+    if not len(pairs):
+        return vertices, faces
+    m = len(boundary)
+    graph = scipy.sparse.coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
+    groups, group = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    first = np.full(groups, m)
+    np.minimum.at(first, group, np.arange(m))  # each group's first copy stands for it
+    vertex_group = np.full(n, -1)
+    vertex_group[boundary] = group
+    corner = vertex_group[faces]
+    same = lambda a, b: (corner[:, a] == corner[:, b]) & (corner[:, a] >= 0)  # noqa: E731
+    collapsed = same(0, 1) | same(1, 2) | same(0, 2)
+    stuck = corner[collapsed].ravel()
+    merges = np.ones(groups, bool)
+    merges[stuck[stuck >= 0]] = False
+    index = np.arange(n)
+    mine = merges[group]
+    index[boundary[mine]] = boundary[first[group[mine]]]
+    size = np.bincount(group[mine], minlength=groups)
+    vertices = vertices.copy()
+    for axis in range(3):
+        total = np.bincount(group[mine], points[mine, axis], minlength=groups)
+        vertices[boundary[first[size > 0]], axis] = total[size > 0] / size[size > 0]
+    return vertices, index[faces]
 
 
 def _face_areas(vertices, faces):

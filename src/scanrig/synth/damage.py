@@ -308,3 +308,144 @@ def prop(vertices, rng):
     table.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
     table.apply_translation([centre[0], foot_y - thickness / 2 - rng.uniform(0, 0.01), centre[2]])
     return np.asarray(table.vertices), np.asarray(table.faces), "turntable"
+
+
+# ---------------------------------------------------------------- input kinds
+# What users bring besides a welded mesh: each kind turns a clean body (metres, +Y up,
+# facing +Z) into (vertices, faces or None, normals or None), seeded by rng.
+
+def cracked_seams(vertices, faces, rng, sigma=None):
+    """Noise moving each vertex copy on its own (0.5 to 3 mm): an export split at its UV
+    or normal seams then opens along them, as a mesh whose copies were noised apart."""
+    sigma = float(rng.uniform(0.0005, 0.003)) if sigma is None else sigma
+    return vertices + rng.normal(scale=sigma, size=vertices.shape), faces, None
+
+
+def triangle_soup(vertices, faces, rng=None):
+    """Every triangle with its own three vertices (STL), in a shuffled order."""
+    order = np.arange(len(faces)) if rng is None else rng.permutation(len(faces))
+    soup = vertices[faces[order]].reshape(-1, 3)
+    return soup, np.arange(len(soup)).reshape(-1, 3), None
+
+
+def decimated_to(vertices, faces, n_faces):
+    """Quadric decimation to about n_faces (a game-ready low-poly export)."""
+    if len(faces) <= n_faces:
+        return vertices, faces, None
+    return (*decimate(vertices, faces, n_faces / len(faces)), None)
+
+
+def subdivided_past(vertices, faces, n_faces):
+    """Midpoint subdivision until over n_faces (a raw high-resolution scan)."""
+    while len(faces) <= n_faces:
+        vertices, faces = trimesh.remesh.subdivide(vertices, faces)
+    return vertices, faces, None
+
+
+def inner_layer(vertices, faces, joints, rng):
+    """An inner garment layer kept in the file: the torso's skin again, 4 to 10 mm
+    inside the body (a shirt under a jacket, a body under its clothes)."""
+    depth = float(rng.uniform(0.004, 0.01))
+    bone, _, _ = nearest_bone(vertices, joints)
+    torso = np.isin(bone, [J[n] for n in ("hips", "spine", "chest")])
+    inner = torso[faces].all(axis=1)
+    normals = _vertex_normals(vertices, faces)
+    layer_vertices, layer_faces = _compact(vertices - depth * normals, faces[inner])
+    return (np.vstack([vertices, layer_vertices]), np.vstack([faces, layer_faces + len(vertices)]), None)
+
+
+def floor_and_debris(vertices, faces, rng):
+    """A floor slab, its fragments or a turntable under the feet, and floating debris."""
+    extras = [floor(vertices, rng) if rng.random() < 0.5 else prop_turntable(vertices, rng), debris(vertices, rng)]
+    for extra_v, extra_f, _ in extras:
+        faces = np.vstack([faces, extra_f + len(vertices)])
+        vertices = np.vstack([vertices, extra_v])
+    return vertices, faces, None
+
+
+def prop_turntable(vertices, rng):
+    """prop() until it gives a turntable."""
+    while True:
+        made = prop(vertices, rng)
+        if made[2] == "turntable":
+            return made
+
+
+def surface_points(vertices, faces, rng, n=60_000, with_normals=False):
+    """n points sampled uniformly over every layer's surface, with their faces' normals
+    or none."""
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    points, face = trimesh.sample.sample_surface(mesh, n, seed=int(rng.integers(2**31)))
+    return np.asarray(points), None, (np.asarray(mesh.face_normals[face]) if with_normals else None)
+
+
+def scanner_views(vertices, faces, rng, views=8, spacing=0.006, distance=2.5):
+    """A virtual multi-view depth scanner: `views` cameras on a circle round the body at
+    chest height (the first in front when views is 1), each seeing only the surface it
+    reaches first, with 1 to 3 mm of depth noise along its rays. Nothing where no view
+    reaches (under the arms, the soles). No normals."""
+    import point_cloud_utils as pcu
+
+    low, high = vertices.min(axis=0), vertices.max(axis=0)
+    centre = 0.5 * (low + high)
+    eye_y = low[1] + 0.65 * (high[1] - low[1])
+    half = 0.5 * np.linalg.norm(high - low) + 0.05
+    noise = float(rng.uniform(0.001, 0.003))
+    start = 0.0 if views == 1 else float(rng.uniform(0, 2 * np.pi))
+    steps = np.arange(-half, half, spacing)
+    grid_u, grid_v = (g.ravel() for g in np.meshgrid(steps, steps))
+    found = []
+    for k in range(views):
+        angle = start + 2 * np.pi * k / views
+        look = -np.array([np.sin(angle), 0.0, np.cos(angle)])  # angle 0: the camera in front (+Z)
+        eye = np.array([centre[0], eye_y, centre[2]]) - distance * look
+        right = np.cross(look, [0.0, 1.0, 0.0])
+        target = centre + np.outer(grid_u, right) + np.outer(grid_v, [0.0, 1.0, 0.0])
+        direction = target - eye
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        face, _, depth = pcu.ray_mesh_intersection(vertices, faces, np.broadcast_to(eye, direction.shape).copy(),
+                                                   direction)
+        hit = (face >= 0) & np.isfinite(depth)
+        depth = depth[hit] + rng.normal(scale=noise, size=hit.sum())
+        found.append(eye + direction[hit] * depth[:, None])
+    return np.vstack(found), None, None
+
+
+def _compact(vertices, faces):
+    """The vertices that faces use, renumbered."""
+    used, inverse = np.unique(faces, return_inverse=True)
+    return vertices[used], inverse.reshape(faces.shape)
+
+
+def input_kind(kind, vertices, faces, joints, rng):
+    """A clean body as one kind of input (INPUT_KINDS): (vertices, faces or None,
+    normals or None), seeded by rng."""
+    return INPUT_KINDS[kind](vertices, faces, joints, rng)
+
+
+def _with_holes(vertices, faces, joints, rng):
+    v, f, _ = holes(vertices, faces, joints, rng)
+    return v, f, None
+
+
+def _noised(vertices, faces, joints, rng):
+    sigma = float(rng.uniform(0.0005, 0.003))
+    return vertices + _noise_per_position(vertices, rng.normal(scale=sigma, size=vertices.shape)), faces, None
+
+
+INPUT_KINDS = {
+    "mesh": lambda v, f, j, rng: (v, f, None),
+    "holes": _with_holes,
+    "noise": _noised,
+    "cracked": lambda v, f, j, rng: cracked_seams(v, f, rng),
+    "soup": lambda v, f, j, rng: triangle_soup(v, f, rng),
+    "decimated_5k": lambda v, f, j, rng: decimated_to(v, f, 5_000),
+    "subdivided_1m": lambda v, f, j, rng: subdivided_past(v, f, 1_000_000),
+    "inner_layer": inner_layer,
+    "floor_debris": lambda v, f, j, rng: floor_and_debris(v, f, rng),
+    "points": lambda v, f, j, rng: surface_points(v, f, rng),
+    "points_normals": lambda v, f, j, rng: surface_points(v, f, rng, with_normals=True),
+    "scanner_8": lambda v, f, j, rng: scanner_views(v, f, rng, views=8),
+    "scanner_4": lambda v, f, j, rng: scanner_views(v, f, rng, views=4),
+    "front_view": lambda v, f, j, rng: scanner_views(v, f, rng, views=1),
+}

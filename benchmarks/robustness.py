@@ -1,0 +1,132 @@
+"""The robustness matrix: every realval mesh, turned, as every kind of input users bring.
+
+    python benchmarks/robustness.py [--data ../shared/data/realval] [--rotations 3] [--seed 0]
+                                    [--kinds mesh,cracked,...] [--out data/robustness]
+
+Each mesh (metres, upright) becomes each input kind of the data engine
+(`synth.damage.INPUT_KINDS`: clean, holes, noise, cracked seams, triangle soup,
+decimated, subdivided, an inner layer, floor and debris, surface points without and
+with normals, a virtual scanner of 8, 4 and 1 views), seeded per mesh, turn and kind;
+then it is turned by a seeded uniform SO(3) rotation, put in random units and moved,
+and rigged as `scanrig.rig` does (joints only: no skin). Each case is appended to
+OUT/cases.jsonl as it ends, so a stopped run goes on where it stopped. Prints one row
+per kind: PCK@5cm, precision@5cm, CD-J2J, left/right swaps, refusals (with the
+commonest reason), mean joint confidence and the median time; OUT/matrix.md keeps it.
+"""
+import argparse
+import collections
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+import scanrig  # noqa: E402
+from scanrig.eval import Case, score  # noqa: E402
+from scanrig.geometry import random_rotation  # noqa: E402
+from scanrig.skeleton import JOINT_NAMES  # noqa: E402
+from scanrig.synth.damage import INPUT_KINDS, input_kind  # noqa: E402
+from scanrig.units import UNIT_SCALE  # noqa: E402
+
+
+def subjects(folder: Path):
+    """(name, vertices, faces, joints) of each realval mesh, metres, upright."""
+    for subject in sorted(p for p in folder.iterdir() if p.is_dir()):
+        truth = subject / "rest_joints.json"
+        if not truth.exists():
+            continue
+        mesh = trimesh.load(subject / "rest.ply", process=False)
+        joints21 = json.loads(truth.read_text())["joints21"]
+        yield (subject.name, np.asarray(mesh.vertices, float), np.asarray(mesh.faces),
+               np.array([joints21[n] for n in JOINT_NAMES], float))
+
+
+def run_case(name, vertices, faces, joints, kind, rng):
+    """One case's record: its scores, or the reason it was refused."""
+    points, tris, normals = input_kind(kind, vertices, faces, joints, rng)
+    turn = random_rotation(rng)
+    units = ("m", "cm", "mm")[rng.integers(3)]
+    shift = rng.uniform(-1.0, 1.0, 3)
+    moved = (points @ turn.T + shift) / UNIT_SCALE[units]
+    if tris is not None:
+        source = (moved, tris)
+    else:
+        source = moved if normals is None else np.hstack([moved, normals @ turn.T])
+    case = Case(name, moved, tris, units, (joints @ turn.T + shift) / UNIT_SCALE[units], turn[:, 1], turn[:, 2],
+                float(np.ptp(vertices[:, 1])), 0.0)
+    start = time.perf_counter()
+    try:
+        rig = scanrig.rig(source, skin=False)
+    except scanrig.ScanError as error:
+        return {"refused": str(error), "seconds": time.perf_counter() - start}
+    seconds = time.perf_counter() - start
+    scores = score(case, rig)
+    return {"pck": scores["pck"], "precision": scores["precision"], "cd_j2j": scores["cd_j2j"],
+            "lr_swap": scores["lr_swap"], "up_deg": scores["up_deg"], "facing_deg": scores["facing_deg"],
+            "confidence": float(np.mean(rig.confidence)), "seconds": seconds,
+            "inputs": len(points), "faces": 0 if tris is None else len(tris)}
+
+
+def summarise(records, kinds):
+    """Markdown table, one row per kind."""
+    lines = ["| input | cases | PCK@5cm | precision@5cm | CD-J2J % | L/R swaps | refused | confidence | median s |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for kind in kinds:
+        mine = [r for r in records if r["kind"] == kind]
+        if not mine:
+            continue
+        rigged = [r for r in mine if "refused" not in r]
+        refused = [r["refused"] for r in mine if "refused" in r]
+        mean = (lambda key: np.mean([r[key] for r in rigged]) if rigged else float("nan"))
+        reason = f" ({collections.Counter(refused).most_common(1)[0][0][:40]})" if refused else ""
+        lines.append(f"| {kind} | {len(mine)} | {mean('pck'):.3f} | {mean('precision'):.3f} | {mean('cd_j2j'):.2f} "
+                     f"| {sum(r['lr_swap'] for r in rigged)} / {len(rigged)} | {len(refused)} / {len(mine)}{reason} "
+                     f"| {mean('confidence'):.2f} | {np.median([r['seconds'] for r in mine]):.2f} |")
+    return "\n".join(lines)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "realval"))
+    parser.add_argument("--rotations", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--kinds", default=",".join(INPUT_KINDS))
+    parser.add_argument("--out", default=str(ROOT / "data" / "robustness"))
+    args = parser.parse_args()
+    kinds = args.kinds.split(",")
+    unknown = sorted(set(kinds) - set(INPUT_KINDS))
+    if unknown:
+        sys.exit(f"robustness: unknown kinds {unknown}; known: {', '.join(INPUT_KINDS)}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "cases.jsonl"
+    records = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    records = [r for r in records if r["seed"] == args.seed]
+    done = {r["key"] for r in records}
+    scanrig.pipeline.load_models()
+    with open(log, "a") as file:
+        for s, (name, vertices, faces, joints) in enumerate(subjects(Path(args.data))):
+            for turn in range(args.rotations):
+                for kind in kinds:
+                    key = f"{name}/{kind}/{turn}"
+                    if key in done:
+                        continue
+                    rng = np.random.default_rng([args.seed, s, turn, list(INPUT_KINDS).index(kind)])
+                    record = {"key": key, "kind": kind, "subject": name, "turn": turn, "seed": args.seed,
+                              **run_case(name, vertices, faces, joints, kind, rng)}
+                    records.append(record)
+                    file.write(json.dumps(record) + "\n")
+                    file.flush()
+                    status = record.get("refused") or f"pck {record['pck']:.2f}"
+                    print(f"{key}: {status} ({record['seconds']:.1f} s)", flush=True)
+    table = summarise(records, kinds)
+    (out / "matrix.md").write_text(table + "\n")
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
