@@ -11,7 +11,8 @@ then it is turned by a seeded uniform SO(3) rotation, put in random units and mo
 and rigged as `scanrig.rig` does (joints only: no skin). Each case is appended to
 OUT/cases.jsonl as it ends, so a stopped run goes on where it stopped. Prints one row
 per kind: PCK@5cm, precision@5cm, CD-J2J, left/right swaps, refusals (with the
-commonest reason), mean joint confidence and the median time; OUT/matrix.md keeps it.
+commonest reason), mean joint confidence, the least coverage (InteriorCloud.coverage)
+and the median time; OUT/matrix.md keeps it.
 """
 import argparse
 import collections
@@ -28,6 +29,7 @@ sys.path.insert(0, str(ROOT / "src"))
 import scanrig  # noqa: E402
 from scanrig.eval import Case, score  # noqa: E402
 from scanrig.geometry import random_rotation  # noqa: E402
+from scanrig.pipeline import RigOptions, check_cloud, rig_cloud  # noqa: E402
 from scanrig.skeleton import JOINT_NAMES  # noqa: E402
 from scanrig.synth.damage import INPUT_KINDS, input_kind  # noqa: E402
 from scanrig.units import UNIT_SCALE  # noqa: E402
@@ -58,23 +60,27 @@ def run_case(name, vertices, faces, joints, kind, rng):
         source = moved if normals is None else np.hstack([moved, normals @ turn.T])
     case = Case(name, moved, tris, units, (joints @ turn.T + shift) / UNIT_SCALE[units], turn[:, 1], turn[:, 2],
                 float(np.ptp(vertices[:, 1])), 0.0)
-    start = time.perf_counter()
-    try:
-        rig = scanrig.rig(source, skin=False)
+    start, coverage = time.perf_counter(), None
+    try:  # scanrig.rig's steps, to keep the cloud's coverage
+        scan = scanrig.load_scan(source)
+        cloud = scanrig.interior_cloud(scan)
+        coverage = cloud.coverage
+        check_cloud(cloud)
+        rig = rig_cloud(scan, cloud, RigOptions(skin=False))
     except scanrig.ScanError as error:
-        return {"refused": str(error), "seconds": time.perf_counter() - start}
+        return {"refused": str(error), "coverage": coverage, "seconds": time.perf_counter() - start}
     seconds = time.perf_counter() - start
     scores = score(case, rig)
     return {"pck": scores["pck"], "precision": scores["precision"], "cd_j2j": scores["cd_j2j"],
             "lr_swap": scores["lr_swap"], "up_deg": scores["up_deg"], "facing_deg": scores["facing_deg"],
-            "confidence": float(np.mean(rig.confidence)), "seconds": seconds,
+            "confidence": float(np.mean(rig.confidence)), "coverage": coverage, "seconds": seconds,
             "inputs": len(points), "faces": 0 if tris is None else len(tris)}
 
 
 def summarise(records, kinds):
     """Markdown table, one row per kind."""
-    lines = ["| input | cases | PCK@5cm | precision@5cm | CD-J2J % | L/R swaps | refused | confidence | median s |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| input | cases | PCK@5cm | precision@5cm | CD-J2J % | L/R swaps | refused | confidence | coverage min "
+             "| median s |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for kind in kinds:
         mine = [r for r in records if r["kind"] == kind]
         if not mine:
@@ -85,7 +91,8 @@ def summarise(records, kinds):
         reason = f" ({collections.Counter(refused).most_common(1)[0][0][:40]})" if refused else ""
         lines.append(f"| {kind} | {len(mine)} | {mean('pck'):.3f} | {mean('precision'):.3f} | {mean('cd_j2j'):.2f} "
                      f"| {sum(r['lr_swap'] for r in rigged)} / {len(rigged)} | {len(refused)} / {len(mine)}{reason} "
-                     f"| {mean('confidence'):.2f} | {np.median([r['seconds'] for r in mine]):.2f} |")
+                     f"| {mean('confidence'):.2f} | {min(r['coverage'] or 0 for r in mine):.3f} "
+                     f"| {np.median([r['seconds'] for r in mine]):.2f} |")
     return "\n".join(lines)
 
 

@@ -173,7 +173,7 @@ def evaluate(cases, pipelines=None, *, progress: bool = False, total: int | None
 
     from .interior import interior_cloud
     from .io import load_scan
-    from .pipeline import rig_cloud
+    from .pipeline import check_cloud, rig_cloud
 
     pipelines = pipelines or variants(False)
     records = {name: [] for name in pipelines}
@@ -183,6 +183,7 @@ def evaluate(cases, pipelines=None, *, progress: bool = False, total: int | None
             scan = load_scan((case.vertices, case.faces), units=case.units)
             load_s = time.perf_counter() - start
             cloud = interior_cloud(scan)
+            check_cloud(cloud)
             shared = {"load": load_s, "interior": time.perf_counter() - start - load_s}
         except ScanError as error:
             for name in pipelines:

@@ -17,7 +17,7 @@ The paper's first stage, made fast and robust to raw scans:
 4. Inside test, once, on every leaf: the generalized winding number of the triangle
    soup (Barnes-Hut fast winding numbers, point-cloud-utils' build of libigl's; the
    fastest of those measured in benchmarks/inside_libs.py), which needs no watertight
-   mesh; point clouds the winding number of their oriented points (libigl's).
+   mesh; point clouds the winding number of their oriented points, as surfels.
 5. Sphere packing, largest first: a leaf becomes a sphere unless it lies within
    `overlap` x (r_i + r_j) of a bigger accepted sphere (overlap ~0.85: nearly disjoint
    spheres); `overlap` is tuned in a pass or two to give about `n_spheres` spheres.
@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import igl
 import numpy as np
 import point_cloud_utils as pcu
 import scipy.ndimage
@@ -38,6 +37,7 @@ from .io import Scan, load_scan, triangle_areas
 
 MAX_WINDING_FACES = 60_000   # larger meshes are grid-clustered for the inside test...
 WINDING_SPACING = 0.007       # ...on a 7 mm grid (about 60k faces for an adult)
+LAYER_GAP = 0.008  # surface deeper than this under another layer is not the skin (_layers)
 MAX_DISTANCE_SAMPLES = 300_000
 
 
@@ -48,10 +48,13 @@ class InteriorCloud:
     centers : (n, 3) float64, metres, in the scan's own axes (input coordinates x scale)
     radii : (n,) float64, metres, |SDF| at each centre (distance to the surface)
     scale : float, metres per input unit: input coordinates = centers / scale
+    coverage : float, the share of directions from inside the body in which a ray
+      meets the surface (1 for a closed scan, about 0.8 for a single view)
     """
     centers: np.ndarray
     radii: np.ndarray
     scale: float = 1.0
+    coverage: float = 1.0
 
     @property
     def to_input(self) -> np.ndarray:
@@ -102,7 +105,26 @@ def interior_cloud(scan, *, n_spheres: int = 2200,
     centers, radii = centers[inside], radii[inside]
     keep = _pack_spheres(centers, radii, n_spheres)
     centers_m = centers[keep] @ surface.rotation.T + surface.origin
-    return InteriorCloud(centers=centers_m, radii=radii[keep], scale=scan.scale)
+    return InteriorCloud(centers=centers_m, radii=radii[keep], scale=scan.scale,
+                         coverage=_coverage(surface.tree, centers[keep]))
+
+
+def _coverage(tree, centers, reach=0.6, samples=150):
+    """The share of (centre, direction) rays, from `samples` of the centres along the 26
+    directions of a cube's faces, edges and corners, that meet a surface sample within
+    `reach` metres: a ray passes it when it comes within twice the samples' spacing."""
+    if len(centers) == 0:
+        return 0.0
+    spacing, _ = tree.query(tree.data[:: max(1, tree.n // 2000)], k=2)
+    step = max(0.012, 2 * float(np.median(spacing[:, 1])))
+    steps = np.arange(step, reach, step)
+    directions = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
+                           if (x, y, z) != (0, 0, 0)], float)
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    starts = centers[:: max(1, len(centers) // samples)]
+    rays = starts[:, None, None] + directions[None, :, None] * steps[None, None, :, None]
+    gap, _ = tree.query(rays.reshape(-1, 3), distance_upper_bound=step, workers=-1)
+    return float(np.isfinite(gap).reshape(len(starts), len(directions), len(steps)).any(axis=2).mean())
 
 
 # ---------------------------------------------------------------- surfaces
@@ -139,33 +161,57 @@ class _MeshSurface:
             samples = [vertices, _face_samples(vertices, faces, spacing=0.004, vertices_cover=True)]
         else:  # a dense mesh: its faces alone sample it finely enough
             samples = [_face_samples(vertices, faces, spacing=0.003)]
-        samples.append(_face_samples(self.wn_vertices, cap_faces, spacing=0.004))
         samples = np.vstack(samples)
+        corners = self.wn_vertices[wn_faces]
+        centres = corners.mean(axis=1)
+        normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+        inner, _ = _layers(self._winding, centres, normal)
+        if inner.any():  # the distances and the inside test from the outer layers alone
+            _, nearest = cKDTree(centres).query(samples, workers=-1)
+            samples = samples[~inner[nearest]]
+            self.wn_faces = self.wn_faces[np.concatenate([~inner, np.ones(len(cap_faces), bool)])]
+        samples = np.vstack([samples, _face_samples(self.wn_vertices, cap_faces, spacing=0.004)])
         self.tree = cKDTree(samples)
         self.extent = np.abs(samples).max()
+
+    def _winding(self, queries):
+        return pcu.triangle_soup_fast_winding_number(self.wn_vertices, self.wn_faces,
+                                                     np.ascontiguousarray(queries, dtype=np.float64))
 
     def inside(self, queries):
         """(q,) bool: generalized winding number > 1/2."""
         if len(queries) == 0:
             return np.zeros(0, bool)
-        winding = pcu.triangle_soup_fast_winding_number(self.wn_vertices, self.wn_faces,
-                                                        np.ascontiguousarray(queries))
-        return winding > 0.5
+        return self._winding(queries) > 0.5
+
+
+def _layers(winding, points, normals):
+    """Each oriented surface element (points, unit normals (n, 3)) checked against the
+    winding number of the whole surface (`winding`: queries -> (q,) float): a step
+    LAYER_GAP out along its normal should leave the body and a step in should not.
+    Returns (n,) bool twice: where both steps stay inside, the element lies under
+    another layer (a body under its clothes, an inner garment, eyes in the head); where
+    they swap, its normal points in."""
+    out = winding(points + LAYER_GAP * normals) > 0.5
+    inward = winding(points - LAYER_GAP * normals) > 0.5
+    return out & inward, out & ~inward
 
 
 class _PointSurface:
     """An oriented point cloud in its principal frame.
 
-    Inside test: the generalized winding number of the oriented points (libigl's
-    fast winding number for point clouds, Barill et al. 2018), each point standing for
-    the disc its K nearest neighbours span, is over 1/2. Being a sum over the whole
-    surface, a mis-oriented patch or a hole shifts it only near them; a local vote of
-    the nearest normals is fooled far from the surface.
+    Inside test: the generalized winding number of the oriented points is over 1/2
+    (Barill et al. 2018). Each point stands for a surfel, a triangle square to its
+    normal with the area its K nearest neighbours span, and the surfels' soup goes to
+    the mesh's fast winding number (libigl's point-cloud version agrees on 99.97 % of
+    the queries and is 9 times slower). Being a sum over the whole surface, it is
+    shifted by a mis-oriented patch or a hole only near them; a local vote of the
+    nearest normals is fooled far from the surface.
     """
 
     K = 8
     NORMAL_SPACING = 0.006  # normals are estimated and averaged on a 6 mm grid
-    LAYER_GAP = 0.008  # a point deeper than this under another layer is not the skin
 
     def __init__(self, points, normals):
         self.origin, self.rotation = _principal_frame(points)
@@ -182,11 +228,12 @@ class _PointSurface:
         else:
             self.points, self.normals = _voxel_means(points, self.NORMAL_SPACING, normals @ self.rotation)
         self.areas = self._areas(self.points)
-        outer = self._settle_layers()
-        if not outer.all():  # the distances and the winding number from the outer layer alone
+        inner, inwards = _layers(self._winding, self.points, self.normals)
+        self.normals[inwards] *= -1
+        if inner.any():  # the distances and the winding number from the outer layer alone
             _, voxel = cKDTree(self.points).query(distance_points, workers=-1)
-            self.tree = cKDTree(distance_points[outer[voxel]])
-            self.points, self.normals = self.points[outer], self.normals[outer]
+            self.tree = cKDTree(distance_points[~inner[voxel]])
+            self.points, self.normals = self.points[~inner], self.normals[~inner]
             self.areas = self._areas(self.points)
 
     def _areas(self, points):
@@ -195,27 +242,25 @@ class _PointSurface:
         return np.pi * spacing[:, -1] ** 2 / (self.K + 1)
 
     def _winding(self, queries):
-        return igl.fast_winding_number(np.ascontiguousarray(self.points), np.ascontiguousarray(self.normals),
-                                       self.areas, np.ascontiguousarray(queries, dtype=np.float64))
-
-    def _settle_layers(self):
-        """Check each point against the winding number of all: a step LAYER_GAP out
-        along its normal should leave the body and a step in should not. Where both
-        steps stay inside, the point lies under another layer (a body under its
-        clothes, eyes in the head); where they swap, its normal points in and is
-        flipped. Returns the outer points' mask."""
-        out = self._winding(self.points + self.LAYER_GAP * self.normals) > 0.5
-        inward = self._winding(self.points - self.LAYER_GAP * self.normals) > 0.5
-        flip = out & ~inward
-        self.normals[flip] *= -1
-        return ~(out & inward)
+        # each surfel: an equilateral triangle of the point's area, counter-clockwise
+        # about its normal
+        normals = self.normals
+        helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        u = np.cross(normals, helper)
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        w = np.cross(normals, u)
+        radius = np.sqrt(4 * self.areas / np.sqrt(27))  # an equilateral triangle's circumradius
+        angles = np.array([0.0, 2 * np.pi / 3, 4 * np.pi / 3])
+        corners = self.points[:, None] + radius[:, None, None] * (
+            np.cos(angles)[None, :, None] * u[:, None] + np.sin(angles)[None, :, None] * w[:, None])
+        return pcu.triangle_soup_fast_winding_number(
+            np.ascontiguousarray(corners.reshape(-1, 3)), np.arange(3 * len(corners)).reshape(-1, 3),
+            np.ascontiguousarray(queries, dtype=np.float64))
 
     def inside(self, queries):
         if len(queries) == 0:
             return np.zeros(0, bool)
-        winding = igl.fast_winding_number(np.ascontiguousarray(self.points), np.ascontiguousarray(self.normals),
-                                          self.areas, np.ascontiguousarray(queries, dtype=np.float64))
-        return winding > 0.5
+        return self._winding(queries) > 0.5
 
 
 def _hole_caps(vertices, faces):

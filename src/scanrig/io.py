@@ -406,27 +406,32 @@ def _keep_body_components(vertices, faces, area):
         return np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0) / np.maximum(2 * area[mask], 1e-300)[:, None]
 
     keep, big, levels = _body_pieces(vertices[faces[:, 0]], area, label, int(present.sum()), normals)
-    keep &= ~_inner_pieces(vertices, faces, label, big, keep & ~big)
-    return faces[keep[label]], levels
+    largest = np.argmax(np.bincount(label, area))
+    inner = _inner_pieces(vertices, faces, label, big, keep & ~big)
+    pieces = np.arange(len(big))
+    for piece in np.flatnonzero(keep & big & (pieces != largest)):
+        inner |= _inner_pieces(vertices, faces, label, keep & big & (pieces != piece), pieces == piece)
+    return faces[keep[label] & ~inner[label]], levels
 
 
-def _inner_pieces(vertices, faces, label, big, candidates):
-    """(count,) bool: the candidate pieces that lie inside the big ones (generalized
-    winding number of the big pieces' faces above 3/4 at their vertices): an
-    avatar's eyes and teeth, or a mouth bag a hole cut loose. Kept, they would add
-    skin inside the head."""
-    if not candidates.any():
-        return np.zeros(len(big), bool)
+def _inner_pieces(vertices, faces, label, outer, candidates):
+    """(count,) bool: the candidate pieces that lie inside the outer ones (generalized
+    winding number of the outer pieces' faces above 3/4 at their vertices): an
+    avatar's eyes and teeth, a mouth bag a hole cut loose, or a big piece other than
+    the largest inside the others (an inner garment layer, a body under its clothes).
+    Kept, they would add skin inside the body."""
+    if not candidates.any() or not outer.any():
+        return np.zeros(len(outer), bool)
     in_candidate = candidates[label]
     corners = np.unique(faces[in_candidate])
     corners = corners[:: max(1, len(corners) // 5000)]  # a sample is enough for a mean
     vertex_piece = np.full(len(vertices), -1)
     vertex_piece[faces[in_candidate]] = label[in_candidate][:, None]
     winding = pcu.triangle_soup_fast_winding_number(
-        np.ascontiguousarray(vertices), np.ascontiguousarray(faces[big[label]]),
+        np.ascontiguousarray(vertices), np.ascontiguousarray(faces[outer[label]]),
         np.ascontiguousarray(vertices[corners]))
     pieces = vertex_piece[corners]
-    mean = np.bincount(pieces, winding, len(big)) / np.maximum(np.bincount(pieces, minlength=len(big)), 1)
+    mean = np.bincount(pieces, winding, len(outer)) / np.maximum(np.bincount(pieces, minlength=len(outer)), 1)
     return candidates & (mean > 0.75)
 
 

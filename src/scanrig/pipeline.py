@@ -60,6 +60,9 @@ LOW_CONFIDENCE = 0.3
 # 0.27 for the real ones (limbs leave the hull mostly empty), 0.74 for a ball; a
 # cylinder (0.40) or a capsule (0.49) passes this test, a limitation
 MAX_SOLIDITY = 0.55
+# InteriorCloud.coverage: at least 0.98 for every closed mesh and point cloud and for a
+# virtual scanner of 4 or 8 views, about 0.78 for a single view (the robustness matrix)
+MIN_COVERAGE = 0.9
 
 
 @dataclasses.dataclass
@@ -210,14 +213,23 @@ def rig(source, options: RigOptions | None = None, *, progress=None, **overrides
     scan = load_scan(source, units=options.units)
     clock.lap("load")
     cloud = interior_cloud(scan)
+    check_cloud(cloud)
+    clock.lap("interior")
+    return rig_cloud(scan, cloud, options, clock.timings, progress=progress)
+
+
+def check_cloud(cloud) -> None:
+    """Raise ScanError for an interior cloud that no body gives: too small, seen from
+    one side only, or a solid blob."""
     if len(cloud) < 50:
         raise ScanError(f"only {len(cloud)} interior points: the scan has no usable volume")
+    if cloud.coverage < MIN_COVERAGE:
+        raise ScanError(f"the scan covers too little of the body (its surface closes {cloud.coverage:.0%} of the "
+                        "directions around the inside): a single view or a partial scan; scan it from all sides")
     solid = solidity(cloud)
     if solid > MAX_SOLIDITY:
         raise ScanError(f"does not look like a human body (a solid blob: it fills {solid:.0%} of its hull "
                         "with no room for limbs)")
-    clock.lap("interior")
-    return rig_cloud(scan, cloud, options, clock.timings, progress=progress)
 
 
 def solidity(cloud) -> float:
