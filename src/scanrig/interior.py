@@ -153,16 +153,13 @@ class _MeshSurface:
             wn_vertices, wn_faces = _cluster_vertices(vertices, faces, WINDING_SPACING)
         else:
             wn_vertices, wn_faces = vertices, faces
-        cap_vertices, cap_faces = _hole_caps(wn_vertices, wn_faces)
-        self.wn_vertices = np.vstack([wn_vertices, cap_vertices])
-        self.wn_faces = np.ascontiguousarray(np.vstack([wn_faces, cap_faces]))
-        self.cap_faces = cap_faces  # into wn_vertices
+        self._close(wn_vertices, wn_faces)
         if len(vertices) <= MAX_DISTANCE_SAMPLES:
             samples = [vertices, _face_samples(vertices, faces, spacing=0.004, vertices_cover=True)]
         else:  # a dense mesh: its faces alone sample it finely enough
             samples = [_face_samples(vertices, faces, spacing=0.003)]
         samples = np.vstack(samples)
-        corners = self.wn_vertices[wn_faces]
+        corners = wn_vertices[wn_faces]
         centres = corners.mean(axis=1)
         normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
@@ -170,10 +167,16 @@ class _MeshSurface:
         if inner.any():  # the distances and the inside test from the outer layers alone
             _, nearest = cKDTree(centres).query(samples, workers=-1)
             samples = samples[~inner[nearest]]
-            self.wn_faces = self.wn_faces[np.concatenate([~inner, np.ones(len(cap_faces), bool)])]
-        samples = np.vstack([samples, _face_samples(self.wn_vertices, cap_faces, spacing=0.004)])
+            self._close(wn_vertices, wn_faces[~inner])
+        samples = np.vstack([samples, _face_samples(self.wn_vertices, self.cap_faces, spacing=0.004)])
         self.tree = cKDTree(samples)
         self.extent = np.abs(samples).max()
+
+    def _close(self, vertices, faces):
+        """The winding numbers' soup: the faces with their holes capped."""
+        cap_vertices, self.cap_faces = _hole_caps(vertices, faces)  # cap_faces index wn_vertices
+        self.wn_vertices = np.vstack([vertices, cap_vertices])
+        self.wn_faces = np.ascontiguousarray(np.vstack([faces, self.cap_faces]))
 
     def _winding(self, queries):
         return pcu.triangle_soup_fast_winding_number(self.wn_vertices, self.wn_faces,

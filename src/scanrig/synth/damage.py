@@ -342,10 +342,10 @@ def subdivided_past(vertices, faces, n_faces):
     return vertices, faces, None
 
 
-def inner_layer(vertices, faces, joints, rng):
-    """An inner garment layer kept in the file: the torso's skin again, 4 to 10 mm
-    inside the body (a shirt under a jacket, a body under its clothes)."""
-    depth = float(rng.uniform(0.004, 0.01))
+def inner_layer(vertices, faces, joints, rng, depth=None):
+    """An inner garment layer kept in the file: the torso's skin again, 4 to 10 mm (or
+    `depth` metres) inside the body (a shirt under a jacket, a body under its clothes)."""
+    depth = float(rng.uniform(0.004, 0.01)) if depth is None else depth
     bone, _, _ = nearest_bone(vertices, joints)
     torso = np.isin(bone, [J[n] for n in ("hips", "spine", "chest")])
     inner = torso[faces].all(axis=1)
