@@ -11,6 +11,8 @@ from scanrig.synth.damage import INPUT_KINDS, cracked_seams, inner_layer, input_
 
 from conftest import winding
 
+pytestmark = pytest.mark.slow  # rigs whole bodies as every kind of input
+
 
 @pytest.fixture(scope="module")
 def upright(body):
