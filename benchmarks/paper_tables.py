@@ -21,7 +21,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 from scanrig.eval import evaluate, load_cases, summarise, variants  # noqa: E402
-from scanrig.report import figures, headline_table, per_joint_table, stage_table, worst_gallery  # noqa: E402
+from scanrig.report import (ROBUSTNESS, figures, headline_table, per_joint_table, section, stage_table,  # noqa: E402
+                            worst_gallery)
 
 REALVAL = ROOT.parent / "shared" / "data" / "realval"
 
@@ -91,7 +92,8 @@ def main():
                      f"{args.ablation_repeats} rotations each, every row on the same clouds; "
                      f"{seconds / 60:.1f} min)", "", headline_table(ablations), ""]
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(text))
+    kept = section(out.read_text(), ROBUSTNESS) if out.exists() else ""  # benchmarks/robustness.py's
+    out.write_text("\n".join(text) + ("\n" + kept if kept else ""))
     (out.parent / "results.json").write_text(json.dumps(headline, indent=1))
     print(f"-> {out}")
 

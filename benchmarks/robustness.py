@@ -2,6 +2,7 @@
 
     python benchmarks/robustness.py [--data ../shared/data/realval] [--rotations 3] [--seed 0]
                                     [--kinds mesh,cracked,...] [--out data/robustness]
+                                    [--report docs/RESULTS.md]
 
 Each mesh (metres, upright) becomes each input kind of the data engine
 (`synth.damage.INPUT_KINDS`: clean, holes, noise, cracked seams, triangle soup,
@@ -12,7 +13,8 @@ and rigged as `scanrig.rig` does (joints only: no skin). Each case is appended t
 OUT/cases.jsonl as it ends, so a stopped run goes on where it stopped. Prints one row
 per kind: PCK@5cm, precision@5cm, CD-J2J, left/right swaps, refusals (with the
 commonest reason), mean joint confidence, the least coverage (InteriorCloud.coverage)
-and the median time; OUT/matrix.md keeps it.
+and the median time; OUT/matrix.md keeps it, and --report puts it in that Markdown
+file's robustness section.
 """
 import argparse
 import collections
@@ -30,6 +32,7 @@ import scanrig  # noqa: E402
 from scanrig.eval import Case, score  # noqa: E402
 from scanrig.geometry import random_rotation  # noqa: E402
 from scanrig.pipeline import RigOptions, check_cloud, rig_cloud  # noqa: E402
+from scanrig.report import ROBUSTNESS, with_section  # noqa: E402
 from scanrig.skeleton import JOINT_NAMES  # noqa: E402
 from scanrig.synth.damage import INPUT_KINDS, input_kind  # noqa: E402
 from scanrig.units import UNIT_SCALE  # noqa: E402
@@ -103,6 +106,7 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--kinds", default=",".join(INPUT_KINDS))
     parser.add_argument("--out", default=str(ROOT / "data" / "robustness"))
+    parser.add_argument("--report", help="a Markdown file (docs/RESULTS.md) whose robustness section to write")
     args = parser.parse_args()
     kinds = args.kinds.split(",")
     unknown = sorted(set(kinds) - set(INPUT_KINDS))
@@ -133,6 +137,15 @@ def main():
     table = summarise(records, kinds)
     (out / "matrix.md").write_text(table + "\n")
     print(table)
+    if args.report:
+        report = Path(args.report)
+        subjects_run = len({r["subject"] for r in records})
+        body = (f"`python benchmarks/robustness.py --rotations {args.rotations} --seed {args.seed}`: "
+                f"{subjects_run} realval meshes x {args.rotations} seeded SO(3) turns x each input kind "
+                "(`synth.damage.INPUT_KINDS`), random units and shift, joints only. Coverage: "
+                "InteriorCloud.coverage, the least over the kind's cases (refused under "
+                "pipeline.MIN_COVERAGE).\n\n" + table)
+        report.write_text(with_section(report.read_text() if report.exists() else "", ROBUSTNESS, body))
 
 
 if __name__ == "__main__":

@@ -103,3 +103,12 @@ def test_score_flags_a_left_right_swap(fixed_scans):
     rig.joints = case.joints[list(MIRROR)]
     swapped = score(case, rig)
     assert swapped["lr_swap"] and swapped["pck"] < 0.5 and swapped["precision"] == 1
+
+
+def test_a_report_section_is_replaced_in_place_or_appended():
+    from scanrig.report import section, with_section
+
+    text = "# results\n\ntables\n\n## Robustness\n\nold\n\n## After\n\nmore\n"
+    assert with_section(text, "## Robustness", "new") == "# results\n\ntables\n\n## Robustness\n\nnew\n\n## After\n\nmore\n"
+    assert section(text, "## After") == "## After\n\nmore\n" and section(text, "## None") == ""
+    assert with_section("# results\n", "## Robustness", "new") == "# results\n\n## Robustness\n\nnew\n"

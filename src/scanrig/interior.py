@@ -164,10 +164,15 @@ class _MeshSurface:
         normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
         inner, _ = _layers(self._winding, centres, normal)
-        if inner.any():  # the distances and the inside test from the outer layers alone
+        if inner.any():  # the distances and the inside test from the outer layers alone,
+            # and the caps of the holes they keep (capping the gaps the inner faces leave
+            # would lay fans across the body)
             _, nearest = cKDTree(centres).query(samples, workers=-1)
             samples = samples[~inner[nearest]]
-            self._close(wn_vertices, wn_faces[~inner])
+            outer = np.zeros(len(self.wn_vertices), bool)
+            outer[wn_faces[~inner]] = True
+            self.cap_faces = self.cap_faces[outer[self.cap_faces[:, 0]] | outer[self.cap_faces[:, 1]]]
+            self.wn_faces = np.ascontiguousarray(np.vstack([wn_faces[~inner], self.cap_faces]))
         samples = np.vstack([samples, _face_samples(self.wn_vertices, self.cap_faces, spacing=0.004)])
         self.tree = cKDTree(samples)
         self.extent = np.abs(samples).max()

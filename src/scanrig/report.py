@@ -144,3 +144,25 @@ def write_report(path, records: dict, summaries: dict, run: dict, title: str = "
         text += ["## Failures", ""] + [f"- {r['name']}: {r['error']}" for r in failures] + [""]
     with atomic_write(path, "w") as f:
         f.write("\n".join(text))
+
+
+# the section of docs/RESULTS.md that benchmarks/robustness.py writes (paper_tables.py keeps it)
+ROBUSTNESS = "## Robustness matrix: realval as every kind of input"
+
+
+def section(text: str, heading: str) -> str:
+    """The part of a Markdown text from the line `heading` to the next '## ' heading
+    (or the end), or '' where there is none."""
+    lines = text.splitlines()
+    if heading not in lines:
+        return ""
+    start = lines.index(heading)
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return "\n".join(lines[start:end]).rstrip() + "\n"
+
+
+def with_section(text: str, heading: str, body: str) -> str:
+    """The text with its section `heading` replaced by `body` (appended where absent)."""
+    new = f"{heading}\n\n{body.strip()}\n"
+    old = section(text, heading)
+    return text.replace(old, new) if old else text.rstrip() + "\n\n" + new
