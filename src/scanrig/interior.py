@@ -38,6 +38,7 @@ from .io import Scan, load_scan, triangle_areas
 MAX_WINDING_FACES = 60_000   # larger meshes are grid-clustered for the inside test...
 WINDING_SPACING = 0.007       # ...on a 7 mm grid (about 60k faces for an adult)
 LAYER_GAP = 0.008  # surface deeper than this under another layer is not the skin (_layers)
+CAP_FLATNESS = 0.1  # a boundary loop is capped when its fan's net area is this share of its area
 MAX_DISTANCE_SAMPLES = 300_000
 
 
@@ -272,7 +273,8 @@ class _PointSurface:
 
 
 def _hole_caps(vertices, faces):
-    """Triangles that close every hole: a fan from each boundary loop's centroid.
+    """Triangles that close every hole: a fan from each boundary loop's centroid, for
+    the loops whose fan is flat enough to be a hole's (CAP_FLATNESS) and not a crack's.
 
     A boundary is where the faces' directed edges do not cancel (the chain boundary),
     so non-manifold scans and clustered meshes are handled alike. Each boundary edge
@@ -300,8 +302,15 @@ def _hole_caps(vertices, faces):
     centre = np.stack([np.bincount(loop_of_vertex, vertices[loop_vertices, i], len(loops))
                        for i in range(3)], axis=1)
     centre /= np.bincount(loop_of_vertex, minlength=len(loops))[:, None]
-    cap = n + np.searchsorted(loops, label[a])
-    return centre, np.column_stack([b, a, cap]).astype(np.int64)
+    loop = np.searchsorted(loops, label[a])
+    # a hole's fan spans a disc; a crack's (its two sides run opposite ways) folds onto
+    # itself, and capped it would lay a sheet across the body: its net area is small
+    half = 0.5 * np.cross(vertices[a] - centre[loop], vertices[b] - centre[loop])
+    net = np.stack([np.bincount(loop, half[:, i], len(loops)) for i in range(3)], axis=1)
+    spread = np.bincount(loop, np.linalg.norm(half, axis=1), len(loops))
+    hole = np.linalg.norm(net, axis=1) >= CAP_FLATNESS * spread
+    keep = hole[loop]
+    return centre, np.column_stack([b[keep], a[keep], n + loop[keep]]).astype(np.int64)
 
 
 def _grid_cells(points, spacing):
