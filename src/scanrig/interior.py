@@ -144,7 +144,17 @@ def _principal_frame(points):
     return origin, axes
 
 
-class _MeshSurface:
+class _Surface:
+    """A scan's surface in its principal frame: `tree` of distance samples, `_winding`."""
+
+    def inside(self, queries):
+        """(q,) bool: generalized winding number > 1/2."""
+        if len(queries) == 0:
+            return np.zeros(0, bool)
+        return self._winding(queries) > 0.5
+
+
+class _MeshSurface(_Surface):
     """A triangle mesh in its principal frame: distance samples and winding numbers."""
 
     def __init__(self, vertices, faces):
@@ -188,11 +198,6 @@ class _MeshSurface:
         return pcu.triangle_soup_fast_winding_number(self.wn_vertices, self.wn_faces,
                                                      np.ascontiguousarray(queries, dtype=np.float64))
 
-    def inside(self, queries):
-        """(q,) bool: generalized winding number > 1/2."""
-        if len(queries) == 0:
-            return np.zeros(0, bool)
-        return self._winding(queries) > 0.5
 
 
 def _layers(winding, points, normals):
@@ -207,7 +212,7 @@ def _layers(winding, points, normals):
     return out & inward, out & ~inward
 
 
-class _PointSurface:
+class _PointSurface(_Surface):
     """An oriented point cloud in its principal frame.
 
     Inside test: the generalized winding number of the oriented points is over 1/2
@@ -265,11 +270,6 @@ class _PointSurface:
         return pcu.triangle_soup_fast_winding_number(
             np.ascontiguousarray(corners.reshape(-1, 3)), np.arange(3 * len(corners)).reshape(-1, 3),
             np.ascontiguousarray(queries, dtype=np.float64))
-
-    def inside(self, queries):
-        if len(queries) == 0:
-            return np.zeros(0, bool)
-        return self._winding(queries) > 0.5
 
 
 def _hole_caps(vertices, faces):

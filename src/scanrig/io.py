@@ -354,8 +354,9 @@ def _zip_cracks(vertices, faces, width):
     vertex_group = np.full(n, -1)
     vertex_group[boundary] = group
     corner = vertex_group[faces]
-    same = lambda a, b: (corner[:, a] == corner[:, b]) & (corner[:, a] >= 0)  # noqa: E731
-    collapsed = same(0, 1) | same(1, 2) | same(0, 2)
+    collapsed = np.zeros(len(faces), bool)
+    for a, b in ((0, 1), (1, 2), (0, 2)):
+        collapsed |= (corner[:, a] == corner[:, b]) & (corner[:, a] >= 0)
     stuck = corner[collapsed].ravel()
     merges = np.ones(groups, bool)
     merges[stuck[stuck >= 0]] = False
