@@ -152,6 +152,21 @@ def test_a_scan_that_cannot_be_rigged_fails_in_the_page(server, ball, tmp_path):
     assert server.get(f"/api/jobs/{status['id']}/files/glb").status_code == 404
 
 
+def test_a_job_rigs_in_the_skeleton_asked_for(server):
+    listed = server.get("/api/skeletons").json()["skeletons"]
+    assert listed[0] == "scanrig" and {"biped", "makehuman"} <= set(listed)
+    before = set(server.jobs.iterdir())
+    for name in ("../../../etc/passwd", "nonsense"):  # names only, never a path on the server
+        response = server.post("/api/jobs", params={"name": "scan.ply", "skeleton": name}, content=EXAMPLE.read_bytes())
+        assert response.status_code == 400 and "unknown skeleton" in response.json()["error"]
+    assert set(server.jobs.iterdir()) == before
+    job = server.post("/api/jobs", params={"name": "scan.ply", "skeleton": "biped"}, content=EXAMPLE.read_bytes())
+    status = _wait(server, job.json()["id"])
+    assert status["state"] == "done", status.get("error")
+    rig = json.loads(server.get(f"/api/jobs/{job.json()['id']}/files/json").content)
+    assert rig["skeleton"] == "biped"
+
+
 def test_delete_removes_the_job(server):
     job_id = server.post("/api/jobs", params={"name": "x.ply"}, content=EXAMPLE.read_bytes()).json()["id"]
     _wait(server, job_id)

@@ -58,11 +58,14 @@ def _each_input(inputs, one) -> int:
 
 
 RIG_FORMATS = ("glb", "json", "bvh")
+SKELETON_HELP = ("where the joints go: scanrig (the training skeleton, the default), a shipped convention "
+                 "(biped: 3ds Max Biped; makehuman) or a .json from fit-skeleton")
 
 
 def _rig_request(args):
     """(formats, RigOptions) from the options `rig` and `batch` share, or None after one
-    error line for a bad --format or --up."""
+    error line for a bad --format, --up or --skeleton."""
+    from .conventions import resolve
     from .pipeline import RigOptions, parse_up
 
     formats = [f.strip() for f in args.format.split(",") if f.strip()]
@@ -74,7 +77,12 @@ def _rig_request(args):
     except ScanError as error:
         print(f"scanrig: error: --up {args.up}: {error}", file=sys.stderr)
         return None
-    return formats, RigOptions(units=args.units, up=args.up, orient=not args.no_orient)
+    try:  # read here: batch workers get the convention itself, not a path they may not see
+        skeleton = resolve(args.skeleton)
+    except ScanError as error:
+        print(f"scanrig: error: --skeleton {args.skeleton}: {error}", file=sys.stderr)
+        return None
+    return formats, RigOptions(units=args.units, up=args.up, orient=not args.no_orient, skeleton=skeleton)
 
 
 def _rig(args) -> int:
@@ -135,30 +143,75 @@ def _serve(args) -> int:
 
 
 def _eval(args) -> int:
+    import dataclasses
     import json
 
-    from .eval import evaluate, load_cases, summarise, variants
+    from .conventions import resolve
+    from .eval import (by_subset, evaluate, is_synthetic, load_cases, own_conventions, rig_each, summarise,
+                       variants)
 
     if not Path(args.data).is_dir():
         print(f"scanrig: error: {args.data}: no such dataset folder", file=sys.stderr)
         return EXIT_USAGE
     cases = load_cases(args.data, rotate_mode=args.rotate, damage=args.damage, repeats=args.repeats,
                        seed=args.seed, limit=args.limit)
-    records = evaluate(cases, variants(args.ablations), progress=not args.quiet)
+    try:
+        if args.skeleton == "own":
+            if is_synthetic(args.data):
+                raise ScanError("--skeleton own needs a realval-style folder (subjects to leave out)")
+            pipelines = variants(False)
+            records = own_conventions(rig_each(cases, pipelines["scanrig"], progress=not args.quiet))
+        else:
+            skeleton = resolve(args.skeleton)
+            pipelines = {name: dataclasses.replace(options, skeleton=skeleton)
+                         for name, options in variants(args.ablations).items()}
+            records = evaluate(cases, pipelines, progress=not args.quiet)
+    except ScanError as error:
+        print(f"scanrig: error: --skeleton {args.skeleton}: {error}", file=sys.stderr)
+        return EXIT_USAGE
     if not records["scanrig"]:
         print(f"scanrig: error: {args.data}: no test cases found", file=sys.stderr)
         return EXIT_USAGE
     run = {"data": str(args.data), "rotate": args.rotate, "damage": args.damage,
-           "repeats": args.repeats, "seed": args.seed}
+           "repeats": args.repeats, "seed": args.seed, "skeleton": str(args.skeleton)}
     summaries = {name: summarise(r) for name, r in records.items()}
+    shown = dict(summaries)
+    if not is_synthetic(args.data):  # realval's subsets (rocketbox, makehuman) each in their own
+        shown.update({f"{name} / {subset}": summarise(part) for name, r in records.items()
+                      for subset, part in by_subset(r).items()})
     print(json.dumps({"run": run, **{name: {k: v for k, v in s.items() if not k.startswith("per_joint")}
-                                     for name, s in summaries.items()}}, indent=1))
+                                     for name, s in shown.items()}}, indent=1))
     if args.report:
         from .report import write_report
         again = load_cases(args.data, rotate_mode=args.rotate, damage=args.damage, repeats=args.repeats,
                            seed=args.seed, limit=args.limit)
         write_report(args.report, records, summaries, run, cases=again)
         print(f"report -> {args.report}")
+    return EXIT_OK
+
+
+def _fit_skeleton(args) -> int:
+    from .conventions import fit
+    from .eval import fitting_examples, load_cases, rig_each, variants
+
+    if not Path(args.data).is_dir():
+        print(f"scanrig: error: {args.data}: no such folder", file=sys.stderr)
+        return EXIT_USAGE
+    cases = load_cases(args.data, rotate_mode=args.rotate, damage=args.damage, repeats=args.repeats,
+                       seed=args.seed, subjects=args.subjects)
+    rigged = list(rig_each(cases, variants(False)["scanrig"], progress=not args.quiet))
+    for case, found in rigged:
+        if isinstance(found, str):
+            print(f"scanrig: warning: {case.name}: left out ({found})", file=sys.stderr)
+    try:
+        convention = fit(fitting_examples(rigged), args.name or Path(args.out).stem)
+    except ScanError as error:
+        print(f"scanrig: error: {args.data}: {error} (subjects {args.subjects!r} with rest_joints.json)",
+              file=sys.stderr)
+        return EXIT_USAGE
+    convention.save(args.out)
+    print(f"{args.out}: skeleton {convention.name!r} fitted on {convention.examples} rigged scans "
+          f"of {len({case.name.split('/')[0] for case, _ in rigged})} subjects")
     return EXIT_OK
 
 
@@ -274,6 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="skip orientation: take the input's +Y as up and +Z as the front")
     rig.add_argument("--format", default="glb,json", help=f"outputs, comma-separated: {', '.join(RIG_FORMATS)}")
     rig.add_argument("--preview", action="store_true", help="also write <stem>.rig.png (front and side)")
+    rig.add_argument("--skeleton", default="scanrig", help=SKELETON_HELP)
     rig.set_defaults(run=_rig)
 
     batch = sub.add_parser("batch", help="rig many scans on a Dask cluster, resumably")
@@ -286,6 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     batch.add_argument("--no-orient", action="store_true", help="as for rig")
     batch.add_argument("--format", default="glb,json", help=f"outputs, comma-separated: {', '.join(RIG_FORMATS)}")
     batch.add_argument("--preview", action="store_true", help="also write <name>.rig.png")
+    batch.add_argument("--skeleton", default="scanrig", help=SKELETON_HELP)
     batch.add_argument("--quiet", action="store_true", help="no progress bar")
     batch.set_defaults(run=_batch)
 
@@ -315,8 +370,24 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--report", help="write a Markdown report here (figures beside it)")
     ev.add_argument("--ablations", action="store_true",
                     help="also the paper's ablations and the template baseline, on the same clouds")
+    ev.add_argument("--skeleton", default="scanrig",
+                    help=SKELETON_HELP + "; or own: each realval subset (rocketbox_, makehuman_) in its convention "
+                    "fitted on its other subjects, leave one subject out")
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(run=_eval)
+
+    fitting = sub.add_parser("fit-skeleton", help="fit a skeleton convention from rigged meshes")
+    fitting.add_argument("--data", required=True,
+                         help="a realval-style folder: one folder per subject, rest.ply and rest_joints.json")
+    fitting.add_argument("--out", required=True, help="the convention's .json (give it to --skeleton)")
+    fitting.add_argument("--name", help="the convention's name (default: the file's stem)")
+    fitting.add_argument("--subjects", default="*", help="a glob of the subjects' folder names")
+    fitting.add_argument("--repeats", type=int, default=10, help="differently turned and damaged copies of each")
+    fitting.add_argument("--rotate", default="so3", choices=["none", "yaw", "so3"])
+    fitting.add_argument("--damage", default="scan", choices=["none", "scan"])
+    fitting.add_argument("--seed", type=int, default=0)
+    fitting.add_argument("--quiet", action="store_true")
+    fitting.set_defaults(run=_fit_skeleton)
 
     interior = sub.add_parser("interior", help="write the interior point cloud of scans")
     interior.add_argument("inputs", nargs="+", metavar="INPUT", help="mesh or point cloud files")

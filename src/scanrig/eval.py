@@ -43,19 +43,23 @@ def is_synthetic(folder) -> bool:
 
 
 def load_cases(folder, *, rotate_mode: str = "so3", damage: str = "scan", repeats: int = 1,
-               seed: int = 0, limit: int | None = None):
+               seed: int = 0, limit: int | None = None, subjects: str = "*"):
     """Yield the cases of a dataset folder, each scan `repeats` times, differently turned.
 
     Synthetic samples are already damaged and placed (units mixed); `so3` turns each
     copy by a further uniform rotation (so the result is uniform), `yaw` about its true
     up, `none` keeps the placement. Realval meshes get the data engine's scan damage
-    (`damage="scan"`), a rotation, a random translation and random units.
+    (`damage="scan"`), a rotation, a random translation and random units; `subjects`
+    (a glob of their folders' names) picks some of them, each seeded as in the whole set.
     """
     if rotate_mode not in ROTATIONS or damage not in DAMAGES:
         raise ValueError(f"rotate must be one of {ROTATIONS}, damage one of {DAMAGES}")
-    load = _synthetic_cases if is_synthetic(folder) else _realval_cases
+    if is_synthetic(folder):
+        found = _synthetic_cases(Path(folder), rotate_mode, damage, repeats, seed)
+    else:
+        found = _realval_cases(Path(folder), rotate_mode, damage, repeats, seed, subjects)
     count = 0
-    for case in load(Path(folder), rotate_mode, damage, repeats, seed):
+    for case in found:
         if limit is not None and count >= limit:
             return
         count += 1
@@ -92,11 +96,13 @@ def _angle_of(rotation) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1, 1))))
 
 
-def _realval_cases(folder, mode, damage, repeats, seed):
+def _realval_cases(folder, mode, damage, repeats, seed, pattern="*"):
     import trimesh
 
     subjects = sorted(p for p in folder.iterdir() if p.is_dir())
     for k, subject in enumerate(subjects):
+        if not subject.match(pattern):
+            continue
         for mesh_path in sorted(subject.glob("*.ply")):
             truth = subject / f"{mesh_path.stem}_joints.json"
             if not truth.exists():
@@ -197,6 +203,90 @@ def evaluate(cases, pipelines=None, *, progress: bool = False, total: int | None
                 record = {"name": case.name, "error": str(error)}
             record["wall_s"] = shared["load"] + shared["interior"] + time.perf_counter() - begin
             records[name].append(record)
+    return records
+
+
+def rig_each(cases, options, *, progress: bool = False, total: int | None = None):
+    """Yield (case, rig or the ScanError's message) for each case, rigged as `rig()` does;
+    the case and the rig come without their meshes (many fit in memory)."""
+    from tqdm import tqdm
+
+    from .interior import interior_cloud
+    from .io import load_scan
+    from .pipeline import check_cloud, rig_cloud
+
+    light = {"scan": None, "centers": None, "radii": None, "labels": None, "probabilities": None,
+             "weights": None, "original_weights": None}
+    for case in tqdm(cases, total=total, disable=not progress, desc="rig"):
+        start = time.perf_counter()
+        try:
+            scan = load_scan((case.vertices, case.faces), units=case.units)
+            loaded = time.perf_counter()
+            cloud = interior_cloud(scan)
+            check_cloud(cloud)
+            timings = {"load": loaded - start, "interior": time.perf_counter() - loaded}
+            found = dataclasses.replace(rig_cloud(scan, cloud, options, timings), **light)
+        except ScanError as error:
+            found = str(error)
+        yield dataclasses.replace(case, vertices=None, faces=None), found
+
+
+def subject_of(case: Case) -> str:
+    return case.name.split("/")[0]
+
+
+def subset_of(case: Case) -> str:
+    """A realval subject's source (its name up to the first `_`: rocketbox, makehuman)."""
+    return subject_of(case).split("_")[0]
+
+
+def by_subset(records) -> dict:
+    """Records by their realval subset (subset_of), in name order."""
+    subsets = {}
+    for record in records:
+        subsets.setdefault(record["name"].split("/")[0].split("_")[0], []).append(record)
+    return dict(sorted(subsets.items()))
+
+
+def fitting_examples(rigged) -> list:
+    """(predicted, true) canonical joints of the rigged cases, for conventions.fit."""
+    return [(rig.frame.to_canonical(rig.joints), rig.frame.to_canonical(case.joints))
+            for case, rig in rigged if not isinstance(rig, str)]
+
+
+def in_convention(case: Case, rig, convention) -> dict:
+    """The score of a rig once its joints are moved into a convention."""
+    joints = rig.frame.to_input(convention.apply(rig.frame.to_canonical(rig.joints)))
+    return score(case, dataclasses.replace(rig, joints=joints, skeleton=convention.name))
+
+
+def own_conventions(rigged, *, few: int = 5, seed: int = 0) -> dict:
+    """Records of realval cases rigged with the default skeleton, scored as they are and
+    in their subset's own convention fitted leave-one-subject-out: on every other subject
+    of the subset, and on `few` of them (seeded)."""
+    from .conventions import fit
+
+    rigged = list(rigged)
+    names = ("scanrig", "own convention (leave one subject out)", f"own convention ({few} subjects)")
+    records = {name: [] for name in names}
+    subjects = sorted({subject_of(case) for case, _ in rigged})
+    for k, subject in enumerate(subjects):
+        held = [(c, r) for c, r in rigged if subject_of(c) == subject]
+        others = [(c, r) for c, r in rigged if subject_of(c) != subject and subset_of(c) == subset_of(held[0][0])]
+        if not others:
+            raise ScanError(f"{subject}: no other subject of {subset_of(held[0][0])!r} to fit its convention on")
+        pool = sorted({subject_of(c) for c, _ in others})
+        chosen = set(np.random.default_rng([seed, k]).choice(pool, min(few, len(pool)), replace=False))
+        conventions = (None, fit(fitting_examples(others), subset_of(held[0][0])),
+                       fit(fitting_examples([(c, r) for c, r in others if subject_of(c) in chosen]),
+                           subset_of(held[0][0])))
+        for case, rig in held:
+            for name, convention in zip(names, conventions):
+                if isinstance(rig, str):
+                    records[name].append({"name": case.name, "error": rig})
+                else:
+                    record = score(case, rig) if convention is None else in_convention(case, rig, convention)
+                    records[name].append({**record, "wall_s": sum(rig.timings.values())})
     return records
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .conventions import DEFAULT, Convention, resolve
 from .geometry import unit, volume_centroid
 from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
@@ -80,6 +81,7 @@ class RigOptions:
     skeleton_frame: bool = True          # last, up and facing from the refined joints (needs refine_joints)
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
+    skeleton: str | Convention = DEFAULT  # where the joints go: a convention's name, its .json or itself
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
 
 
@@ -102,6 +104,7 @@ class Rig:
     labels: np.ndarray | None = None    # (n,) their body parts (the skin follows them)
     probabilities: np.ndarray | None = None  # (n, 21) the segmentation's for them (None: the template's)
     up_from: str = "networks"           # or "given", "floor", "pole", "input axes" (no orientation)
+    skeleton: str = DEFAULT             # the convention the joints follow
     names: tuple = JOINT_NAMES
     parents: tuple = PARENTS
 
@@ -141,6 +144,7 @@ class Rig:
             "parents": {n: (None if p < 0 else self.names[p]) for n, p in zip(self.names, self.parents)},
             "confidence": {n: round(float(c), 3) for n, c in zip(self.names, self.confidence)},
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+            **({"skeleton": self.skeleton} if self.skeleton != DEFAULT else {}),
         }
 
     def save(self, path) -> Path:
@@ -208,7 +212,8 @@ def rig(source, options: RigOptions | None = None, *, progress=None, **overrides
     be rigged.
     """
     options = dataclasses.replace(options or RigOptions(), **overrides)
-    parse_up(options.up)  # a bad option fails before any work
+    parse_up(options.up)  # bad options fail before any work
+    options = dataclasses.replace(options, skeleton=resolve(options.skeleton))
     clock = _Clock(progress=progress)
     scan = load_scan(source, units=options.units)
     clock.lap("load")
@@ -289,6 +294,8 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
         labels, probabilities = parts.labels, parts.probabilities
         if float(np.mean(confidence)) < MIN_CONFIDENCE:
             raise ScanError(f"does not look like a human body (joint confidence {np.mean(confidence):.2f})")
+    convention = resolve(options.skeleton)
+    joints = convention.apply(joints)
     # so far the frame took metres in the scan's axes; the rig's frame takes input units
     input_frame = CanonicalFrame(frame.rotation, frame.origin, scan.scale)
     centers = frame.to_canonical(cloud.centers)
@@ -301,7 +308,7 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
                facing=frame.rotation[2], units=scan.units, scan=scan, frame=input_frame,
                timings=clock.timings, weights=weights, original_weights=original_weights,
                source=scan.source, centers=centers, radii=cloud.radii, labels=labels,
-               probabilities=probabilities, up_from=up_from)
+               probabilities=probabilities, up_from=up_from, skeleton=convention.name)
 
 
 def skin_scan(scan: Scan, frame: CanonicalFrame, centers, radii, labels, joints, probabilities=None):

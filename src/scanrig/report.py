@@ -146,8 +146,10 @@ def write_report(path, records: dict, summaries: dict, run: dict, title: str = "
         f.write("\n".join(text))
 
 
-# the section of docs/RESULTS.md that benchmarks/robustness.py writes (paper_tables.py keeps it)
+# the sections of docs/RESULTS.md that benchmarks/robustness.py and benchmarks/skeletons.py
+# write (paper_tables.py keeps them)
 ROBUSTNESS = "## Robustness matrix: realval as every kind of input"
+CONVENTIONS = "## Skeleton conventions: realval in its own skeletons, leave one subject out"
 
 
 def section(text: str, heading: str) -> str:

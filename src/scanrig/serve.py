@@ -33,6 +33,7 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 from .cluster import limit_threads
+from .conventions import DEFAULT, shipped
 from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError, atomic_write
 
 WEB = Path(__file__).parent / "web"
@@ -141,8 +142,9 @@ def _rig_job(job_dir: str) -> None:
     job = Path(job_dir)
     _set_status(job, state="running", stage="load", progress=0.02, started=time.time())
     try:
-        result = rig(job / f"scan{_status(job)['suffix']}", progress=lambda stage: _set_status(job, stage=stage,
-                                                                progress=STAGE_PROGRESS.get(stage, 0.9)))
+        status = _status(job)
+        result = rig(job / f"scan{status['suffix']}", skeleton=status.get("skeleton", DEFAULT),
+                     progress=lambda stage: _set_status(job, stage=stage, progress=STAGE_PROGRESS.get(stage, 0.9)))
         _set_status(job, stage="export", progress=0.95)
         _save_outputs(job, result)
         _set_status(job, **_rig_summary(result), state="done", stage="done", progress=1.0,
@@ -332,11 +334,17 @@ def create_app(jobs_dir, *, max_upload: int = DEFAULT_LIMIT, workers: int = 1):
     async def list_motions():
         return {"motions": motions()}
 
+    @app.get("/api/skeletons")
+    async def list_skeletons():
+        return {"skeletons": shipped()}
+
     @app.post("/api/jobs", status_code=201)
-    async def upload(request: Request, name: str = ""):
+    async def upload(request: Request, name: str = "", skeleton: str = DEFAULT):
         suffix = Path(name).suffix.lower()
         if suffix not in SCAN_SUFFIXES:
             raise UploadError(415, f"unsupported file type {suffix or '(none)'}; use one of {' '.join(SCAN_SUFFIXES)}")
+        if skeleton not in shipped():  # names only: a path would read the server's files
+            raise UploadError(400, f"unknown skeleton {skeleton!r}; use one of {', '.join(shipped())}")
         declared = request.headers.get("content-length")
         if declared and declared.isdigit() and int(declared) > max_upload:
             raise UploadError(413, f"the file is over the {_size(max_upload)} upload limit")
@@ -361,7 +369,7 @@ def create_app(jobs_dir, *, max_upload: int = DEFAULT_LIMIT, workers: int = 1):
             raise
         part.rename(job / f"scan{suffix}")
         _set_status(job, state="queued", stage="queued", progress=0.0, name=display_name(name),
-                    suffix=suffix, size=size, created=time.time(), version=0)
+                    suffix=suffix, size=size, created=time.time(), version=0, skeleton=skeleton)
         jobs.submit(job_id)
         return jobs.status(job_id)
 

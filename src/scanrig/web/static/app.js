@@ -68,7 +68,7 @@ function upload(file) {
   say(`Uploading ${file.name}…`);
   document.body.dataset.state = 'uploading';
   const xhr = new XMLHttpRequest();  // not fetch: XHR reports upload progress
-  xhr.open('POST', `/api/jobs?name=${encodeURIComponent(file.name)}`);
+  xhr.open('POST', `/api/jobs?name=${encodeURIComponent(file.name)}&skeleton=${encodeURIComponent($('skeleton').value || 'scanrig')}`);
   xhr.setRequestHeader('Content-Type', 'application/octet-stream');
   xhr.upload.onprogress = (e) => {
     if (e.lengthComputable) progress(0.1 * e.loaded / e.total, `uploading ${Math.round(100 * e.loaded / e.total)} %`);
@@ -241,6 +241,12 @@ async function listMotions() {
   for (const motion of motions) $('motion').add(new Option(motion.replaceAll('_', ' '), motion));
 }
 listMotions();
+
+async function listSkeletons() {
+  const { skeletons } = await (await fetch('/api/skeletons')).json();
+  for (const name of skeletons) $('skeleton').add(new Option(name, name));
+}
+listSkeletons();
 
 $('play').addEventListener('click', async () => {
   say('Retargeting the motion…');

@@ -1,0 +1,146 @@
+"""Skeleton conventions: the map follows the bones, scales with the body, is fitted
+exactly and symmetrically, round-trips through its file, and reaches rig.json and the
+CLI; bad names and files fail in one line."""
+import json
+
+import numpy as np
+import pytest
+
+import scanrig
+from scanrig.cli import main
+from scanrig.conventions import DEFAULT, Convention, fit, resolve, shipped
+from scanrig.io import ScanError
+from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, MIRROR
+
+# a hand-made A-pose (canonical: x left, y up, z front; metres, hips at the origin)
+_A_POSE = {"hips": (0, 0, 0), "spine": (0, 0.12, -0.01), "chest": (0, 0.3, 0), "neck": (0, 0.5, 0),
+           "head": (0, 0.62, 0.02)}
+for _s, _x in (("l", 1.0), ("r", -1.0)):
+    _A_POSE.update({f"{_s}_clavicle": (0.03 * _x, 0.46, 0.02), f"{_s}_shoulder": (0.18 * _x, 0.45, 0),
+                    f"{_s}_elbow": (0.33 * _x, 0.22, -0.02), f"{_s}_hand": (0.45 * _x, 0.0, 0.02),
+                    f"{_s}_hip": (0.09 * _x, -0.05, 0), f"{_s}_knee": (0.1 * _x, -0.5, 0.01),
+                    f"{_s}_ankle": (0.1 * _x, -0.92, -0.03), f"{_s}_toe": (0.11 * _x, -0.98, 0.12)})
+SKELETON = np.array([_A_POSE[n] for n in JOINT_NAMES], float)
+MIRRORED = np.array([-1.0, 1.0, 1.0])
+
+
+def _rotation(axis, degrees):
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_rotvec(np.radians(degrees) * np.asarray(axis, float)).as_matrix()
+
+
+def _posed(joints, seed):
+    """The skeleton with its forearms bent, scaled and turned about its up axis."""
+    rng = np.random.default_rng(seed)
+    joints = joints.copy()
+    for side in "lr":
+        elbow, hand = JOINT_INDEX[f"{side}_elbow"], JOINT_INDEX[f"{side}_hand"]
+        bend = _rotation((0, 0, 1), rng.uniform(-60, 60))
+        joints[hand] = joints[elbow] + (joints[hand] - joints[elbow]) @ bend.T
+    return rng.uniform(0.6, 1.4) * joints
+
+
+def _a_convention(seed=0):
+    """A symmetric convention: one asymmetric example's fit (mean with its mirror)."""
+    moved = SKELETON + np.random.default_rng(seed).normal(0, 0.03, SKELETON.shape)
+    return fit([(SKELETON, moved)], "house")
+
+
+def test_the_default_convention_moves_nothing():
+    convention = resolve(DEFAULT)
+    assert convention.is_default and convention.name == "scanrig"
+    assert np.array_equal(convention.apply(SKELETON), SKELETON)
+    assert DEFAULT in shipped() and resolve(None).is_default
+
+
+def test_a_fitted_convention_is_recovered_on_posed_and_scaled_bodies():
+    convention = _a_convention()
+    examples = [(p, convention.apply(p)) for p in (_posed(SKELETON, seed) for seed in range(6))]
+    again = fit(examples, "again")
+    assert again.examples == 6
+    np.testing.assert_allclose(again.offsets, convention.offsets, atol=1e-9)
+
+
+def test_a_fitted_convention_is_left_right_symmetric():
+    convention = _a_convention(seed=3)
+    posed = _posed(SKELETON, 5)
+    def mirror(joints):  # the mirror image, its left joints named left again
+        return joints[list(MIRROR)] * MIRRORED
+
+    np.testing.assert_allclose(mirror(convention.apply(mirror(posed))), convention.apply(posed), atol=1e-12)
+
+
+def test_the_moves_follow_the_bone_and_the_body_size():
+    convention = _a_convention(seed=1)
+    moves = convention.apply(SKELETON) - SKELETON
+    np.testing.assert_allclose(convention.apply(2.0 * SKELETON) - 2.0 * SKELETON, 2.0 * moves, atol=1e-12)
+    # the left forearm bent 70 degrees about the front axis: the hand's move turns with it
+    bent = SKELETON.copy()
+    elbow, hand = JOINT_INDEX["l_elbow"], JOINT_INDEX["l_hand"]
+    turn = _rotation((0, 0, 1), 70)
+    bent[hand] = bent[elbow] + (bent[hand] - bent[elbow]) @ turn.T
+    np.testing.assert_allclose(convention.apply(bent)[hand] - bent[hand], moves[hand] @ turn.T, atol=1e-12)
+
+
+def test_a_convention_round_trips_through_its_file(tmp_path):
+    convention = _a_convention()
+    path = convention.save(tmp_path / "house.json")
+    data = json.loads(path.read_text())
+    assert data["format"] == "scanrig.skeleton/1" and data["name"] == "house"
+    loaded = resolve(str(path))
+    assert loaded.name == "house" and loaded.examples == 1
+    np.testing.assert_allclose(loaded.offsets, convention.offsets, atol=1e-5)  # written to 5 decimals
+
+
+@pytest.mark.parametrize("content, words", [
+    ("{", "cannot read"),
+    ('{"name": "x"}', "not a skeleton convention"),
+    ('{"format": "scanrig.skeleton/1", "offsets": {"hips": [0, 0, 0]}}', "each of the 21 joints"),
+    ('{"format": "scanrig.skeleton/1", "offsets": {%s}}' % ", ".join(f'"{n}": [0, 0]' for n in JOINT_NAMES),
+     "3 finite numbers"),
+])
+def test_a_bad_convention_file_is_refused(tmp_path, content, words):
+    path = tmp_path / "bad.json"
+    path.write_text(content)
+    with pytest.raises(ScanError, match=words):
+        resolve(str(path))
+
+
+def test_an_unknown_skeleton_names_the_ones_there_are():
+    with pytest.raises(ScanError, match="unknown skeleton 'mixamoo'; use one of scanrig"):
+        resolve("mixamoo")
+
+
+def test_the_shipped_conventions_are_fitted_and_load():
+    assert {"biped", "makehuman"} <= set(shipped())
+    for name in ("biped", "makehuman"):
+        convention = resolve(name)
+        assert convention.name == name and convention.examples >= 50 and not convention.is_default
+        # a convention is a correction, not a new skeleton: no joint moves a fifth of the body
+        assert np.abs(convention.offsets).max() < 0.2
+
+
+def test_rig_writes_its_convention(body):
+    convention = _a_convention()
+    plain = scanrig.rig(body, skin=False)
+    moved = scanrig.rig(body, skin=False, skeleton=convention)
+    assert "skeleton" not in plain.to_json()
+    assert moved.to_json()["skeleton"] == "house"
+    canonical = plain.frame.to_canonical(plain.joints)
+    np.testing.assert_allclose(moved.frame.to_canonical(moved.joints), convention.apply(canonical), atol=1e-9)
+
+
+def test_the_cli_refuses_an_unknown_skeleton_in_one_line(tmp_path, body, capsys):
+    scan = tmp_path / "person.ply"
+    body.export(scan)
+    assert main(["rig", str(scan), "--skeleton", "nonsense", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("scanrig: error: --skeleton nonsense: unknown skeleton")
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
+def test_the_cli_rigs_in_a_shipped_convention(tmp_path, body):
+    scan = tmp_path / "person.ply"
+    body.export(scan)
+    assert main(["rig", str(scan), "--skeleton", "biped", "--format", "json", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "person.rig.json").read_text())["skeleton"] == "biped"
