@@ -13,6 +13,7 @@ subset: PCK@5cm, precision@5cm, CD-J2J, left/right swaps, refusals, and the join
 PCK@5cm; --report puts the table in that Markdown file's conventions section.
 """
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -57,7 +58,9 @@ def main():
     print(text)
     if args.report:
         report = Path(args.report)
-        body = (f"`python benchmarks/skeletons.py --repeats {args.repeats} --seed {args.seed}`: realval, each "
+        threads = os.environ.get("OMP_NUM_THREADS", "")  # the BLAS's threads change some frame decisions
+        body = (f"`{'OMP_NUM_THREADS=' + threads + ' ' if threads else ''}python benchmarks/skeletons.py "
+                f"--repeats {args.repeats} --seed {args.seed}`: realval, each "
                 f"mesh {args.repeats} times under a seeded SO(3) turn with scan damage, rigged once; each "
                 "subject scored in its subset's convention fitted on the subset's other subjects (leave one "
                 "subject out) and on 5 of them; `scanrig eval --skeleton own` prints the same.\n\n" + text)
