@@ -91,7 +91,8 @@ def summarise(records, kinds):
         rigged = [r for r in mine if "refused" not in r]
         refused = [r["refused"] for r in mine if "refused" in r]
         mean = (lambda key: np.mean([r[key] for r in rigged]) if rigged else float("nan"))
-        reason = f" ({collections.Counter(refused).most_common(1)[0][0][:40]})" if refused else ""
+        # the commonest reason, without its figures in brackets
+        reason = f" ({collections.Counter(r.split(' (')[0] for r in refused).most_common(1)[0][0]})" if refused else ""
         lines.append(f"| {kind} | {len(mine)} | {mean('pck'):.3f} | {mean('precision'):.3f} | {mean('cd_j2j'):.2f} "
                      f"| {sum(r['lr_swap'] for r in rigged)} / {len(rigged)} | {len(refused)} / {len(mine)}{reason} "
                      f"| {mean('confidence'):.2f} | {min(r['coverage'] or 0 for r in mine):.3f} "
