@@ -144,3 +144,39 @@ def test_the_cli_rigs_in_a_shipped_convention(tmp_path, body):
     body.export(scan)
     assert main(["rig", str(scan), "--skeleton", "biped", "--format", "json", "--out", str(tmp_path)]) == 0
     assert json.loads((tmp_path / "person.rig.json").read_text())["skeleton"] == "biped"
+
+
+def test_fit_skeleton_learns_a_convention_from_rigged_meshes(tmp_path, body, capsys):
+    """Two subjects (the body and a smaller copy) whose rigs put the chest 3 cm up and
+    the hands 2 cm forward of scanrig's: the fitted convention moves rigs there."""
+    found = scanrig.rig(body, skin=False)
+    canonical = found.frame.to_canonical(found.joints)
+    moved = canonical.copy()
+    moved[JOINT_INDEX["chest"], 1] += 0.03
+    moved[[JOINT_INDEX["l_hand"], JOINT_INDEX["r_hand"]], 2] += 0.02
+    truth = found.frame.to_input(moved)
+    for name, scale in (("house_a", 1.0), ("house_b", 0.9)):
+        folder = tmp_path / "data" / name
+        folder.mkdir(parents=True)
+        scaled = body.copy()
+        scaled.apply_scale(scale)
+        scaled.export(folder / "rest.ply")
+        joints = {n: list(scale * p) for n, p in zip(JOINT_NAMES, truth)}
+        (folder / "rest_joints.json").write_text(json.dumps({"joints21": joints}))
+    out = tmp_path / "house.json"
+    assert main(["fit-skeleton", "--data", str(tmp_path / "data"), "--out", str(out), "--repeats", "1",
+                 "--rotate", "none", "--damage", "none", "--quiet"]) == 0
+    assert "fitted on 2 rigged scans of 2 subjects" in capsys.readouterr().out
+    again = scanrig.rig(body, skin=False, skeleton=str(out))
+    assert again.to_json()["skeleton"] == "house"
+    error = np.linalg.norm(again.frame.to_canonical(again.joints) - moved, axis=1)
+    assert error.max() < 0.01  # the two subjects' rigs differ a little; the median sits between
+
+
+def test_fit_skeleton_without_rigged_meshes_fails_in_one_line(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["fit-skeleton", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "x.json"),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no rigged examples" in err[0]
+    assert not (tmp_path / "x.json").exists()
