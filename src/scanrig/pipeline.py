@@ -224,17 +224,19 @@ def rig(source, options: RigOptions | None = None, *, progress=None, **overrides
 
 
 def check_cloud(cloud) -> None:
-    """Raise ScanError for an interior cloud that no body gives: too small, seen from
-    one side only, or a solid blob."""
+    """Raise ScanError for an interior cloud that no body gives: too small, a solid blob,
+    or seen from one side only. The blob goes first: coverage's rays reach only a body's
+    width, so a closed blob wider than that would read as a partial scan (a single view
+    of realval fills at most 30 % of its hull)."""
     if len(cloud) < 50:
         raise ScanError(f"only {len(cloud)} interior points: the scan has no usable volume")
-    if cloud.coverage < MIN_COVERAGE:
-        raise ScanError(f"the scan covers too little of the body (its surface closes {cloud.coverage:.0%} of the "
-                        "directions around the inside): a single view or a partial scan; scan it from all sides")
     solid = solidity(cloud)
     if solid > MAX_SOLIDITY:
         raise ScanError(f"does not look like a human body (a solid blob: it fills {solid:.0%} of its hull "
                         "with no room for limbs)")
+    if cloud.coverage < MIN_COVERAGE:
+        raise ScanError(f"the scan covers too little of the body (its surface closes {cloud.coverage:.0%} of the "
+                        "directions around the inside): a single view or a partial scan; scan it from all sides")
 
 
 def solidity(cloud) -> float:
