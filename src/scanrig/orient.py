@@ -96,6 +96,14 @@ class CanonicalFrame:
         left = np.cross(up, facing)
         return cls(np.stack([left, up, facing]), np.asarray(origin, float), float(scale))
 
+    def snapped(self, step: float, keep_up: bool = False) -> "CanonicalFrame":
+        """The frame with its facing, origin and (unless keep_up: an up the user gave)
+        up rounded to multiples of `step`."""
+        def grid(vector):
+            return np.round(np.asarray(vector, float) / step) * step
+        up = self.rotation[1] if keep_up else grid(self.rotation[1])
+        return CanonicalFrame.from_orientation(up, grid(self.rotation[2]), grid(self.origin), self.scale)
+
     def to_canonical(self, points) -> np.ndarray:
         """(n, 3) input-frame points (input units) -> canonical metres."""
         return (np.asarray(points, float) * self.scale - self.origin) @ self.rotation.T

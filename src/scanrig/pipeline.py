@@ -61,6 +61,10 @@ LOW_CONFIDENCE = 0.3
 # 0.27 for the real ones (limbs leave the hull mostly empty), 0.74 for a ball; a
 # cylinder (0.40) or a capsule (0.49) passes this test, a limitation
 MAX_SOLIDITY = 0.55
+# every frame is rounded to this (its up and facing, unitless; its origin, metres) before
+# segmenting: the segmenter's point sampling magnifies a frame's last bits, which the
+# BLAS's thread count changes (one thread or two swapped a realval scan's facing)
+FRAME_STEP = 1e-4
 # InteriorCloud.coverage: at least 0.98 for every closed mesh and point cloud and for a
 # virtual scanner of 4 or 8 views, about 0.78 for a single view (the robustness matrix)
 MIN_COVERAGE = 0.9
@@ -342,6 +346,7 @@ def load_models() -> None:
 def _segment_and_extract(cloud, frame, options, clock):
     """Segment in the frame, extract the joints, and once more facing the joints' own
     front when that differs."""
+    frame = frame.snapped(FRAME_STEP, keep_up=parse_up(options.up) is not None)
     canonical = frame.to_canonical(cloud.centers)
     parts = segment(canonical, cloud.radii)
     clock.lap("segment")
