@@ -87,11 +87,20 @@ def test_upload_view_correct_animate_download(server_url, browser, validator, tm
     from PIL import Image
     from selenium.webdriver.common.action_chains import ActionChains
 
+    from selenium.webdriver.support.ui import Select
+
     browser.get(server_url)
+    skeleton = Select(browser.find_element("id", "skeleton"))
+    _wait(lambda: len(skeleton.options) >= 3, timeout=30)
+    assert [o.text for o in skeleton.options][:1] == ["scanrig"]
+    skeleton.select_by_value("biped")
     browser.find_element("id", "file").send_keys(str(EXAMPLE))
     _wait(lambda: _state(browser) in ("done", "failed"))
     message = browser.find_element("id", "message").text
     assert _state(browser) == "done", message
+    rig = browser.execute_script(
+        "const r = await fetch(document.querySelector('#dl-json').href); return await r.json();")
+    assert rig["skeleton"] == "biped"
     joints = browser.find_elements("css selector", "#joints li")
     assert len(joints) == 21 and joints[0].get_attribute("data-joint") == "hips"
     time.sleep(0.5)  # a few frames
