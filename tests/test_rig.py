@@ -157,3 +157,20 @@ def test_accuracy_floor_on_fixed_synthetic_scans(fixed_scans):
         assert not result["lr_swap"]
         pcks.append(result["pck"])
     assert np.mean(pcks) >= 0.7, pcks
+
+
+def test_the_last_bits_of_the_orientation_do_not_change_the_rig(body, monkeypatch):
+    """The orientation's up and facing moved by 1e-7 (what a BLAS with other threads
+    changes, magnified by the segmenter's point sampling): the same joints to 1e-9."""
+    from scanrig import pipeline
+    from scanrig.orient import Orientation
+
+    plain = scanrig.rig(body, skin=False)
+    estimate = pipeline.estimate_orientation
+
+    def nudged(cloud, up=None):
+        found = estimate(cloud, up=up)
+        return Orientation(found.up + 1e-7, found.facing - 1e-7, found.confidence)
+    monkeypatch.setattr(pipeline, "estimate_orientation", nudged)
+    again = scanrig.rig(body, skin=False)
+    np.testing.assert_allclose(again.joints, plain.joints, rtol=0, atol=1e-9)
