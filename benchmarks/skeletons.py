@@ -2,7 +2,7 @@
 leave one subject out.
 
     python benchmarks/skeletons.py [--data ../shared/data/realval] [--repeats 10] [--seed 0]
-                                   [--report docs/RESULTS.md]
+                                   [--report docs/RESULTS.md] [--rigs data/skeletons.pkl]
 
 Each realval mesh, `repeats` times under a seeded SO(3) turn with scan damage (as
 `scanrig eval`), is rigged once with the default skeleton. For each subject, its
@@ -10,10 +10,13 @@ subset's convention (Rocketbox: 3ds Max Biped; MakeHuman) is fitted on the subse
 other subjects, and on 5 of them, and its scans are scored in it
 (`eval.own_conventions`, the same as `scanrig eval --skeleton own`). Prints per
 subset: PCK@5cm, precision@5cm, CD-J2J, left/right swaps, refusals, and the joints'
-PCK@5cm; --report puts the table in that Markdown file's conventions section.
+PCK@5cm; --report puts the table in that Markdown file's conventions section. --rigs
+keeps the rigs (without their meshes) in a file and reuses them when it exists: empty
+it after any change to the pipeline.
 """
 import argparse
 import os
+import pickle
 import sys
 from pathlib import Path
 
@@ -51,9 +54,18 @@ def main():
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--report", help="a Markdown file (docs/RESULTS.md) whose conventions section to write")
+    parser.add_argument("--rigs", help="a file that keeps the rigs for another run (the same data, repeats, seed)")
     args = parser.parse_args()
-    cases = load_cases(args.data, rotate_mode="so3", damage="scan", repeats=args.repeats, seed=args.seed)
-    records = own_conventions(rig_each(cases, variants(False)["scanrig"], progress=True), seed=args.seed)
+    rigs = Path(args.rigs) if args.rigs else None
+    if rigs and rigs.exists():
+        rigged = pickle.loads(rigs.read_bytes())
+    else:
+        cases = load_cases(args.data, rotate_mode="so3", damage="scan", repeats=args.repeats, seed=args.seed)
+        rigged = list(rig_each(cases, variants(False)["scanrig"], progress=True))
+        if rigs:
+            rigs.parent.mkdir(parents=True, exist_ok=True)
+            rigs.write_bytes(pickle.dumps(rigged))
+    records = own_conventions(rigged, seed=args.seed)
     text = table(records)
     print(text)
     if args.report:
