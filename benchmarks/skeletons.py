@@ -15,7 +15,6 @@ keeps the rigs (without their meshes) in a file and reuses them when it exists: 
 it after any change to the pipeline.
 """
 import argparse
-import os
 import pickle
 import sys
 from pathlib import Path
@@ -70,9 +69,7 @@ def main():
     print(text)
     if args.report:
         report = Path(args.report)
-        threads = os.environ.get("OMP_NUM_THREADS", "")  # the BLAS's threads change some frame decisions
-        body = (f"`{'OMP_NUM_THREADS=' + threads + ' ' if threads else ''}python benchmarks/skeletons.py "
-                f"--repeats {args.repeats} --seed {args.seed}`: realval, each "
+        body = (f"`python benchmarks/skeletons.py --repeats {args.repeats} --seed {args.seed}`: realval, each "
                 f"mesh {args.repeats} times under a seeded SO(3) turn with scan damage, rigged once; each "
                 "subject scored in its subset's convention fitted on the subset's other subjects (leave one "
                 "subject out) and on 5 of them; `scanrig eval --skeleton own` prints the same.\n\n" + text)

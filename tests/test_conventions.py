@@ -10,7 +10,7 @@ import scanrig
 from scanrig.cli import main
 from scanrig.conventions import DEFAULT, Convention, fit, resolve, shipped
 from scanrig.io import ScanError
-from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, MIRROR
+from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, mirror_joints
 
 # a hand-made A-pose (canonical: x left, y up, z front; metres, hips at the origin)
 _A_POSE = {"hips": (0, 0, 0), "spine": (0, 0.12, -0.01), "chest": (0, 0.3, 0), "neck": (0, 0.5, 0),
@@ -21,7 +21,6 @@ for _s, _x in (("l", 1.0), ("r", -1.0)):
                     f"{_s}_hip": (0.09 * _x, -0.05, 0), f"{_s}_knee": (0.1 * _x, -0.5, 0.01),
                     f"{_s}_ankle": (0.1 * _x, -0.92, -0.03), f"{_s}_toe": (0.11 * _x, -0.98, 0.12)})
 SKELETON = np.array([_A_POSE[n] for n in JOINT_NAMES], float)
-MIRRORED = np.array([-1.0, 1.0, 1.0])
 
 
 def _rotation(axis, degrees):
@@ -64,10 +63,8 @@ def test_a_fitted_convention_is_recovered_on_posed_and_scaled_bodies():
 def test_a_fitted_convention_is_left_right_symmetric():
     convention = _a_convention(seed=3)
     posed = _posed(SKELETON, 5)
-    def mirror(joints):  # the mirror image, its left joints named left again
-        return joints[list(MIRROR)] * MIRRORED
-
-    np.testing.assert_allclose(mirror(convention.apply(mirror(posed))), convention.apply(posed), atol=1e-12)
+    np.testing.assert_allclose(mirror_joints(convention.apply(mirror_joints(posed))), convention.apply(posed),
+                               atol=1e-12)
 
 
 def test_the_moves_follow_the_bone_and_the_body_size():

@@ -192,7 +192,7 @@ def _eval(args) -> int:
 
 def _fit_skeleton(args) -> int:
     from .conventions import fit
-    from .eval import fitting_examples, load_cases, rig_each, variants
+    from .eval import fitting_examples, load_cases, rig_each, subject_of, variants
 
     if not Path(args.data).is_dir():
         print(f"scanrig: error: {args.data}: no such folder", file=sys.stderr)
@@ -211,7 +211,7 @@ def _fit_skeleton(args) -> int:
         return EXIT_USAGE
     convention.save(args.out)
     print(f"{args.out}: skeleton {convention.name!r} fitted on {convention.examples} rigged scans "
-          f"of {len({case.name.split('/')[0] for case, _ in rigged})} subjects")
+          f"of {len({subject_of(case) for case, _ in rigged})} subjects")
     return EXIT_OK
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import ScanError
-from .skeleton import JOINT_INDEX, JOINT_NAMES, MIRROR, N_JOINTS
+from .skeleton import JOINT_INDEX, JOINT_NAMES, N_JOINTS, mirror_joints
 
 DEFAULT = "scanrig"
 FORMAT = "scanrig.skeleton/1"
@@ -172,10 +172,9 @@ def fit(examples, name: str) -> Convention:
         true joints in the frame the rig found)
     The median offset per joint over the examples and their mirror images.
     """
-    mirror = np.array([-1.0, 1.0, 1.0])
     offsets = []
     for predicted, true in examples:
-        for p, t in ((predicted, true), (predicted[list(MIRROR)] * mirror, true[list(MIRROR)] * mirror)):
+        for p, t in ((predicted, true), (mirror_joints(predicted), mirror_joints(true))):
             frames = joint_frames(p)
             offsets.append(np.einsum("jkd,jd->jk", frames, t - p) / skeleton_length(p))
     if not offsets:

@@ -237,14 +237,18 @@ def subject_of(case: Case) -> str:
 
 def subset_of(case: Case) -> str:
     """A realval subject's source (its name up to the first `_`: rocketbox, makehuman)."""
-    return subject_of(case).split("_")[0]
+    return _subset(case.name)
+
+
+def _subset(name: str) -> str:
+    return name.split("/")[0].split("_")[0]
 
 
 def by_subset(records) -> dict:
     """Records by their realval subset (subset_of), in name order."""
     subsets = {}
     for record in records:
-        subsets.setdefault(record["name"].split("/")[0].split("_")[0], []).append(record)
+        subsets.setdefault(_subset(record["name"]), []).append(record)
     return dict(sorted(subsets.items()))
 
 
@@ -272,14 +276,14 @@ def own_conventions(rigged, *, few: int = 5, seed: int = 0) -> dict:
     subjects = sorted({subject_of(case) for case, _ in rigged})
     for k, subject in enumerate(subjects):
         held = [(c, r) for c, r in rigged if subject_of(c) == subject]
-        others = [(c, r) for c, r in rigged if subject_of(c) != subject and subset_of(c) == subset_of(held[0][0])]
+        subset = subset_of(held[0][0])
+        others = [(c, r) for c, r in rigged if subject_of(c) != subject and subset_of(c) == subset]
         if not others:
-            raise ScanError(f"{subject}: no other subject of {subset_of(held[0][0])!r} to fit its convention on")
+            raise ScanError(f"{subject}: no other subject of {subset!r} to fit its convention on")
         pool = sorted({subject_of(c) for c, _ in others})
         chosen = set(np.random.default_rng([seed, k]).choice(pool, min(few, len(pool)), replace=False))
-        conventions = (None, fit(fitting_examples(others), subset_of(held[0][0])),
-                       fit(fitting_examples([(c, r) for c, r in others if subject_of(c) in chosen]),
-                           subset_of(held[0][0])))
+        conventions = (None, fit(fitting_examples(others), subset),
+                       fit(fitting_examples([(c, r) for c, r in others if subject_of(c) in chosen]), subset))
         for case, rig in held:
             for name, convention in zip(names, conventions):
                 if isinstance(rig, str):

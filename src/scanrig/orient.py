@@ -462,11 +462,11 @@ def skeleton_frame(joints, model: dict | None = None):
 
     See docs/MODEL_CARD.md (skeleton frame) for what it gains."""
     from .runtime import mlp
-    from .skeleton import MIRROR
+    from .skeleton import mirror_joints
 
     model = model or skeleton_model()
     flip = np.array([-1.0, 1.0, 1.0])
-    x = np.stack([skeleton_features(joints), skeleton_features((joints * flip)[list(MIRROR)])])
+    x = np.stack([skeleton_features(joints), skeleton_features(mirror_joints(joints))])
     out = mlp(model, x).reshape(2, 2, 3)
     out[1] *= flip
     up = _unit(_unit(out[0, 0]) + _unit(out[1, 0]))

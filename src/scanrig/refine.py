@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .skeleton import MIRROR, N_JOINTS, PARENTS
+from .skeleton import MIRROR, N_JOINTS, PARENTS, mirror_joints
 
 WEIGHTS = Path(__file__).parent / "weights" / "refine.pt"
 NEIGHBOURS = 48
@@ -79,7 +79,7 @@ def mirrored(canonical, probabilities, votes, joints):
     """The mirror image (x -> -x) of a segmented cloud and its joints, left and right
     names swapped."""
     flip = np.array([-1.0, 1.0, 1.0])
-    return canonical * flip, probabilities[:, list(MIRROR)], votes * flip, joints[list(MIRROR)] * flip
+    return canonical * flip, probabilities[:, list(MIRROR)], votes * flip, mirror_joints(joints)
 
 
 def build_net():
@@ -135,7 +135,7 @@ class RefineModel:
         mirror = refine_inputs(m_canonical, radii, m_probabilities, parts.attention, m_votes, m_joints)
         offsets = self.net(np.concatenate([direct[0], mirror[0]]), np.concatenate([direct[1], mirror[1]]))
         offsets = offsets.astype(np.float64) * UNIT_M
-        move = 0.5 * (offsets[:N_JOINTS] + offsets[N_JOINTS:][list(MIRROR)] * [-1.0, 1.0, 1.0])
+        move = 0.5 * (offsets[:N_JOINTS] + mirror_joints(offsets[N_JOINTS:]))
         length = np.linalg.norm(move, axis=1, keepdims=True)
         return joints + move * np.minimum(1.0, MAX_MOVE_M / np.maximum(length, 1e-9))
 

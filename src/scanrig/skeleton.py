@@ -39,6 +39,11 @@ def _mirror(name: str) -> str:
 MIRROR = tuple(JOINT_INDEX[_mirror(n)] for n in JOINT_NAMES)
 
 
+def mirror_joints(joints) -> np.ndarray:
+    """(21, 3) canonical joints -> their mirror image (x -> -x), left and right names swapped."""
+    return np.asarray(joints)[list(MIRROR)] * np.array([-1.0, 1.0, 1.0])
+
+
 # leaf joints get a virtual bone past them: to the top of the head, the fingertips, the
 # toe tips, as this multiple of the bone that leads to them
 _LEAF_BONES = (("head", "neck", 1.6), ("l_hand", "l_elbow", 0.7), ("r_hand", "r_elbow", 0.7),
