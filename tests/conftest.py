@@ -85,3 +85,14 @@ def validator():
                              text=True, check=True)
         return json.loads(out.stdout)["issues"]
     return validate
+
+
+@pytest.fixture
+def s3():
+    """An empty S3 server for this test, its environment set (tests/s3_server.py);
+    yields an s3fs filesystem on it."""
+    import fsspec
+    from s3_server import environment, s3_server
+
+    with s3_server() as variables, environment(variables):
+        yield fsspec.filesystem("s3", skip_instance_cache=True)

@@ -6,6 +6,7 @@ import pytest
 import trimesh
 
 from scanrig.io import ScanError, atomic_write, load_scan, write_points_ply
+from scanrig.limits import ScanLimits
 from scanrig.units import detect_units
 
 
@@ -141,10 +142,30 @@ def test_not_human_sized(ball):
 
 def test_size_limit(tmp_path, body):
     with pytest.raises(ScanError, match="over the limit of 1,000"):
-        load_scan(body, max_faces=1000)
+        load_scan(body, limits=ScanLimits(max_faces=1000))
     body.export(tmp_path / "big.ply")
     with pytest.raises(ScanError, match="over the limit of 1,000"):
-        load_scan(tmp_path / "big.ply", max_faces=1000)
+        load_scan(tmp_path / "big.ply", limits=ScanLimits(max_faces=1000))
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".npy", ".xyz"])
+def test_point_and_byte_limits(tmp_path, body, suffix):
+    """A point cloud over max_points is refused (a PLY's and an .npy's from their
+    headers), and any file over max_bytes before it is read."""
+    points = np.asarray(body.vertices)
+    path = tmp_path / f"cloud{suffix}"
+    if suffix == ".ply":
+        write_points_ply(path, points)
+    elif suffix == ".npy":
+        np.save(path, points)
+    else:
+        np.savetxt(path, points)
+    count = f"{len(points):,} points is over the limit of 1,000"
+    with pytest.raises(ScanError, match=count):
+        load_scan(path, limits=ScanLimits(max_points=1000))
+    with pytest.raises(ScanError, match="over the limit of 1 KB"):
+        load_scan(path, limits=ScanLimits(max_bytes=1024))
+    assert len(load_scan(path, limits=ScanLimits(max_points=len(points))).vertices) > 1000
 
 
 def test_faces_pointing_at_missing_vertices(body):

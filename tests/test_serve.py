@@ -9,6 +9,7 @@ import pytest
 import trimesh
 
 from scanrig.animate import accessor_array, load_rig_glb
+from scanrig.limits import ScanLimits
 from scanrig.serve import check_content, create_app, display_name
 
 pytestmark = pytest.mark.slow  # a server with worker processes
@@ -23,7 +24,7 @@ def server(tmp_path_factory, viewer_assets):
     from fastapi.testclient import TestClient
 
     jobs = tmp_path_factory.mktemp("jobs")
-    with TestClient(create_app(jobs, max_upload=LIMIT, workers=1)) as client:
+    with TestClient(create_app(jobs, limits=ScanLimits(max_bytes=LIMIT), workers=1)) as client:
         client.jobs = jobs
         yield client
 
@@ -173,6 +174,26 @@ def test_delete_removes_the_job(server):
     assert server.delete(f"/api/jobs/{job_id}").status_code == 200
     assert not (server.jobs / job_id).exists()
     assert server.get(f"/api/jobs/{job_id}").status_code == 404
+
+
+def test_deleting_a_running_job_stops_its_work_at_once(server):
+    """The rigging runs in a child of the worker (limits.run_limited); DELETE ends it
+    within a poll, and the worker is free for the next job."""
+    import psutil
+
+    workers = [psutil.Process(p.pid) for p in server.app.state.jobs.rig_pool._processes.values()]
+    job_id = server.post("/api/jobs", params={"name": "x.ply"}, content=EXAMPLE.read_bytes()).json()["id"]
+    start = time.monotonic()
+    while not any(w.children() for w in workers):
+        assert time.monotonic() - start < 60, "the job never started"
+        time.sleep(0.05)
+    assert server.delete(f"/api/jobs/{job_id}").status_code == 200
+    deleted = time.monotonic()
+    while any(w.children() for w in workers):
+        assert time.monotonic() - deleted < 2.0, "the work went on after DELETE"
+        time.sleep(0.05)
+    time.sleep(0.5)
+    assert not (server.jobs / job_id).exists()
 
 
 def test_serve_command_refuses_a_busy_port(tmp_path, capsys, viewer_assets):

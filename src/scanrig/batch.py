@@ -3,136 +3,138 @@
     OUT/<name>.rig.json, .rig.glb, ...   as `scanrig rig` writes them (JSON last)
     OUT/batch.jsonl                      one JSON line per scan and run: done, skipped, failed
 
-A scan is finished when its `.rig.json` and its other outputs exist; each file is
-written to a temp name and renamed, and the JSON comes last, so a crash, a dead worker
-or Ctrl-C leaves no partial scan and a re-run skips the finished ones. A scan that
-fails never stops the batch; its outputs are removed.
+Inputs and OUT are local paths or fsspec URLs (storage.py): each worker reads its scan
+and writes its outputs itself, so the cluster needs no shared disk. A scan is finished
+when its `.rig.json` and its other outputs exist; each file is written atomically and
+the JSON comes last, so a crash, a dead worker or Ctrl-C leaves no partial scan and a
+re-run skips the finished ones. Each scan is rigged within RigOptions.limits (a child
+process killed when it runs over: limits.py). A scan that fails never stops the
+batch; its outputs are removed and its reason logged.
 """
 from __future__ import annotations
 
 import dataclasses
-import glob
 import hashlib
 import json
 import os
+import tempfile
 import time
-from pathlib import Path
+from pathlib import PurePosixPath
 
+from . import storage
 from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError
+from .limits import run_limited
 
 LOG_NAME = "batch.jsonl"
 SCAN_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES)))
 OUTPUT_MARKERS = (".rig.", ".interior.")   # our own outputs are never inputs
+NOTHING_FOUND = {"missing": "file not found", "glob": "no scan files match",
+                 "folder": "folder holds no scan files (" + " ".join(SCAN_SUFFIXES) + ")"}
 
 
 @dataclasses.dataclass(frozen=True)
 class Job:
-    """One scan to rig: where it is, and the output path without its suffix."""
+    """One scan to rig: its name (a path or a URL), and the output name without its
+    suffix."""
     input: str
     base: str          # OUT/<name>; outputs are base + ".rig.json" etc.
     formats: tuple     # e.g. ("glb", "json")
     preview: bool = False
 
-    def outputs(self) -> list[Path]:
+    def outputs(self) -> list[str]:
         # the JSON last: it marks the scan finished
         names = [f for f in self.formats if f != "json"] + (["png"] if self.preview else []) + ["json"]
-        return [Path(f"{self.base}.rig.{f}") for f in names]
+        return [f"{self.base}.rig.{f}" for f in names]
 
-    def finished(self) -> bool:
-        return all(p.exists() for p in self.outputs())
+    def finished(self, existing: set[str]) -> bool:
+        """existing: storage.listing(OUT)"""
+        return all(name in existing for name in self.outputs())
 
     def remove_outputs(self):
-        """Its outputs and the temp files a killed writer left (io.atomic_write's names)."""
-        for path in self.outputs():
-            path.unlink(missing_ok=True)
-            for temp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
-                temp.unlink(missing_ok=True)
+        for name in self.outputs():
+            storage.remove(name)
 
 
-def collect_inputs(patterns) -> tuple[list[tuple[Path, Path]], list[tuple[str, str]]]:
-    """Scans named by files, folders (searched recursively) and glob patterns.
+def collect_inputs(patterns) -> tuple[list[tuple[str, PurePosixPath]], list[tuple[str, str]]]:
+    """Scans named by files, folders (searched recursively) and glob patterns, local or
+    URLs.
 
     Returns ([(scan, relative output stem)], [(pattern, reason)] for patterns that
-    name no scan). A folder's scans keep their sub-folders in the output."""
+    name no scan). A folder's scans keep their sub-folders in the output; a file named
+    on its own is taken whatever its suffix (load_scan says why it is not a scan)."""
     found, missing, seen = [], [], set()
-
-    def add(path: Path, relative: Path):
-        key = path.resolve()
-        if key not in seen:
-            seen.add(key)
-            found.append((path, relative))
-
     for pattern in patterns:
-        path = Path(pattern)
-        if path.is_dir():
-            scans = sorted(p for p in path.rglob("*") if _is_scan(p))
-            if not scans:
-                missing.append((pattern, "folder holds no scan files (" + " ".join(SCAN_SUFFIXES) + ")"))
-            for scan in scans:
-                add(scan, scan.relative_to(path).with_suffix(""))
-        elif path.exists():
-            add(path, Path(path.stem))  # any file: load_scan says why it is not a scan
-        elif glob.has_magic(pattern):
-            scans = sorted(Path(p) for p in glob.glob(pattern, recursive=True) if _is_scan(Path(p)))
-            if not scans:
-                missing.append((pattern, "no scan files match"))
-            for scan in scans:
-                add(scan, Path(scan.stem))
-        else:
-            missing.append((pattern, "file not found"))
+        files, kind = storage.find(pattern)
+        scans = files if kind == "file" else [(n, r) for n, r in files if _is_scan(r.name)]
+        if not scans:
+            missing.append((pattern, NOTHING_FOUND[kind]))
+        for name, relative in scans:
+            key = name if storage.is_url(name) else os.path.realpath(name)
+            if key not in seen:
+                seen.add(key)
+                found.append((name, relative.with_suffix("")))
     return found, missing
 
 
-def _is_scan(path: Path) -> bool:
-    return (path.is_file() and path.suffix.lower() in SCAN_SUFFIXES
-            and not any(m in path.name for m in OUTPUT_MARKERS) and not path.name.startswith("."))
+def _is_scan(name: str) -> bool:
+    return (PurePosixPath(name).suffix.lower() in SCAN_SUFFIXES
+            and not any(m in name for m in OUTPUT_MARKERS) and not name.startswith("."))
 
 
 def plan(patterns, out, formats, preview=False) -> tuple[list[Job], list[tuple[str, str]]]:
     """The jobs for these inputs, and the patterns that name nothing. Two scans with
-    one output name get a short hash of their path added, so neither overwrites the
+    one output name get a short hash of their name added, so neither overwrites the
     other."""
     found, missing = collect_inputs(patterns)
     counts = {}
     for _, relative in found:
         counts[relative] = counts.get(relative, 0) + 1
     jobs = []
-    for path, relative in found:
+    for name, relative in found:
         if counts[relative] > 1:
-            digest = hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:6]
+            digest = hashlib.sha1(name.encode()).hexdigest()[:6]
             relative = relative.with_name(f"{relative.name}-{digest}")
-        jobs.append(Job(str(path), str(Path(out) / relative), tuple(formats), preview))
+        jobs.append(Job(name, storage.join(str(out), relative), tuple(formats), preview))
     return jobs, missing
 
 
-def rig_job(job: Job, options) -> dict:
-    """Rig one scan and write its files (runs on a worker). Never raises for a bad
-    scan: the result says why it failed, and no output of it is left."""
+def rig_files(source: str, outputs: list[str], options) -> dict:
+    """Rig the scan `source` and write each of `outputs` (`.json`, `.glb`, `.bvh`,
+    `.png`; paths or URLs) in that order. Returns what the log keeps of the rig."""
     from .pipeline import rig
 
+    with storage.local_copy(source, options.limits.max_bytes) as path:
+        result = rig(path, options)
+    for name in outputs:
+        with storage.writer(name) as local:
+            result.save(local)
+    return {"units": result.units, "low_confidence": result.low_confidence,
+            "timings_s": {k: round(v, 4) for k, v in result.timings.items()}}
+
+
+def rig_job(job: Job, options) -> dict:
+    """Rig one scan within options.limits and write its files (runs on a worker). Never
+    raises for a bad scan: the result says why it failed, and no output of it is left."""
     start = time.perf_counter()
     record = {"input": job.input, "worker_pid": os.getpid()}
-    written = []
     job.remove_outputs()  # a half-finished earlier try
     try:
-        result = rig(job.input, options)
-        Path(job.base).parent.mkdir(parents=True, exist_ok=True)
-        for path in job.outputs():
-            written.append(result.save(path))
-        record.update(status="done", outputs=[str(p) for p in written], units=result.units,
-                      low_confidence=result.low_confidence,
-                      timings_s={k: round(v, 4) for k, v in result.timings.items()})
+        record.update(run_limited(rig_files, job.input, job.outputs(), options, limits=options.limits),
+                      status="done", outputs=job.outputs())
     except Exception as error:
         job.remove_outputs()
-        if isinstance(error, ScanError):
-            reason = str(error)
-        elif isinstance(error, OSError):
-            reason = f"cannot write output ({error.strerror or error})"
-        else:
-            reason = f"internal error: {type(error).__name__}: {error}"
-        record.update(status="failed", reason=reason)
+        record.update(status="failed", reason=failure_reason(error))
     record["seconds"] = round(time.perf_counter() - start, 3)
     return record
+
+
+def failure_reason(error: Exception) -> str:
+    """One line for the log and the summary."""
+    if isinstance(error, ScanError):
+        return str(error)
+    if isinstance(error, OSError):
+        return f"cannot read or write ({error.strerror or error})"
+    return f"internal error: {type(error).__name__}: {error}"
 
 
 def _worker_setup():
@@ -157,12 +159,16 @@ def run_batch(patterns, out, *, formats=("glb", "json"), preview=False, options=
     from .pipeline import RigOptions
 
     options = options or RigOptions()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = str(out)
     start = time.perf_counter()
     jobs, missing = plan(patterns, out, formats, preview)
     summary = {"done": [], "skipped": [], "failed": list(missing)}
-    log = open(out / LOG_NAME, "a")
+    log_name = storage.join(out, LOG_NAME)
+    if storage.is_local(log_name):  # written as the scans finish
+        storage.local_path(log_name).parent.mkdir(parents=True, exist_ok=True)
+        log = open(storage.local_path(log_name), "a")
+    else:  # an object store has no append: the run's lines go up at its end
+        log = tempfile.TemporaryFile("w+")
 
     def note(record):
         record["time"] = time.strftime("%Y-%m-%dT%H:%M:%S")
@@ -172,11 +178,11 @@ def run_batch(patterns, out, *, formats=("glb", "json"), preview=False, options=
     try:
         for pattern, reason in missing:
             note({"input": pattern, "status": "failed", "reason": reason})
-        pending = []
+        pending, existing = [], storage.listing(out)
         for job in jobs:
-            if job.finished():
+            if job.finished(existing):
                 summary["skipped"].append(job.input)
-                note({"input": job.input, "status": "skipped", "outputs": [str(p) for p in job.outputs()]})
+                note({"input": job.input, "status": "skipped", "outputs": job.outputs()})
             else:
                 pending.append(job)
         if pending:
@@ -197,6 +203,9 @@ def run_batch(patterns, out, *, formats=("glb", "json"), preview=False, options=
             finally:
                 bar.close()
     finally:
+        if not storage.is_local(log_name):
+            log.seek(0)
+            storage.append_text(log_name, log.read())
         log.close()
     summary["seconds"] = time.perf_counter() - start
     return summary

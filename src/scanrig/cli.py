@@ -6,11 +6,13 @@ and exit status 2; nothing half-written is left behind.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
 
 from .io import ScanError, load_scan, write_points_ply
+from .limits import ScanLimits
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
 
@@ -24,7 +26,8 @@ class _Parser(argparse.ArgumentParser):
 def _interior(args) -> int:
     from .interior import interior_cloud
 
-    def one(path):
+    def one(name):
+        path = Path(name)
         scan = load_scan(path, units=args.units)
         cloud = interior_cloud(scan, n_spheres=args.n_spheres)
         target = _out_dir(args, path) / f"{path.stem}.interior.ply"
@@ -46,13 +49,15 @@ def _each_input(inputs, one) -> int:
     for name in inputs:
         try:
             start = time.perf_counter()
-            summary = one(Path(name))
+            summary = one(name)
             print(f"{name}: {summary} in {time.perf_counter() - start:.2f} s")
         except ScanError as error:
             print(f"scanrig: error: {name}: {error}", file=sys.stderr)
             failed += 1
         except OSError as error:
-            print(f"scanrig: error: {name}: cannot write output ({error.strerror})", file=sys.stderr)
+            from .batch import failure_reason
+
+            print(f"scanrig: error: {name}: {failure_reason(error)}", file=sys.stderr)
             failed += 1
     return EXIT_USAGE if failed else EXIT_OK
 
@@ -86,28 +91,28 @@ def _rig_request(args):
 
 
 def _rig(args) -> int:
-    from .pipeline import rig
+    from . import storage
+    from .batch import rig_files
 
     request = _rig_request(args)
     if request is None:
         return EXIT_USAGE
     formats, options = request
 
-    def one(path):
-        result = rig(path, options)
-        out_dir = _out_dir(args, path)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        written = [result.save(out_dir / f"{path.stem}.rig.{f}") for f in formats]
-        if args.preview:
-            written.append(result.save(out_dir / f"{path.stem}.rig.png"))
-        low = result.low_confidence
-        return (f"21 joints (units {result.units}{', low confidence: ' + ' '.join(low) if low else ''}) -> "
-                f"{', '.join(str(w) for w in written)}")
+    def one(name):
+        folder = args.out or storage.parent(name)
+        outputs = [storage.join(folder, f"{storage.stem(name)}.rig.{f}") for f in formats]
+        outputs += [storage.join(folder, f"{storage.stem(name)}.rig.png")] if args.preview else []
+        rigged = rig_files(name, outputs, options)
+        low = rigged["low_confidence"]
+        return (f"21 joints (units {rigged['units']}{', low confidence: ' + ' '.join(low) if low else ''}) -> "
+                f"{', '.join(outputs)}")
 
     return _each_input(args.inputs, one)
 
 
 def _batch(args) -> int:
+    from . import storage
     from .batch import run_batch, summary_table
 
     request = _rig_request(args)
@@ -117,25 +122,31 @@ def _batch(args) -> int:
     if args.workers < 1:
         print("scanrig: error: --workers must be at least 1", file=sys.stderr)
         return EXIT_USAGE
+    limits = _limits(args)
+    if limits is None:
+        return EXIT_USAGE
+    options = dataclasses.replace(options, limits=limits)
     try:
         summary = run_batch(args.inputs, args.out, formats=formats, preview=args.preview, options=options,
                             workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
-    except (ConnectionError, OSError) as error:
-        print(f"scanrig: error: {error}", file=sys.stderr)
+    except (ConnectionError, OSError, ScanError) as error:
+        print(f"scanrig: error: {args.out}: {error}" if isinstance(error, ScanError) else f"scanrig: error: {error}",
+              file=sys.stderr)
         return EXIT_USAGE
     for name, reason in summary["failed"]:
         print(f"scanrig: error: {name}: {reason}", file=sys.stderr)
     print(summary_table(summary))
-    print(f"log -> {Path(args.out) / 'batch.jsonl'}")
+    print(f"log -> {storage.join(args.out, 'batch.jsonl')}")
     return EXIT_USAGE if summary["failed"] else EXIT_OK
 
 
 def _serve(args) -> int:
     from .serve import serve
 
+    if _limits(args) is None:
+        return EXIT_USAGE
     try:
-        serve(args.host, args.port, jobs_dir=args.jobs, max_upload=int(args.max_upload_mb * 2 ** 20),
-              workers=args.workers)
+        serve(args.host, args.port, jobs_dir=args.jobs, limits=_limits(args), workers=args.workers)
     except ScanError as error:
         print(f"scanrig: error: {error}", file=sys.stderr)
         return EXIT_USAGE
@@ -143,7 +154,6 @@ def _serve(args) -> int:
 
 
 def _eval(args) -> int:
-    import dataclasses
     import json
 
     from .conventions import resolve
@@ -315,6 +325,30 @@ def _train(args) -> int:
     return EXIT_OK
 
 
+def _add_limits(parser):
+    """The per-scan limits (limits.ScanLimits) that batch and serve enforce."""
+    default = ScanLimits()
+    group = parser.add_argument_group("per-scan limits (a scan over one fails with its reason)")
+    group.add_argument("--max-file-mb", type=float, default=default.max_bytes / 2 ** 20, help="the scan's file (default %(default)g)")
+    group.add_argument("--max-points", type=int, default=default.max_points, help="a point cloud's (default %(default)d)")
+    group.add_argument("--max-faces", type=int, default=default.max_faces, help="a mesh's (default %(default)d)")
+    group.add_argument("--max-seconds", type=float, default=default.max_seconds,
+                       help="to rig one scan and write its files (default %(default)g)")
+    group.add_argument("--max-memory-gb", type=float, default=default.max_memory / 2 ** 30,
+                       help="resident memory while rigging one scan (default %(default)g)")
+
+
+def _limits(args) -> ScanLimits | None:
+    """The limits asked for, or None after one error line for a bad one."""
+    try:
+        return ScanLimits(max_bytes=int(args.max_file_mb * 2 ** 20), max_points=args.max_points,
+                          max_faces=args.max_faces, max_seconds=args.max_seconds,
+                          max_memory=int(args.max_memory_gb * 2 ** 30))
+    except ScanError as error:
+        print(f"scanrig: error: {error}", file=sys.stderr)
+        return None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="scanrig", description="Rig raw 3D human scans automatically.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -342,14 +376,15 @@ def build_parser() -> argparse.ArgumentParser:
     batch.add_argument("--preview", action="store_true", help="also write <name>.rig.png")
     batch.add_argument("--skeleton", default="scanrig", help=SKELETON_HELP)
     batch.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_limits(batch)
     batch.set_defaults(run=_batch)
 
     serve = sub.add_parser("serve", help="a web app: upload scans, inspect and correct the rig, download it")
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--jobs", default="scanrig-jobs", help="folder for uploads and results (kept until deleted)")
-    serve.add_argument("--max-upload-mb", type=float, default=1024, help="the upload size limit")
     serve.add_argument("--workers", type=int, default=1, help="rigging processes (each holds the models)")
+    _add_limits(serve)
     serve.set_defaults(run=_serve)
 
     anim = sub.add_parser("animate", help="retarget a BVH motion onto a rigged GLB")

@@ -21,12 +21,13 @@ import scipy.sparse.csgraph
 import trimesh
 from scipy.spatial import cKDTree
 
+from .errors import ScanError
 from .geometry import same_position, unit
+from .limits import ScanLimits
 from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 POINT_SUFFIXES = (".ply", ".xyz", ".npy")
-MAX_FACES = 20_000_000
 MIN_POINTS = 100
 # a floor gives the up when the body's lowest point is this close to its plane and the
 # body is this tall along its normal (fractions of the body's largest extent)
@@ -44,10 +45,6 @@ PART_MAX_GAP = 0.12
 POLE_MIN_LENGTH = 0.15  # a scanner's pole: a dropped rod this long (share of the body's size)
 # the widest crack zipped (io._zip_cracks), a share of the scan's size: 7 mm on a body
 CRACK_WIDTH = 0.004
-
-
-class ScanError(ValueError):
-    """A scan that cannot be rigged; the message is meant for the user."""
 
 
 @dataclasses.dataclass
@@ -94,7 +91,7 @@ class Levels(NamedTuple):
     floor_area: float = 0.0  # the floor's area, a share of the body's
 
 
-def load_scan(source, units: str = "auto", *, max_faces: int = MAX_FACES,
+def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
               min_points: int = MIN_POINTS) -> Scan:
     """Load and clean a scan.
 
@@ -105,8 +102,8 @@ def load_scan(source, units: str = "auto", *, max_faces: int = MAX_FACES,
       with normals as columns 3..5) or geometry already in memory
     units : 'auto', 'm', 'cm' or 'mm'
       'auto' picks the unit in which the body is 0.5 to 2.5 m tall
-    max_faces : int
-      larger scans are refused (memory and time grow with size)
+    limits : ScanLimits
+      larger files, meshes and point clouds are refused, as early as their size is known
     min_points : int
       scans with fewer vertices after cleaning are refused
 
@@ -117,10 +114,12 @@ def load_scan(source, units: str = "auto", *, max_faces: int = MAX_FACES,
     if units != "auto" and units not in UNIT_SCALE:
         raise ScanError(f"unknown units {units!r}; use auto, m, cm or mm")
     name = str(source) if isinstance(source, (str, os.PathLike)) else "<array>"
-    vertices, faces, normals, read = _read(source, max_faces)
+    vertices, faces, normals, read = _read(source, limits)
     original = _with_look(read)
-    if faces is not None and len(faces) > max_faces:
-        raise ScanError(f"{len(faces):,} faces is over the limit of {max_faces:,}")
+    if faces is None:
+        limits.check_points(len(vertices))
+    else:
+        limits.check_faces(len(faces))
     _check_shape(vertices[np.isfinite(vertices).all(axis=1)])
     if faces is None:
         vertices, normals, levels = _clean_points(vertices, normals)
@@ -152,7 +151,7 @@ def _with_look(source) -> trimesh.Trimesh | None:
 
 # ---------------------------------------------------------------- reading
 
-def _read(source, max_faces):
+def _read(source, limits):
     """(vertices (n,3) float64, faces (m,3) int64 or None, normals (n,3) or None, the
     trimesh object read or None)."""
     if isinstance(source, trimesh.Trimesh):
@@ -176,16 +175,19 @@ def _read(source, max_faces):
                         + " ".join(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES))))
     if path.stat().st_size == 0:
         raise ScanError("the file is empty")
+    limits.check_bytes(path.stat().st_size)
     if suffix == ".npy":
         try:
-            array = np.load(path, allow_pickle=False)
+            array = np.load(path, mmap_mode="r", allow_pickle=False)
         except Exception:
             raise ScanError("not a readable .npy array") from None
-        return (*_from_point_array(array), None)
+        if array.ndim >= 1:  # counted before it is read
+            limits.check_points(len(array))
+        return (*_from_point_array(np.array(array)), None)
     if suffix == ".xyz":
         return (*_from_point_array(_read_xyz(path)), None)
     if suffix == ".ply":
-        _check_ply_header(path, max_faces)
+        _check_ply_header(path, limits)
     try:
         loaded = trimesh.load(path, process=False, force=None)
     except Exception as error:
@@ -248,20 +250,23 @@ def _read_xyz(path):
     return array
 
 
-def _check_ply_header(path, max_faces):
+def _check_ply_header(path, limits):
     """Refuse an over-sized PLY from its header, before reading the body."""
     with open(path, "rb") as file:
         head = file.read(4096)
     if not head.startswith(b"ply"):
         raise ScanError("not a PLY file (missing 'ply' header)")
+    counts = {}
     for line in head.split(b"\n"):
         parts = line.split()
-        if len(parts) == 3 and parts[0] == b"element" and parts[1] == b"face":
-            count = int(parts[2]) if parts[2].isdigit() else 0
-            if count > max_faces:
-                raise ScanError(f"{count:,} faces is over the limit of {max_faces:,}")
+        if len(parts) == 3 and parts[0] == b"element" and parts[2].isdigit():
+            counts[parts[1]] = int(parts[2])
         if line.strip() == b"end_header":
             break
+    if counts.get(b"face"):
+        limits.check_faces(counts[b"face"])
+    else:
+        limits.check_points(counts.get(b"vertex", 0))
 
 
 def _ply_normals(geometry):

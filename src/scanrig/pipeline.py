@@ -15,6 +15,7 @@ from .geometry import unit, volume_centroid
 from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
 from .joints import JointOptions, extract_joints
+from .limits import ScanLimits
 from .metrics import angle_deg
 from .orient import (MAX_SKELETON_TILT_DEG, MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation, level_up,
                      estimate_orientation, skeleton_frame, upside_down)
@@ -87,6 +88,7 @@ class RigOptions:
     skin: bool = True                    # compute skinning weights (eval skips them)
     skeleton: str | Convention = DEFAULT  # where the joints go: a convention's name, its .json or itself
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
+    limits: ScanLimits = ScanLimits()    # sizes checked on loading; batch and serve enforce time and memory
 
 
 @dataclasses.dataclass
@@ -219,7 +221,7 @@ def rig(source, options: RigOptions | None = None, *, progress=None, **overrides
     parse_up(options.up)  # bad options fail before any work
     options = dataclasses.replace(options, skeleton=resolve(options.skeleton))
     clock = _Clock(progress=progress)
-    scan = load_scan(source, units=options.units)
+    scan = load_scan(source, units=options.units, limits=options.limits)
     clock.lap("load")
     cloud = interior_cloud(scan)
     check_cloud(cloud)

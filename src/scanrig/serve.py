@@ -35,10 +35,10 @@ from pathlib import Path
 from .cluster import limit_threads
 from .conventions import DEFAULT, shipped
 from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError, atomic_write
+from .limits import Cancelled, ScanLimits, format_bytes, run_limited
 
 WEB = Path(__file__).parent / "web"
 THREE = WEB / "node_modules" / "three"
-DEFAULT_LIMIT = 1 << 30  # bytes per upload
 SCAN_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES)))
 JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 # how far along a job is when each stage of rig() ends
@@ -135,25 +135,34 @@ def _save_outputs(job: Path, result) -> None:
                     protocol=pickle.HIGHEST_PROTOCOL)
 
 
-def _rig_job(job_dir: str) -> None:
-    """Rig the job's scan (in a worker process); the outcome goes to its status."""
-    from .pipeline import rig
-
+def _rig_job(job_dir: str, limits: ScanLimits) -> None:
+    """Rig the job's scan within `limits` (from a worker process: the rigging itself runs
+    in a child that is killed when it goes over a limit or the job is deleted); the
+    outcome goes to its status."""
     job = Path(job_dir)
     _set_status(job, state="running", stage="load", progress=0.02, started=time.time())
     try:
-        status = _status(job)
-        result = rig(job / f"scan{status['suffix']}", skeleton=status.get("skeleton", DEFAULT),
-                     progress=lambda stage: _set_status(job, stage=stage, progress=STAGE_PROGRESS.get(stage, 0.9)))
-        _set_status(job, stage="export", progress=0.95)
-        _save_outputs(job, result)
-        _set_status(job, **_rig_summary(result), state="done", stage="done", progress=1.0,
-                    version=_status(job).get("version", 0) + 1, finished=time.time())
+        run_limited(_rig_and_save, job_dir, limits, limits=limits, cancelled=lambda: not job.is_dir())
+    except Cancelled:
+        return
     except ScanError as error:
         _set_status(job, state="failed", error=str(error), finished=time.time())
     except Exception as error:  # a bug, still one line for the page
         _set_status(job, state="failed", error=f"internal error: {type(error).__name__}: {error}",
                     finished=time.time())
+
+
+def _rig_and_save(job_dir: str, limits: ScanLimits) -> None:
+    from .pipeline import rig
+
+    job = Path(job_dir)
+    status = _status(job)
+    result = rig(job / f"scan{status['suffix']}", skeleton=status.get("skeleton", DEFAULT), limits=limits,
+                 progress=lambda stage: _set_status(job, stage=stage, progress=STAGE_PROGRESS.get(stage, 0.9)))
+    _set_status(job, stage="export", progress=0.95)
+    _save_outputs(job, result)
+    _set_status(job, **_rig_summary(result), state="done", stage="done", progress=1.0,
+                version=_status(job).get("version", 0) + 1, finished=time.time())
 
 
 def _rig_summary(result) -> dict:
@@ -195,8 +204,9 @@ class Jobs:
     process) for joint corrections and animations, so that they never wait behind a
     queue of uploads."""
 
-    def __init__(self, root, workers: int = 1):
+    def __init__(self, root, workers: int = 1, limits: ScanLimits = ScanLimits()):
         self.root = Path(root)
+        self.limits = limits
         self.root.mkdir(parents=True, exist_ok=True)
         self.workers = max(1, workers)
         self.queue: list[str] = []   # ids sent to the rig pool, in order, not yet finished
@@ -251,7 +261,7 @@ class Jobs:
     def submit(self, job_id: str):
         self.queue.append(job_id)
         pool = self.rig_pool
-        future = asyncio.get_running_loop().run_in_executor(pool, _rig_job, str(self.root / job_id))
+        future = asyncio.get_running_loop().run_in_executor(pool, _rig_job, str(self.root / job_id), self.limits)
         future.add_done_callback(lambda f: self._finished(job_id, f, pool))
 
     def _finished(self, job_id, future, pool):
@@ -288,8 +298,9 @@ class Jobs:
         shutil.rmtree(job, ignore_errors=True)
 
 
-def create_app(jobs_dir, *, max_upload: int = DEFAULT_LIMIT, workers: int = 1):
-    """The FastAPI application (uvicorn runs it)."""
+def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1):
+    """The FastAPI application (uvicorn runs it). An upload over limits.max_bytes is
+    refused as it streams in; each job is rigged within `limits`."""
     import contextlib
 
     from fastapi import FastAPI, Request
@@ -299,7 +310,8 @@ def create_app(jobs_dir, *, max_upload: int = DEFAULT_LIMIT, workers: int = 1):
     from starlette.exceptions import HTTPException
     from starlette.requests import ClientDisconnect
 
-    jobs = Jobs(jobs_dir, workers)
+    jobs = Jobs(jobs_dir, workers, limits)
+    max_upload = limits.max_bytes
 
     @contextlib.asynccontextmanager
     async def lifespan(app):
@@ -347,7 +359,7 @@ def create_app(jobs_dir, *, max_upload: int = DEFAULT_LIMIT, workers: int = 1):
             raise UploadError(400, f"unknown skeleton {skeleton!r}; use one of {', '.join(shipped())}")
         declared = request.headers.get("content-length")
         if declared and declared.isdigit() and int(declared) > max_upload:
-            raise UploadError(413, f"the file is over the {_size(max_upload)} upload limit")
+            raise UploadError(413, f"the file is over the {format_bytes(max_upload)} upload limit")
         job_id, job = jobs.create()
         part = job / "upload.part"
         size = 0
@@ -356,7 +368,7 @@ def create_app(jobs_dir, *, max_upload: int = DEFAULT_LIMIT, workers: int = 1):
                 async for chunk in request.stream():
                     size += len(chunk)
                     if size > max_upload:
-                        raise UploadError(413, f"the file is over the {_size(max_upload)} upload limit")
+                        raise UploadError(413, f"the file is over the {format_bytes(max_upload)} upload limit")
                     f.write(chunk)
             problem = "the file is empty" if size == 0 else check_content(part, suffix)
             if problem:
@@ -444,14 +456,7 @@ def create_app(jobs_dir, *, max_upload: int = DEFAULT_LIMIT, workers: int = 1):
     return app
 
 
-def _size(n: int) -> str:
-    for unit in ("bytes", "KB", "MB", "GB"):
-        if n < 1024 or unit == "GB":
-            return f"{n:g} {unit}" if unit == "bytes" else f"{n:.0f} {unit}"
-        n /= 1024
-
-
-def serve(host: str = "127.0.0.1", port: int = 8000, *, jobs_dir="scanrig-jobs", max_upload: int = DEFAULT_LIMIT,
+def serve(host: str = "127.0.0.1", port: int = 8000, *, jobs_dir="scanrig-jobs", limits: ScanLimits = ScanLimits(),
           workers: int = 1) -> None:
     """Run the web app until Ctrl-C."""
     import uvicorn
@@ -465,6 +470,6 @@ def serve(host: str = "127.0.0.1", port: int = 8000, *, jobs_dir="scanrig-jobs",
             pass
     except OSError as error:
         raise ScanError(f"cannot listen on {host}:{port} ({(error.strerror or str(error)).split(' (')[0].lower()})") from None
-    app = create_app(jobs_dir, max_upload=max_upload, workers=workers)
+    app = create_app(jobs_dir, limits=limits, workers=workers)
     print(f"scanrig: serving on http://{host}:{port} (jobs in {Path(jobs_dir).resolve()})", flush=True)
     uvicorn.run(app, host=host, port=port, log_level="warning")
