@@ -41,6 +41,11 @@ def _crash():
 def test_the_work_runs_in_a_child_and_its_result_comes_back():
     pid, total = run_limited(_pid_and_sum, [1, 2, 3], limits=LIMITS)
     assert total == 6 and pid != os.getpid()
+    assert run_limited(_pid_and_sum, [4], limits=LIMITS) == (pid, 4)  # the same helper serves the next call
+    with pytest.raises(LimitError):
+        run_limited(_sleep, 30, limits=ScanLimits(max_seconds=0.2))
+    again, _ = run_limited(_pid_and_sum, [], limits=LIMITS)  # a new helper after the kill
+    assert again != pid
 
 
 def test_its_error_comes_back_as_it_was_raised():

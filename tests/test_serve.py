@@ -184,9 +184,11 @@ def test_deleting_a_running_job_stops_its_work_at_once(server):
     workers = [psutil.Process(p.pid) for p in server.app.state.jobs.rig_pool._processes.values()]
     job_id = server.post("/api/jobs", params={"name": "x.ply"}, content=EXAMPLE.read_bytes()).json()["id"]
     start = time.monotonic()
-    while not any(w.children() for w in workers):
+    while server.get(f"/api/jobs/{job_id}").json()["state"] != "running":
         assert time.monotonic() - start < 60, "the job never started"
         time.sleep(0.05)
+    time.sleep(0.5)  # into the interior stage (rigging the example takes seconds)
+    assert any(w.children() for w in workers)
     assert server.delete(f"/api/jobs/{job_id}").status_code == 200
     deleted = time.monotonic()
     while any(w.children() for w in workers):
@@ -205,6 +207,38 @@ def test_serve_command_refuses_a_busy_port(tmp_path, capsys, viewer_assets):
         port = busy.getsockname()[1]
         assert main(["serve", "--port", str(port), "--jobs", str(tmp_path)]) == 2
     assert f"cannot listen on 127.0.0.1:{port} (address already in use)" in capsys.readouterr().err
+
+
+KILLED_SERVER = """
+import sys, time
+from scanrig.serve import Jobs
+jobs = Jobs(sys.argv[1])
+jobs.start()
+jobs.edit_pool.submit(time.sleep, 60)
+for pool in (jobs.rig_pool, jobs.edit_pool):
+    for process in pool._processes.values():
+        print(process.pid, flush=True)
+time.sleep(120)
+"""
+
+
+def test_a_killed_server_leaves_no_worker_behind(tmp_path):
+    """SIGKILL gives the server no chance to stop its workers: they go with it (and a
+    scan's rigging child with its worker: limits.die_with_parent)."""
+    import psutil
+    import signal
+    import subprocess
+    import sys
+
+    server = subprocess.Popen([sys.executable, "-c", KILLED_SERVER, str(tmp_path / "jobs")], stdout=subprocess.PIPE,
+                              text=True)
+    workers = [psutil.Process(int(server.stdout.readline())) for _ in range(2)]
+    server.send_signal(signal.SIGKILL)
+    server.wait()
+    start = time.monotonic()
+    while any(w.is_running() and w.status() != psutil.STATUS_ZOMBIE for w in workers):
+        assert time.monotonic() - start < 5, "a worker outlived its server"
+        time.sleep(0.05)
 
 
 def test_a_stopped_server_leaves_no_worker_behind(tmp_path):

@@ -3,9 +3,9 @@
 Sizes are checked before the heavy work: the file's bytes before it is read (or
 downloaded), a PLY's counts from its header, the points and faces as soon as they are
 read. Time and memory are enforced while a scan is rigged: `run_limited` runs the work
-in a child process forked from the worker (the models it loaded come along,
-copy-on-write) and kills it when it runs over, when the caller cancels it, or when the
-worker itself dies.
+in a helper process forked from the worker (the models it loaded come along,
+copy-on-write), which is killed when a scan runs over, when the caller cancels it, or
+when the worker itself dies.
 """
 from __future__ import annotations
 
@@ -14,10 +14,10 @@ import ctypes
 import dataclasses
 import faulthandler
 import os
-import pickle
-import select
 import signal
+import threading
 import time
+import warnings
 from collections.abc import Callable
 
 from .errors import ScanError
@@ -64,79 +64,107 @@ class Cancelled(Exception):
 
 
 def run_limited(function: Callable, *args, limits: ScanLimits, cancelled: Callable[[], bool] | None = None):
-    """`function(*args)` in a child process, killed when it runs over `limits.max_seconds`
-    or `limits.max_memory`, or as soon as `cancelled()` is true.
+    """`function(*args)` in this process's helper child, killed when the call runs over
+    `limits.max_seconds` or `limits.max_memory`, or as soon as `cancelled()` is true.
 
-    Returns what it returns; re-raises what it raises (both pickled back). Raises
-    LimitError when it went over a limit, Cancelled when cancelled, and ScanError when
-    the child died on its own (a crash, the kernel's OOM killer). Where fork is not
-    available (Windows) the work runs in this process, its sizes checked only."""
+    Returns what it returns; re-raises what it raises (both pickled, so `function` is a
+    module-level function). Raises LimitError when it went over a limit, Cancelled when
+    cancelled, and ScanError when the child died on its own (a crash, the kernel's OOM
+    killer). The helper is forked at the first call and serves the calls after it
+    (a fork per scan cost 10 % of a batch's throughput: fresh memory for every scan);
+    a killed one is forked again at the next call. Calls from several threads take
+    turns. Where fork is not available (Windows) the work runs in this process, its
+    sizes checked only."""
     if not hasattr(os, "fork"):
         return function(*args)
     import psutil
 
-    readable, writable = os.pipe()
-    parent = os.getpid()
-    pid = os.fork()
-    if pid == 0:  # the child: do the work, send the outcome, leave without cleanup
-        os.close(readable)
-        _die_with(parent)
-        _child(writable, function, args)
-    os.close(writable)
-    start, data, status = time.monotonic(), [], None
-    try:
-        watched = psutil.Process(pid)
-        while True:
-            ready, _, _ = select.select([readable], [], [], POLL_S)
-            if ready:
-                chunk = os.read(readable, 1 << 20)
-                if not chunk:  # the child closed its end: it is done
-                    break
-                data.append(chunk)
-                continue
-            if time.monotonic() - start > limits.max_seconds:
-                raise LimitError(f"took over the limit of {limits.max_seconds:g} s")
-            with contextlib.suppress(psutil.Error):
-                if watched.memory_info().rss > limits.max_memory:
-                    raise LimitError(f"needed over the memory limit of {format_bytes(limits.max_memory)}")
-            if cancelled is not None and cancelled():
-                raise Cancelled()
-        _, status = os.waitpid(pid, 0)
-    finally:
-        os.close(readable)
-        if status is None:  # stopped early: the child goes, now
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
-    if not data:
-        reason = (f"signal {signal.Signals(-os.waitstatus_to_exitcode(status)).name}"
-                  if os.WIFSIGNALED(status) else f"exit status {os.waitstatus_to_exitcode(status)}")
-        raise ScanError(f"the process rigging it died ({reason}; out of memory?)")
-    outcome, value = pickle.loads(b"".join(data))
+    global _helper
+    with _helper_lock:
+        if _helper is None or not _helper.alive():
+            _helper = _Helper()
+        helper, start = _helper, time.monotonic()
+        try:
+            helper.connection.send((function, args))
+            watched = psutil.Process(helper.pid)
+            while not helper.connection.poll(POLL_S):
+                if time.monotonic() - start > limits.max_seconds:
+                    raise LimitError(f"took over the limit of {limits.max_seconds:g} s")
+                with contextlib.suppress(psutil.Error):
+                    if watched.memory_info().rss > limits.max_memory:
+                        raise LimitError(f"needed over the memory limit of {format_bytes(limits.max_memory)}")
+                if cancelled is not None and cancelled():
+                    raise Cancelled()
+            outcome, value = helper.connection.recv()
+        except (EOFError, OSError):  # the child died on its own
+            _helper = None
+            raise ScanError(f"the process rigging it died ({helper.stop()}; out of memory?)") from None
+        except BaseException:  # over a limit, cancelled, or interrupted: the child goes, now
+            _helper = None
+            helper.stop()
+            raise
     if outcome == "error":
         raise value
     return value
 
 
-def _child(writable: int, function, args):
-    faulthandler.disable()  # a crash is reported by the parent, in one line
-    try:
-        payload = ("done", function(*args))
-    except BaseException as error:  # everything goes back to the parent, which decides
-        payload = ("error", error)
-    try:
-        data = pickle.dumps(payload)
-    except Exception:  # an unpicklable result or exception: its words are enough
-        value = payload[1]
-        data = pickle.dumps(("error", RuntimeError(f"{type(value).__name__}: {value}")))
-    with open(writable, "wb") as pipe:
-        pipe.write(data)
-    os._exit(0)
+class _Helper:
+    """A child forked from this process (it has the models this process loaded) that
+    runs the calls sent to it, one at a time."""
+
+    def __init__(self):
+        import multiprocessing
+
+        self.connection, theirs = multiprocessing.Pipe()
+        parent = os.getpid()
+        with warnings.catch_warnings():  # Python >= 3.12 warns about fork in a threaded process
+            warnings.simplefilter("ignore", DeprecationWarning)
+            self.pid = os.fork()
+        if self.pid == 0:
+            self.connection.close()
+            die_with_parent(parent)
+            faulthandler.disable()  # a crash is reported by the parent, in one line
+            _serve(theirs)
+        theirs.close()
+
+    def alive(self) -> bool:
+        return os.waitpid(self.pid, os.WNOHANG) == (0, 0)
+
+    def stop(self) -> str:
+        """Kill it (when still running) and reap it; returns how it ended."""
+        self.connection.close()
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(self.pid, signal.SIGKILL)
+        _, status = os.waitpid(self.pid, 0)
+        code = os.waitstatus_to_exitcode(status)
+        return f"signal {signal.Signals(-code).name}" if code < 0 else f"exit status {code}"
 
 
-def _die_with(parent: int) -> None:
-    """Linux: the kernel kills this child when the thread that forked it ends (with its
-    process: a killed worker or server leaves no child rigging on). Elsewhere the
+_helper: _Helper | None = None
+_helper_lock = threading.Lock()
+
+
+def _serve(connection):
+    """The helper's loop: run each call sent, send back its outcome; leave, without
+    cleanup, when the parent closes its end."""
+    while True:
+        try:
+            function, args = connection.recv()
+        except (EOFError, OSError):
+            os._exit(0)
+        try:
+            payload = ("done", function(*args))
+        except BaseException as error:  # everything goes back to the parent, which decides
+            payload = ("error", error)
+        try:
+            connection.send(payload)
+        except Exception:  # an unpicklable result or exception: its words are enough
+            connection.send(("error", RuntimeError(f"{type(payload[1]).__name__}: {payload[1]}")))
+
+
+def die_with_parent(parent: int) -> None:
+    """Linux: the kernel kills this process when the thread that started it ends (with
+    its process: a killed worker or server leaves nothing rigging on). Elsewhere the
     parent's own kill on leaving run_limited is all there is."""
     with contextlib.suppress(OSError, AttributeError):
         libc = ctypes.CDLL(None, use_errno=True)

@@ -23,6 +23,7 @@ import asyncio
 import dataclasses
 import json
 import multiprocessing
+import os
 import pickle
 import re
 import shutil
@@ -35,7 +36,7 @@ from pathlib import Path
 from .cluster import limit_threads
 from .conventions import DEFAULT, shipped
 from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError, atomic_write
-from .limits import Cancelled, ScanLimits, format_bytes, run_limited
+from .limits import Cancelled, ScanLimits, die_with_parent, format_bytes, run_limited
 
 WEB = Path(__file__).parent / "web"
 THREE = WEB / "node_modules" / "three"
@@ -114,8 +115,10 @@ def _set_status(job: Path, **fields) -> dict:
     return status
 
 
-def _worker_init():
+def _worker_init(server: int):
     from .pipeline import load_models
+
+    die_with_parent(server)  # a killed server leaves no worker writing into its jobs
 
     limit_threads()  # the processes are the parallelism
     load_models()
@@ -215,7 +218,8 @@ class Jobs:
     def start(self):
         context = multiprocessing.get_context("spawn")  # no fork of a threaded server
         self.rig_pool = self._rig_pool()
-        self.edit_pool = ProcessPoolExecutor(1, mp_context=context)
+        self.edit_pool = ProcessPoolExecutor(1, mp_context=context, initializer=die_with_parent,
+                                             initargs=(os.getpid(),))
         for _ in range(self.workers):  # start the workers and load their models now
             self.rig_pool.submit(_noop)
         for job in sorted(self.root.iterdir(), key=lambda p: _status(p).get("created", 0)):
@@ -225,7 +229,7 @@ class Jobs:
 
     def _rig_pool(self):
         return ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_worker_init)
+                                   initializer=_worker_init, initargs=(os.getpid(),))
 
     def stop(self, grace_s: float = 5.0):
         """Cancel what is queued, give a running job `grace_s` to end, then end the
