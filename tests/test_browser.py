@@ -27,23 +27,25 @@ def _free_port():
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def server_url(tmp_path_factory, viewer_assets):
-    port = _free_port()
-    jobs = tmp_path_factory.mktemp("jobs")
+def _start_server(port, jobs):
     process = subprocess.Popen([sys.executable, "-m", "scanrig", "serve", "--port", str(port), "--jobs", str(jobs)],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    url = f"http://127.0.0.1:{port}"
     start = time.monotonic()
     while True:
         try:
             socket.create_connection(("127.0.0.1", port), timeout=1).close()
-            break
+            return process
         except OSError:
             assert process.poll() is None, process.stdout.read()
             assert time.monotonic() - start < 60, "the server did not start"
             time.sleep(0.2)
-    yield url
+
+
+@pytest.fixture(scope="module")
+def server_url(tmp_path_factory, viewer_assets):
+    port = _free_port()
+    process = _start_server(port, tmp_path_factory.mktemp("jobs"))
+    yield f"http://127.0.0.1:{port}"
     process.terminate()
     process.wait(timeout=30)
 
@@ -144,3 +146,32 @@ def test_a_bad_upload_is_explained_in_the_page(server_url, browser, tmp_path):
     _wait(lambda: _state(browser) == "failed", timeout=30)
     message = browser.find_element("id", "message")
     assert "not a PLY" in message.text and message.get_attribute("class") == "error"
+
+
+def test_the_page_survives_a_server_restart_and_keeps_a_permalink(browser, viewer_assets, tmp_path):
+    """SIGKILL of the server mid-job: the page keeps retrying, and once the server is
+    back (it resumes the job) shows the rig by itself; the job's permalink and the
+    page's job list lead back to it."""
+    import signal
+
+    port, jobs = _free_port(), tmp_path / "jobs"
+    server = _start_server(port, jobs)
+    try:
+        browser.get(f"http://127.0.0.1:{port}/")
+        browser.find_element("id", "file").send_keys(str(EXAMPLE))
+        _wait(lambda: "#job=" in browser.current_url, timeout=30)
+        server.send_signal(signal.SIGKILL)
+        server.wait()
+        _wait(lambda: "retrying" in browser.find_element("id", "message").text, timeout=30)
+        server = _start_server(port, jobs)
+        _wait(lambda: _state(browser) in ("done", "failed"))
+        assert _state(browser) == "done", browser.find_element("id", "message").text
+        permalink = browser.current_url
+        browser.get("about:blank")
+        browser.get(permalink)
+        _wait(lambda: _state(browser) == "done", timeout=60)
+        assert len(browser.find_elements("css selector", "#joints li")) == 21
+        assert len(browser.find_elements("css selector", "#history li a")) == 1
+    finally:
+        server.terminate()
+        server.wait(timeout=30)

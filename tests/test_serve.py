@@ -198,6 +198,36 @@ def test_deleting_a_running_job_stops_its_work_at_once(server):
     assert not (server.jobs / job_id).exists()
 
 
+def test_other_sites_cannot_change_state_and_bad_requests_are_json(server, rigged):
+    before = set(server.jobs.iterdir())
+    for headers in ({"Origin": "https://evil.example"}, {"Sec-Fetch-Site": "cross-site"}):
+        response = server.post("/api/jobs", params={"name": "x.ply"}, content=EXAMPLE.read_bytes(),
+                               headers={"Content-Type": "text/plain", **headers})
+        assert response.status_code == 403 and "another site" in response.json()["error"]
+        job_id = rigged[0]["id"]
+        assert server.delete(f"/api/jobs/{job_id}", headers=headers).status_code == 403
+    assert set(server.jobs.iterdir()) == before
+    same = server.post("/api/jobs", params={"name": "x.ply"}, content=b"", headers={"Origin": "http://testserver"})
+    assert same.status_code == 400  # the page's own origin gets through (and is told the file is empty)
+    assert server.get("/docs").status_code == 404 and server.get("/openapi.json").status_code == 404
+    response = server.put(f"/api/jobs/{rigged[0]['id']}/joints", json={"joints": {"l_elbow": [1e200, 0, 0]}})
+    assert response.status_code == 400 and "far outside the scan" in response.json()["error"]
+
+
+def test_a_token_guards_every_request_but_the_assets(tmp_path):
+    from fastapi.testclient import TestClient
+
+    client = TestClient(create_app(tmp_path / "jobs", token="s3cret"))  # no lifespan: no workers needed
+    assert client.get("/api/motions").status_code == 401
+    assert client.get("/", params={"token": "wrong"}).status_code == 401
+    assert client.get("/api/motions", headers={"Authorization": "Bearer s3cret"}).status_code == 200
+    assert client.get("/static/app.js").status_code == 200
+    page = client.get("/", params={"token": "s3cret"})
+    assert page.status_code == 200 and "scanrig_token" in page.headers["set-cookie"]
+    assert "samesite=strict" in page.headers["set-cookie"].lower()
+    assert client.get("/api/motions").status_code == 200  # the page's requests carry the cookie
+
+
 def test_serve_command_refuses_a_busy_port(tmp_path, capsys, viewer_assets):
     import socket
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -146,7 +147,8 @@ def _serve(args) -> int:
     if _limits(args) is None:
         return EXIT_USAGE
     try:
-        serve(args.host, args.port, jobs_dir=args.jobs, limits=_limits(args), workers=args.workers)
+        serve(args.host, args.port, jobs_dir=args.jobs, limits=_limits(args), workers=args.workers,
+              token=args.token or os.environ.get("SCANRIG_TOKEN"))
     except ScanError as error:
         print(f"scanrig: error: {error}", file=sys.stderr)
         return EXIT_USAGE
@@ -384,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--jobs", default="scanrig-jobs", help="folder for uploads and results (kept until deleted)")
     serve.add_argument("--workers", type=int, default=1, help="rigging processes (each holds the models)")
+    serve.add_argument("--token", help="needed by every request (default: none on localhost, a random one beyond "
+                                       "it); also from $SCANRIG_TOKEN")
     _add_limits(serve)
     serve.set_defaults(run=_serve)
 

@@ -128,10 +128,15 @@ class Rig:
         if self.radii is None:  # pickled by an earlier version, which kept no radii
             raise ValueError("this rig was saved by an older scanrig; rig the scan again to move its joints")
         joints, confidence = self.joints.copy(), self.confidence.copy()
+        low, high = self.scan.vertices.min(axis=0), self.scan.vertices.max(axis=0)
+        margin = 0.5 * np.linalg.norm(high - low)  # a correction stays near the body
         for name, position in moved.items():
             position = np.asarray(position, float).reshape(3)
             if not np.isfinite(position).all():
                 raise ValueError(f"joint {name!r}: the position must be 3 finite numbers")
+            if np.any(position < low - margin) or np.any(position > high + margin):
+                raise ValueError(f"joint {name!r}: the position is far outside the scan "
+                                 f"(its box spans {_rounded(low, 3)} to {_rounded(high, 3)})")
             joints[JOINT_INDEX[name]] = position
             confidence[JOINT_INDEX[name]] = 1.0
         weights, original_weights = skin_scan(self.scan, self.frame, self.centers, self.radii,

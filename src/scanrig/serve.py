@@ -42,8 +42,10 @@ WEB = Path(__file__).parent / "web"
 THREE = WEB / "node_modules" / "three"
 SCAN_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES)))
 JOB_ID = re.compile(r"^[0-9a-f]{32}$")
-# how far along a job is when each stage of rig() ends
-STAGE_PROGRESS = {"load": 0.1, "interior": 0.5, "orient": 0.6, "segment": 0.8, "joints": 0.85, "skin": 0.9}
+# when each stage of rig() ends: the stage that runs next (the page names it), and how
+# far along the job is then
+NEXT_STAGE = {"load": ("interior", 0.1), "interior": ("orient", 0.5), "orient": ("segment", 0.6),
+              "segment": ("joints", 0.8), "joints": ("skin", 0.85), "skin": ("export", 0.9)}
 OUTPUTS = {"glb": "scan.rig.glb", "json": "scan.rig.json", "bvh": "scan.rig.bvh"}
 MEDIA = {"glb": "model/gltf-binary", "json": "application/json", "bvh": "text/plain"}
 
@@ -155,13 +157,18 @@ def _rig_job(job_dir: str, limits: ScanLimits) -> None:
                     finished=time.time())
 
 
+def _stage_ended(job: Path, ended: str) -> None:
+    stage, fraction = NEXT_STAGE.get(ended, ("export", 0.9))
+    _set_status(job, stage=stage, progress=fraction)
+
+
 def _rig_and_save(job_dir: str, limits: ScanLimits) -> None:
     from .pipeline import rig
 
     job = Path(job_dir)
     status = _status(job)
     result = rig(job / f"scan{status['suffix']}", skeleton=status.get("skeleton", DEFAULT), limits=limits,
-                 progress=lambda stage: _set_status(job, stage=stage, progress=STAGE_PROGRESS.get(stage, 0.9)))
+                 progress=lambda ended: _stage_ended(job, ended))
     _set_status(job, stage="export", progress=0.95)
     _save_outputs(job, result)
     _set_status(job, **_rig_summary(result), state="done", stage="done", progress=1.0,
@@ -302,9 +309,14 @@ class Jobs:
         shutil.rmtree(job, ignore_errors=True)
 
 
-def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1):
+def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1, token: str | None = None):
     """The FastAPI application (uvicorn runs it). An upload over limits.max_bytes is
-    refused as it streams in; each job is rigged within `limits`."""
+    refused as it streams in; each job is rigged within `limits`. A request that
+    changes state must come from the page's own origin (a browser says where a request
+    comes from: another site's form or script is refused). With a `token`, every
+    request but the static assets needs it: the page's URL carries it once
+    (`/?token=...`, kept in a same-site cookie), API clients send `Authorization:
+    Bearer <token>`."""
     import contextlib
 
     from fastapi import FastAPI, Request
@@ -323,8 +335,18 @@ def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1)
         yield
         jobs.stop()
 
-    app = FastAPI(title="scanrig", lifespan=lifespan)
+    app = FastAPI(title="scanrig", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
     app.state.jobs = jobs
+
+    @app.middleware("http")
+    async def guard(request: Request, call_next):
+        refusal = _refusal(request, token)
+        if refusal is not None:
+            return JSONResponse({"error": refusal[1]}, status_code=refusal[0])
+        response = await call_next(request)
+        if token is not None and request.query_params.get("token") == token:
+            response.set_cookie(TOKEN_COOKIE, token, httponly=True, samesite="strict")
+        return response
     app.mount("/static", StaticFiles(directory=WEB / "static"), name="static")
     app.mount("/vendor/three", StaticFiles(directory=THREE), name="three")
 
@@ -460,12 +482,42 @@ def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1)
     return app
 
 
+TOKEN_COOKIE = "scanrig_token"
+STATE_CHANGING = {"POST", "PUT", "PATCH", "DELETE"}
+
+
+def _refusal(request, token: str | None) -> tuple[int, str] | None:
+    """(status, message) when a request is refused, else None."""
+    import hmac
+    from urllib.parse import urlsplit
+
+    if token is not None and not request.url.path.startswith(("/static/", "/vendor/")):
+        given = (request.cookies.get(TOKEN_COOKIE) or request.query_params.get("token")
+                 or request.headers.get("authorization", "").removeprefix("Bearer ").strip())
+        if not hmac.compare_digest(given.encode(), token.encode()):
+            return 401, "this server needs its token: open the address it printed, or send Authorization: Bearer TOKEN"
+    if request.method in STATE_CHANGING:
+        site = request.headers.get("sec-fetch-site")
+        origin = request.headers.get("origin")
+        if (site is not None and site not in ("same-origin", "none")) or \
+                (origin is not None and urlsplit(origin).netloc != request.headers.get("host")):
+            return 403, "refused: the request comes from another site"
+    return None
+
+
 def serve(host: str = "127.0.0.1", port: int = 8000, *, jobs_dir="scanrig-jobs", limits: ScanLimits = ScanLimits(),
-          workers: int = 1) -> None:
-    """Run the web app until Ctrl-C."""
+          workers: int = 1, token: str | None = None) -> None:
+    """Run the web app until Ctrl-C. Beyond this machine (a host other than a loopback
+    address) it always needs a token: `token`, or a random one it prints."""
+    import ipaddress
+    import secrets
+    import socket
+
     import uvicorn
 
-    import socket
+    loopback = host == "localhost" or (host.replace(".", "").isdigit() and ipaddress.ip_address(host).is_loopback)
+    if not loopback and token is None:
+        token = secrets.token_urlsafe(16)
 
     if not (THREE / "build" / "three.module.js").exists():
         raise ScanError(f"the viewer's three.js is not installed: run `npm ci --prefix {WEB}`")
@@ -474,6 +526,10 @@ def serve(host: str = "127.0.0.1", port: int = 8000, *, jobs_dir="scanrig-jobs",
             pass
     except OSError as error:
         raise ScanError(f"cannot listen on {host}:{port} ({(error.strerror or str(error)).split(' (')[0].lower()})") from None
-    app = create_app(jobs_dir, limits=limits, workers=workers)
-    print(f"scanrig: serving on http://{host}:{port} (jobs in {Path(jobs_dir).resolve()})", flush=True)
+    app = create_app(jobs_dir, limits=limits, workers=workers, token=token)
+    address = f"http://{host}:{port}/" + (f"?token={token}" if token else "")
+    if not loopback:
+        print(f"scanrig: warning: {host} is reachable from other machines; anyone with the token can use "
+              "this server (plain HTTP: put it behind TLS on an untrusted network)", flush=True)
+    print(f"scanrig: serving on {address} (jobs in {Path(jobs_dir).resolve()})", flush=True)
     uvicorn.run(app, host=host, port=port, log_level="warning")

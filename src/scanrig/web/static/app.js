@@ -50,11 +50,29 @@ function resize() {
   }
 }
 
+// while a motion plays, the camera travels with the hips (root motion would carry the
+// body out of view), keeping the user's angle and distance
+const followed = { last: null };
+function follow() {
+  const hips = model && model.getObjectByName('hips');
+  if (!hips) return;
+  const now = hips.getWorldPosition(new THREE.Vector3());
+  if (followed.last) {
+    const step = now.clone().sub(followed.last).setY(0);
+    camera.position.add(step);
+    controls.target.add(step);
+  }
+  followed.last = now;
+}
+
 function frame(time) {
   requestAnimationFrame(frame);
   resize();
   timer.update(time);
-  if (mixer) mixer.update(timer.getDelta());
+  if (mixer) {
+    mixer.update(timer.getDelta());
+    follow();
+  }
   for (const m of markers) if (!dragging || dragging.marker !== m) m.userData.bone.getWorldPosition(m.position);
   controls.update();
   renderer.render(scene, camera);
@@ -78,6 +96,8 @@ function upload(file) {
     try { body = JSON.parse(xhr.responseText); } catch (e) { /* not JSON */ }
     if (xhr.status >= 400) return fail(body.error || `the upload was refused (HTTP ${xhr.status})`);
     job = body;
+    remember(job);
+    history.replaceState(null, '', `#job=${job.id}`);  // the permalink: reload or share it
     say(`Rigging ${job.name}…`);
     poll();
   };
@@ -88,27 +108,87 @@ function upload(file) {
 function fail(text) {
   say(text, 'error');
   $('progress').hidden = true;
+  $('delete').hidden = !(job && job.id);  // a failed job can be deleted too
   document.body.dataset.state = 'failed';
 }
 
-async function poll() {
-  const response = await fetch(`/api/jobs/${job.id}`);
-  const status = await response.json();
+async function poll(delay = 250) {
+  const id = job && job.id;
+  let response, status;
+  try {
+    response = await fetch(`/api/jobs/${id}`);
+    status = await response.json();
+  } catch (e) {  // the server restarts or the network dropped: keep trying, the job goes on
+    if (!job || job.id !== id) return;
+    say(`Connection to the server lost; retrying… (${job.name || 'the job'} is kept on the server)`, 'error');
+    return setTimeout(() => poll(Math.min(2 * delay, 4000)), delay);
+  }
+  if (!job || job.id !== id) return;  // another job was opened meanwhile
   if (!response.ok) return fail(status.error);
   if (status.state === 'queued') {
+    say(`Rigging ${status.name}…`);
     progress(0.1, status.position ? `queued: ${status.position} ahead` : 'queued');
   } else if (status.state === 'running') {
-    progress(0.1 + 0.9 * status.progress, status.stage);
+    say(`Rigging ${status.name}…`);
+    progress(0.1 + 0.9 * status.progress, `${status.stage}…`);
   }
   if (status.state === 'done') {
     job = status;
     await showRig();
   } else if (status.state === 'failed') {
+    job = status;
     fail(status.error);
   } else {
     setTimeout(poll, 250);
   }
 }
+
+// ------------------------------------------------------------------ this browser's jobs and permalinks
+
+const HISTORY = 'scanrig.jobs';
+
+function remembered() {
+  try { return JSON.parse(localStorage.getItem(HISTORY)) || []; } catch (e) { return []; }
+}
+
+function remember(status) {
+  const jobs = remembered().filter((j) => j.id !== status.id);
+  jobs.unshift({ id: status.id, name: status.name, created: status.created || Date.now() / 1000 });
+  localStorage.setItem(HISTORY, JSON.stringify(jobs.slice(0, 50)));
+  listJobs();
+}
+
+function forget(id) {
+  localStorage.setItem(HISTORY, JSON.stringify(remembered().filter((j) => j.id !== id)));
+  listJobs();
+}
+
+function listJobs() {
+  const list = $('history');
+  list.innerHTML = '';
+  for (const { id, name } of remembered()) {
+    const item = document.createElement('li');
+    const link = document.createElement('a');
+    link.href = `#job=${id}`;
+    link.textContent = name || id.slice(0, 8);
+    item.appendChild(link);
+    list.appendChild(item);
+  }
+  $('jobs').hidden = !list.children.length;
+}
+
+function openJob(id) {  // a job from its permalink: where it is now, whatever happened meanwhile
+  if (job && job.id === id) return;
+  clear();
+  job = { id };
+  say('Opening the job…');
+  poll();
+}
+
+window.addEventListener('hashchange', () => {
+  const id = new URLSearchParams(location.hash.slice(1)).get('job');
+  if (id) openJob(id);
+});
 
 // ------------------------------------------------------------------ the rig in the viewer
 
@@ -119,6 +199,7 @@ function clear() {
   model = helper = mixer = null;
   markers = [];
   $('result').hidden = true;
+  $('delete').hidden = true;
   $('joints').innerHTML = '';
 }
 
@@ -164,6 +245,7 @@ async function showRig(keepCamera = false) {
   if (!keepCamera) frameCamera();
   $('progress').hidden = true;
   $('result').hidden = false;
+  $('delete').hidden = false;
   for (const kind of ['glb', 'json', 'bvh']) $(`dl-${kind}`).href = `/api/jobs/${job.id}/files/${kind}`;
   $('joints').innerHTML = '';
   for (const [name, confidence] of Object.entries(job.confidence)) {
@@ -255,6 +337,7 @@ $('play').addEventListener('click', async () => {
   const body = await response.json();
   if (!response.ok) return say(body.error, 'error');
   const gltf = await load(body.url);
+  followed.last = null;
   mixer = new THREE.AnimationMixer(model);
   mixer.clipAction(gltf.animations[0]).play();
   say(`Playing ${$('motion').value}.`, 'ok');
@@ -267,8 +350,10 @@ $('rest').addEventListener('click', async () => {
 
 $('delete').addEventListener('click', async () => {
   await fetch(`/api/jobs/${job.id}`, { method: 'DELETE' });
+  forget(job.id);
   clear();
   job = null;
+  history.replaceState(null, '', location.pathname);
   say('Deleted.');
   document.body.dataset.state = 'idle';
 });
@@ -282,3 +367,7 @@ drop.addEventListener('drop', (e) => {
   drop.classList.remove('over');
   if (e.dataTransfer.files[0]) upload(e.dataTransfer.files[0]);
 });
+
+listJobs();
+const linked = new URLSearchParams(location.hash.slice(1)).get('job');
+if (linked) openJob(linked);
