@@ -1,6 +1,6 @@
 """`scanrig serve` under load: N concurrent uploads of a ~50 MB scan.
 
-    python benchmarks/serve.py [--uploads 20] [--workers 1]
+    python benchmarks/serve.py [--uploads 20] [--workers 1] [--skip-load]
 
 The scan: the committed test body subdivided 3 times (1.7 M faces), turned and in
 millimetres, as binary PLY with double positions and float normals (~53 MB). The
@@ -9,7 +9,15 @@ server runs as `scanrig serve` in its own process; N client threads stream the f
 upload: the upload's duration, the time from the upload's end to the first progress
 the page gets (the job's status: queued with its place, or running with its stage),
 the wait until its rigging started, and until it was done; whether any was lost; and
-the peak memory of the server process alone and with its workers, sampled every 0.1 s.
+the peak memory of the server process alone and with its workers, sampled every 0.1 s;
+and the latency of the page's own GETs (the page and a job's status, every 0.1 s)
+while the uploads stream in (target p95 under 100 ms).
+
+Then what a hostile or unlucky day brings, on a fresh server (--skip-load runs only
+this part): a 25 M-point PLY (300 MB) upload and a normal scan queued behind it (refused
+or finished within the limits, the queue moves); DELETE of a running job (its work
+stops within 2 s); SIGKILL of the server mid-job (no process left, the job resumed once
+after a restart, its outputs written once).
 """
 import argparse
 import os
@@ -63,14 +71,108 @@ def _percentile(values, q):
 
 
 def main():
-    import httpx
-
     parser = argparse.ArgumentParser()
     parser.add_argument("--uploads", type=int, default=20)
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--skip-load", action="store_true", help="only the hostile-day checks")
     args = parser.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, "
           f"{psutil.virtual_memory().total / 2 ** 30:.0f} GiB, python {platform.python_version()}")
+    if not args.skip_load:
+        load(args)
+    hostile_day()
+
+
+def _start(port, jobs, workers=1):
+    import httpx
+
+    server = subprocess.Popen([sys.executable, "-m", "scanrig", "serve", "--port", str(port), "--jobs", str(jobs),
+                               "--workers", str(workers)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    while True:
+        try:
+            httpx.get(f"http://127.0.0.1:{port}/api/motions", timeout=1)
+            return server
+        except httpx.HTTPError:
+            time.sleep(0.2)
+
+
+def _wait(http, url, job, states=("done", "failed"), timeout=600):
+    start = time.perf_counter()
+    while time.perf_counter() - start < timeout:
+        status = http.get(f"{url}/api/jobs/{job}").json()
+        if status.get("state") in states:
+            return status, time.perf_counter() - start
+        time.sleep(0.05)
+    raise TimeoutError(job)
+
+
+def hostile_day():
+    import httpx
+
+    example = ROOT / "examples" / "scan.ply"
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        huge = folder / "huge.ply"
+        count = 25_000_000
+        with open(huge, "wb") as f:  # a photogrammetry cloud: 25 M points, float xyz
+            f.write(f"ply\nformat binary_little_endian 1.0\nelement vertex {count}\nproperty float x\n"
+                    "property float y\nproperty float z\nend_header\n".encode())
+            rng = np.random.default_rng(0)
+            for _ in range(25):
+                f.write((rng.random((count // 25, 3), np.float32) * [0.5, 1.7, 0.3]).astype("<f4").tobytes())
+        port = _free_port()
+        url = f"http://127.0.0.1:{port}"
+        server = _start(port, folder / "jobs")
+        print(f"\nhostile day: a {huge.stat().st_size / 1e6:.0f} MB PLY of {count:,} points, then the example scan")
+        with httpx.Client(timeout=600) as http:
+            start = time.perf_counter()
+            with open(huge, "rb") as f:
+                big = http.post(f"{url}/api/jobs", params={"name": "huge.ply"}, content=f)
+            uploaded = time.perf_counter() - start
+            small = http.post(f"{url}/api/jobs", params={"name": "scan.ply"}, content=example.read_bytes()).json()
+            if big.status_code == 201:
+                status, seconds = _wait(http, url, big.json()["id"])
+                print(f"- 25 M points: uploaded in {uploaded:.1f} s, {status['state']} {seconds:.2f} s later"
+                      f" ({status.get('error')})")
+            else:
+                print(f"- 25 M points: refused with {big.status_code} {big.json().get('error')}")
+            status, seconds = _wait(http, url, small["id"])
+            print(f"- the scan queued behind it: {status['state']} {seconds:.1f} s after its upload")
+
+            job = http.post(f"{url}/api/jobs", params={"name": "scan.ply"}, content=example.read_bytes()).json()
+            _wait(http, url, job["id"], states=("running",))
+            time.sleep(1.0)
+            workers = psutil.Process(server.pid).children(recursive=True)
+            busy = [p for p in workers if p.children()]
+            start = time.perf_counter()
+            http.delete(f"{url}/api/jobs/{job['id']}")
+            while any(p.children() for p in busy):
+                time.sleep(0.02)
+            print(f"- DELETE of a running job: its work stopped {time.perf_counter() - start:.2f} s later "
+                  f"(target <= 2 s); {len(busy)} busy worker(s) seen")
+
+            job = http.post(f"{url}/api/jobs", params={"name": "scan.ply"}, content=example.read_bytes()).json()
+            _wait(http, url, job["id"], states=("running",))
+            time.sleep(1.0)
+            tree = psutil.Process(server.pid).children(recursive=True)
+            server.kill()
+            server.wait()
+            time.sleep(2.0)
+            left = [p for p in tree if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+            server = _start(port, folder / "jobs")
+            status, seconds = _wait(http, url, job["id"])
+            time.sleep(3.0)  # time for a stale worker, were one left, to write again
+            again = http.get(f"{url}/api/jobs/{job['id']}").json()
+            print(f"- SIGKILL of the server mid-job: {len(left)} of its {len(tree)} processes left 2 s later; "
+                  f"after a restart the job was {status['state']} {seconds:.1f} s later, version "
+                  f"{status.get('version')} (3 s later: version {again.get('version')})")
+        server.terminate()
+        server.wait(timeout=30)
+
+
+def load(args):
+    import httpx
+
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         scan = folder / "big.ply"
@@ -136,8 +238,21 @@ def main():
                     time.sleep(0.1)
             results[i] = record
 
+        latencies = []
+
+        def probe():  # what an open page asks while the uploads stream in
+            with httpx.Client(timeout=30) as http:
+                while not stop.is_set():
+                    for path in ("/", "/api/motions"):
+                        start = time.perf_counter()
+                        http.get(url + path)
+                        latencies.append(time.perf_counter() - start)
+                    time.sleep(0.1)
+
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
+        prober = threading.Thread(target=probe, daemon=True)
+        prober.start()
         start = time.perf_counter()
         threads = [threading.Thread(target=client, args=(i,)) for i in range(args.uploads)]
         for t in threads:
@@ -159,6 +274,8 @@ def main():
         print(f"| {label} | {_percentile(values, 50):.3f} | {_percentile(values, 95):.3f} | {max(values):.3f} |")
     print(f"\n{len(done)} of {args.uploads} done, {len(lost)} lost or failed"
           + (f": {[r.get('error') for r in lost][:3]}" if lost else ""))
+    print(f"page GETs during the uploads: {len(latencies)}, median {1000 * _percentile(latencies, 50):.0f} ms, "
+          f"p95 {1000 * _percentile(latencies, 95):.0f} ms, max {1000 * max(latencies):.0f} ms (target p95 < 100 ms)")
     print(f"wall {wall:.1f} s; peak memory: the server process {peak['server'] / 2 ** 20:.0f} MiB, with its "
           f"worker processes {peak['bytes'] / 2 ** 20:.0f} MiB (the uploads together: "
           f"{args.uploads * size / 2 ** 20:.0f} MiB)")

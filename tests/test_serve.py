@@ -214,7 +214,7 @@ def test_other_sites_cannot_change_state_and_bad_requests_are_json(server, rigge
     assert response.status_code == 400 and "far outside the scan" in response.json()["error"]
 
 
-def test_a_token_guards_every_request_but_the_assets(tmp_path):
+def test_a_token_guards_every_request_but_the_assets(tmp_path, viewer_assets):
     from fastapi.testclient import TestClient
 
     client = TestClient(create_app(tmp_path / "jobs", token="s3cret"))  # no lifespan: no workers needed
@@ -226,6 +226,34 @@ def test_a_token_guards_every_request_but_the_assets(tmp_path):
     assert page.status_code == 200 and "scanrig_token" in page.headers["set-cookie"]
     assert "samesite=strict" in page.headers["set-cookie"].lower()
     assert client.get("/api/motions").status_code == 200  # the page's requests carry the cookie
+
+
+def test_the_wheel_ships_a_working_viewer(tmp_path, viewer_assets):
+    """A built wheel holds the three.js the page imports (setup.py copies it from
+    node_modules at build time): installed without npm, the viewer's modules load."""
+    import subprocess
+    import sys
+    import zipfile
+
+    root = Path(__file__).parents[1]
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
+                    str(tmp_path), str(root)], check=True, capture_output=True)
+    wheel = next(tmp_path.glob("scanrig-*.whl"))
+    names = set(zipfile.ZipFile(wheel).namelist())
+    shipped = {n.split("node_modules/three/", 1)[1] for n in names if "node_modules/three/" in n}
+    assert {"build/three.module.js", "build/three.core.js", "examples/jsm/loaders/GLTFLoader.js"} <= shipped
+    assert wheel.stat().st_size < 8e6
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+                   check=True, capture_output=True)
+    script = ("from fastapi.testclient import TestClient; from scanrig.serve import create_app, WEB; "
+              "import sys; c = TestClient(create_app(sys.argv[1])); print(WEB); "
+              "print(*[c.get(p).status_code for p in ('/vendor/three/build/three.module.js', "
+              "'/vendor/three/examples/jsm/controls/OrbitControls.js', '/static/app.js')])")
+    result = subprocess.run([sys.executable, "-c", script, str(tmp_path / "jobs")], capture_output=True, text=True,
+                            env={**__import__("os").environ, "PYTHONPATH": str(target)}, check=True)
+    where, codes = result.stdout.split("\n")[:2]
+    assert where.startswith(str(target)) and codes == "200 200 200"
 
 
 def test_serve_command_refuses_a_busy_port(tmp_path, capsys, viewer_assets):
@@ -269,6 +297,26 @@ def test_a_killed_server_leaves_no_worker_behind(tmp_path):
     while any(w.is_running() and w.status() != psutil.STATUS_ZOMBIE for w in workers):
         assert time.monotonic() - start < 5, "a worker outlived its server"
         time.sleep(0.05)
+
+
+def test_tidy_removes_what_kills_and_time_left(tmp_path):
+    import os
+
+    from scanrig.serve import Jobs
+
+    root = tmp_path / "jobs"
+    jobs = Jobs(root, keep_days=30)
+    old, fresh, abandoned = (root / name for name in ("a" * 32, "b" * 32, "c" * 32))
+    for job, updated in ((old, time.time() - 31 * 86400), (fresh, time.time())):
+        job.mkdir()
+        (job / "status.json").write_text(json.dumps({"state": "done", "version": 2, "updated": updated}))
+    for name in (".scan.rig.glb.x1y2.tmp", "upload.part", "anim-walk-v1.glb", "anim-walk-v2.glb", "scan.rig.glb"):
+        (fresh / name).write_bytes(b"x")
+    abandoned.mkdir()
+    os.utime(abandoned, (time.time() - 7200, time.time() - 7200))
+    jobs.tidy()
+    assert sorted(p.name for p in root.iterdir()) == [fresh.name]
+    assert sorted(p.name for p in fresh.iterdir()) == ["anim-walk-v2.glb", "scan.rig.glb", "status.json"]
 
 
 def test_a_stopped_server_leaves_no_worker_behind(tmp_path):

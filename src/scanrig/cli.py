@@ -148,7 +148,7 @@ def _serve(args) -> int:
         return EXIT_USAGE
     try:
         serve(args.host, args.port, jobs_dir=args.jobs, limits=_limits(args), workers=args.workers,
-              token=args.token or os.environ.get("SCANRIG_TOKEN"))
+              token=args.token or os.environ.get("SCANRIG_TOKEN"), web_dir=args.web_dir, keep_days=args.keep_days)
     except ScanError as error:
         print(f"scanrig: error: {error}", file=sys.stderr)
         return EXIT_USAGE
@@ -388,6 +388,10 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--workers", type=int, default=1, help="rigging processes (each holds the models)")
     serve.add_argument("--token", help="needed by every request (default: none on localhost, a random one beyond "
                                        "it); also from $SCANRIG_TOKEN")
+    serve.add_argument("--keep-days", type=float, default=30,
+                       help="remove jobs untouched for this long, at start-up and hourly (0: keep all)")
+    serve.add_argument("--web-dir", help="a folder where `npm ci` ran with scanrig's web/package.json and "
+                                         "package-lock.json (default: the three.js the package ships)")
     _add_limits(serve)
     serve.set_defaults(run=_serve)
 

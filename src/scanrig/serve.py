@@ -39,7 +39,12 @@ from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError, atomic_write
 from .limits import Cancelled, ScanLimits, die_with_parent, format_bytes, run_limited
 
 WEB = Path(__file__).parent / "web"
-THREE = WEB / "node_modules" / "three"
+
+
+def three_dir(web_dir=None) -> Path:
+    """Where the viewer's three.js is: `web_dir`/node_modules/three, else the package's."""
+    return (Path(web_dir) if web_dir else WEB) / "node_modules" / "three"
+
 SCAN_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES)))
 JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 # when each stage of rig() ends: the stage that runs next (the page names it), and how
@@ -214,13 +219,34 @@ class Jobs:
     process) for joint corrections and animations, so that they never wait behind a
     queue of uploads."""
 
-    def __init__(self, root, workers: int = 1, limits: ScanLimits = ScanLimits()):
+    def __init__(self, root, workers: int = 1, limits: ScanLimits = ScanLimits(), keep_days: float = 30):
         self.root = Path(root)
         self.limits = limits
+        self.keep_days = keep_days   # jobs not touched for longer are removed; 0 keeps them all
         self.root.mkdir(parents=True, exist_ok=True)
         self.workers = max(1, workers)
         self.queue: list[str] = []   # ids sent to the rig pool, in order, not yet finished
+        self.deleted: set[str] = set()  # deleted while a worker was on them: removed again when it ends
+        self.editing: set[str] = set()  # ids with a correction or an animation under way
         self.rig_pool = self.edit_pool = None
+
+    def tidy(self):
+        """Remove what a kill or time left behind: expired jobs, folders that never got a
+        status, temp files and interrupted uploads, animations of older versions."""
+        for job in list(self.root.iterdir()):
+            status = _status(job)
+            if not job.is_dir() or job.name in self.queue or job.name in self.editing:
+                continue
+            expired = self.keep_days and time.time() - status.get("updated", 0) > self.keep_days * 86400
+            abandoned = not status and time.time() - job.stat().st_mtime > 3600  # not an upload under way
+            if abandoned or expired:
+                shutil.rmtree(job, ignore_errors=True)
+                continue
+            for path in job.iterdir():
+                stale = path.name.startswith(".") and path.name.endswith(".tmp") or path.name == "upload.part"
+                anim = re.fullmatch(r"anim-.+-v(\d+)\.glb", path.name)
+                if stale or (anim and int(anim.group(1)) != status.get("version")):
+                    path.unlink(missing_ok=True)
 
     def start(self):
         context = multiprocessing.get_context("spawn")  # no fork of a threaded server
@@ -229,6 +255,7 @@ class Jobs:
                                              initargs=(os.getpid(),))
         for _ in range(self.workers):  # start the workers and load their models now
             self.rig_pool.submit(_noop)
+        self.tidy()
         for job in sorted(self.root.iterdir(), key=lambda p: _status(p).get("created", 0)):
             if _status(job).get("state") in ("queued", "running"):  # the server stopped mid-way
                 _set_status(job, state="queued", stage="queued", progress=0.0)
@@ -278,6 +305,10 @@ class Jobs:
     def _finished(self, job_id, future, pool):
         if job_id in self.queue:
             self.queue.remove(job_id)
+        if job_id in self.deleted:  # what its worker wrote before it stopped goes too
+            self.deleted.discard(job_id)
+            shutil.rmtree(self.root / job_id, ignore_errors=True)
+            return
         error = None if future.cancelled() else future.exception()
         if isinstance(error, BrokenProcessPool):
             # a worker died (killed, out of memory): its own job fails, the others retry
@@ -299,24 +330,35 @@ class Jobs:
             status["position"] = sum(_status(self.root / j).get("state") == "queued" for j in ahead)
         return {"id": job_id, **status}
 
-    async def run_edit(self, function, *args):
-        return await asyncio.get_running_loop().run_in_executor(self.edit_pool, function, *args)
+    async def run_edit(self, job_id: str, function, *args):
+        self.editing.add(job_id)
+        try:
+            return await asyncio.get_running_loop().run_in_executor(self.edit_pool, function, *args)
+        finally:
+            self.editing.discard(job_id)
+            if job_id in self.deleted and job_id not in self.queue:
+                self.deleted.discard(job_id)
+                shutil.rmtree(self.root / job_id, ignore_errors=True)
 
     def delete(self, job_id: str):
+        """Remove the job now; a worker busy on it stops within a poll (its rigging
+        is cancelled) and whatever it wrote meanwhile is removed when it ends."""
         job = self.path(job_id)
-        if job_id in self.queue:
-            _set_status(job, state="deleted")
+        if job_id in self.queue or job_id in self.editing:
+            self.deleted.add(job_id)
         shutil.rmtree(job, ignore_errors=True)
 
 
-def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1, token: str | None = None):
+def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1, token: str | None = None,
+               web_dir=None, keep_days: float = 30):
     """The FastAPI application (uvicorn runs it). An upload over limits.max_bytes is
     refused as it streams in; each job is rigged within `limits`. A request that
     changes state must come from the page's own origin (a browser says where a request
     comes from: another site's form or script is refused). With a `token`, every
     request but the static assets needs it: the page's URL carries it once
     (`/?token=...`, kept in a same-site cookie), API clients send `Authorization:
-    Bearer <token>`."""
+    Bearer <token>`. three.js comes from `web_dir`/node_modules/three when given, else
+    from the package (a wheel ships it; a checkout has it after `npm ci`)."""
     import contextlib
 
     from fastapi import FastAPI, Request
@@ -326,13 +368,15 @@ def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1,
     from starlette.exceptions import HTTPException
     from starlette.requests import ClientDisconnect
 
-    jobs = Jobs(jobs_dir, workers, limits)
+    jobs = Jobs(jobs_dir, workers, limits, keep_days)
     max_upload = limits.max_bytes
 
     @contextlib.asynccontextmanager
     async def lifespan(app):
         jobs.start()
+        tidier = asyncio.create_task(_every(3600, jobs.tidy))
         yield
+        tidier.cancel()
         jobs.stop()
 
     app = FastAPI(title="scanrig", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
@@ -348,7 +392,7 @@ def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1,
             response.set_cookie(TOKEN_COOKIE, token, httponly=True, samesite="strict")
         return response
     app.mount("/static", StaticFiles(directory=WEB / "static"), name="static")
-    app.mount("/vendor/three", StaticFiles(directory=THREE), name="three")
+    app.mount("/vendor/three", StaticFiles(directory=three_dir(web_dir), check_dir=False), name="three")
 
     @app.exception_handler(UploadError)
     async def refused(request, error: UploadError):
@@ -428,7 +472,7 @@ def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1,
                 raise ValueError
         except (ValueError, KeyError, TypeError, AttributeError):
             raise UploadError(400, 'send {"joints": {"name": [x, y, z], ...}}') from None
-        problem = await jobs.run_edit(_edit_job, str(job), moved)
+        problem = await jobs.run_edit(job_id, _edit_job, str(job), moved)
         if problem:
             raise UploadError(400, problem)
         return jobs.status(job_id)
@@ -443,7 +487,7 @@ def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1,
             raise UploadError(404, f"no bundled motion {motion!r}; there are {', '.join(motions())}")
         target = job / f"anim-{motion}-v{status['version']}.glb"
         if not target.exists():
-            await jobs.run_edit(_animate_job, str(job), motion, str(target))
+            await jobs.run_edit(job_id, _animate_job, str(job), motion, str(target))
         return {"url": f"/api/jobs/{job_id}/files/anim-{motion}?v={status['version']}"}
 
     @app.get("/api/jobs/{job_id}/files/{kind}")
@@ -482,6 +526,12 @@ def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1,
     return app
 
 
+async def _every(seconds: float, function):
+    while True:
+        await asyncio.sleep(seconds)
+        function()
+
+
 TOKEN_COOKIE = "scanrig_token"
 STATE_CHANGING = {"POST", "PUT", "PATCH", "DELETE"}
 
@@ -506,7 +556,7 @@ def _refusal(request, token: str | None) -> tuple[int, str] | None:
 
 
 def serve(host: str = "127.0.0.1", port: int = 8000, *, jobs_dir="scanrig-jobs", limits: ScanLimits = ScanLimits(),
-          workers: int = 1, token: str | None = None) -> None:
+          workers: int = 1, token: str | None = None, web_dir=None, keep_days: float = 30) -> None:
     """Run the web app until Ctrl-C. Beyond this machine (a host other than a loopback
     address) it always needs a token: `token`, or a random one it prints."""
     import ipaddress
@@ -519,14 +569,15 @@ def serve(host: str = "127.0.0.1", port: int = 8000, *, jobs_dir="scanrig-jobs",
     if not loopback and token is None:
         token = secrets.token_urlsafe(16)
 
-    if not (THREE / "build" / "three.module.js").exists():
-        raise ScanError(f"the viewer's three.js is not installed: run `npm ci --prefix {WEB}`")
+    if not (three_dir(web_dir) / "build" / "three.module.js").exists():
+        raise ScanError(f"the viewer's three.js is not in {three_dir(web_dir)}: give --web-dir DIR, a folder holding "
+                        f"a copy of {WEB / 'package.json'} and package-lock.json where `npm ci` ran")
     try:  # a clear line now rather than uvicorn's log after start-up
         with socket.create_server((host, port)):
             pass
     except OSError as error:
         raise ScanError(f"cannot listen on {host}:{port} ({(error.strerror or str(error)).split(' (')[0].lower()})") from None
-    app = create_app(jobs_dir, limits=limits, workers=workers, token=token)
+    app = create_app(jobs_dir, limits=limits, workers=workers, token=token, web_dir=web_dir, keep_days=keep_days)
     address = f"http://{host}:{port}/" + (f"?token={token}" if token else "")
     if not loopback:
         print(f"scanrig: warning: {host} is reachable from other machines; anyone with the token can use "
