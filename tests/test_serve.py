@@ -236,7 +236,7 @@ def test_the_wheel_ships_a_working_viewer(tmp_path, viewer_assets):
     import zipfile
 
     root = Path(__file__).parents[1]
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w",
                     str(tmp_path), str(root)], check=True, capture_output=True)
     wheel = next(tmp_path.glob("scanrig-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
