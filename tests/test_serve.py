@@ -61,6 +61,8 @@ def test_upload_rigs_and_serves_the_files(server, rigged):
     rig = json.loads(server.get(f"/api/jobs/{first['id']}/files/json").content)
     assert rig["format"] == "scanrig.rig/1" and len(rig["joints"]) == 21
     assert server.get(f"/api/jobs/{first['id']}/files/bvh").text.startswith("HIERARCHY")
+    # the state kept for corrections: the rig's arrays, far smaller than the GLB
+    assert (job / "rig.npz").stat().st_size < 0.5 * len(glb.content) and not list(job.glob("*.pkl"))
 
 
 def test_a_moved_joint_recomputes_the_skin(server, rigged, tmp_path):
@@ -297,6 +299,21 @@ def test_a_killed_server_leaves_no_worker_behind(tmp_path):
     while any(w.is_running() and w.status() != psutil.STATUS_ZOMBIE for w in workers):
         assert time.monotonic() - start < 5, "a worker outlived its server"
         time.sleep(0.05)
+
+
+def test_a_stale_worker_writes_nothing(tmp_path):
+    """A worker on an attempt that is no longer the job's (the server was killed and
+    restarted, and queued the job again) is refused at its first write."""
+    from scanrig.serve import _rig_job
+
+    job = tmp_path / ("d" * 32)
+    job.mkdir()
+    (job / "scan.ply").write_bytes(EXAMPLE.read_bytes())
+    status = {"state": "queued", "suffix": ".ply", "version": 0, "attempt": "new"}
+    (job / "status.json").write_text(json.dumps(status))
+    _rig_job(str(job), ScanLimits(), "old")
+    assert json.loads((job / "status.json").read_text()) == status
+    assert sorted(p.name for p in job.iterdir()) == ["scan.ply", "status.json"]
 
 
 def test_tidy_removes_what_kills_and_time_left(tmp_path):

@@ -3,7 +3,8 @@
     JOBS/<id>/scan.<ext>       the upload, streamed to disk (the user's file name is
                                never a path: only its suffix is used, once checked)
     JOBS/<id>/status.json      state, stage, progress, error, version (atomic writes)
-    JOBS/<id>/rig.pkl          the Rig, so that joint corrections recompute the skin
+    JOBS/<id>/rig.npz          the rig's arrays (the scan itself is read again from the
+                               upload), so that joint corrections recompute the skin
     JOBS/<id>/scan.rig.glb|json|bvh, anim-<motion>-v<version>.glb
 
     GET    /                                  the page (web/index.html)
@@ -20,11 +21,10 @@ the number of workers, never by the number of uploads; jobs left queued or runni
 when the server stopped are resumed when it starts again.
 """
 import asyncio
-import dataclasses
+import contextlib
 import json
 import multiprocessing
 import os
-import pickle
 import re
 import shutil
 import time
@@ -33,9 +33,11 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
+import numpy as np
+
 from .cluster import limit_threads
 from .conventions import DEFAULT, shipped
-from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError, atomic_write
+from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError, atomic_write, load_scan
 from .limits import Cancelled, ScanLimits, die_with_parent, format_bytes, run_limited
 
 WEB = Path(__file__).parent / "web"
@@ -113,10 +115,24 @@ def _status(job: Path) -> dict:
         return {}
 
 
-def _set_status(job: Path, **fields) -> dict:
+class Stale(Exception):
+    """A worker's attempt at a job that was deleted or handed to a newer attempt (after a
+    restart): it must write nothing more."""
+
+
+def _fence(job: Path, attempt: str | None) -> dict:
+    """The job's status; Stale when `attempt` is no longer the job's own."""
+    status = _status(job)
+    if attempt is not None and (not job.is_dir() or status.get("attempt") != attempt):
+        raise Stale()
+    return status
+
+
+def _set_status(job: Path, fence: str | None = None, **fields) -> dict:
+    """Update the job's status (a worker passes its attempt as `fence`)."""
     if not job.is_dir():  # deleted meanwhile: never bring it back
         return {}
-    status = {**_status(job), **fields, "updated": time.time()}
+    status = {**_fence(job, fence), **fields, "updated": time.time()}
     with atomic_write(job / "status.json", "w") as f:
         json.dump(status, f)
     return status
@@ -135,49 +151,80 @@ def _noop():
     return None
 
 
-def _save_outputs(job: Path, result) -> None:
-    if not job.is_dir():  # deleted while it was rigged
-        return
+STATE_ARRAYS = ("joints", "confidence", "up", "facing", "centers", "radii", "labels", "probabilities")
+
+
+def _save_outputs(job: Path, result, attempt: str | None = None) -> None:
+    """The files and the rig's state, each written only while `attempt` is the job's own."""
     for kind, name in OUTPUTS.items():
+        _fence(job, attempt)
+        if not job.is_dir():  # deleted while it was rigged
+            return
         result.save(job / name)
-    with atomic_write(job / "rig.pkl", "wb") as f:  # without the weights: an edit recomputes them
-        pickle.dump(dataclasses.replace(result, weights=None, original_weights=None), f,
-                    protocol=pickle.HIGHEST_PROTOCOL)
+    arrays = {name: getattr(result, name) for name in STATE_ARRAYS if getattr(result, name) is not None}
+    meta = {"units": result.units, "timings": result.timings, "up_from": result.up_from, "skeleton": result.skeleton}
+    _fence(job, attempt)
+    with atomic_write(job / "rig.npz", "wb") as f:  # without the weights: an edit recomputes them
+        np.savez(f, rotation=result.frame.rotation, origin=result.frame.origin, scale=result.frame.scale,
+                 meta=np.array(json.dumps(meta)), **arrays)
 
 
-def _rig_job(job_dir: str, limits: ScanLimits) -> None:
+def _load_rig(job: Path):
+    """The rig as `_save_outputs` left it; the scan is read again from the upload (the
+    same cleaning gives the same arrays) rather than stored a second time."""
+    from .orient import CanonicalFrame
+    from .pipeline import Rig
+
+    path = job / "rig.npz"
+    if not path.exists():
+        raise ValueError("this job was rigged by an older scanrig; upload the scan again to correct it")
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {name: data[name] for name in data.files}
+    meta = json.loads(str(arrays.pop("meta")))
+    frame = CanonicalFrame(arrays.pop("rotation"), arrays.pop("origin"), float(arrays.pop("scale")))
+    scan = load_scan(job / f"scan{_status(job)['suffix']}")
+    return Rig(scan=scan, frame=frame, units=meta["units"], timings=meta["timings"], up_from=meta["up_from"],
+               skeleton=meta["skeleton"], source=scan.source, **arrays)
+
+
+def _rig_job(job_dir: str, limits: ScanLimits, attempt: str) -> None:
     """Rig the job's scan within `limits` (from a worker process: the rigging itself runs
     in a child that is killed when it goes over a limit or the job is deleted); the
-    outcome goes to its status."""
+    outcome goes to its status. Every write is fenced by `attempt`."""
     job = Path(job_dir)
-    _set_status(job, state="running", stage="load", progress=0.02, started=time.time())
     try:
-        run_limited(_rig_and_save, job_dir, limits, limits=limits, cancelled=lambda: not job.is_dir())
-    except Cancelled:
+        _set_status(job, attempt, state="running", stage="load", progress=0.02, started=time.time())
+        run_limited(_rig_and_save, job_dir, limits, attempt, limits=limits,
+                    cancelled=lambda: not job.is_dir() or _status(job).get("attempt") != attempt)
+    except (Cancelled, Stale):
         return
     except ScanError as error:
-        _set_status(job, state="failed", error=str(error), finished=time.time())
+        _finish_failed(job, attempt, str(error))
     except Exception as error:  # a bug, still one line for the page
-        _set_status(job, state="failed", error=f"internal error: {type(error).__name__}: {error}",
-                    finished=time.time())
+        _finish_failed(job, attempt, f"internal error: {type(error).__name__}: {error}")
 
 
-def _stage_ended(job: Path, ended: str) -> None:
-    stage, fraction = NEXT_STAGE.get(ended, ("export", 0.9))
-    _set_status(job, stage=stage, progress=fraction)
+def _finish_failed(job: Path, attempt: str, error: str) -> None:
+    with contextlib.suppress(Stale):
+        _set_status(job, attempt, state="failed", error=error, finished=time.time())
 
 
-def _rig_and_save(job_dir: str, limits: ScanLimits) -> None:
+def _rig_and_save(job_dir: str, limits: ScanLimits, attempt: str) -> None:
     from .pipeline import rig
 
     job = Path(job_dir)
     status = _status(job)
     result = rig(job / f"scan{status['suffix']}", skeleton=status.get("skeleton", DEFAULT), limits=limits,
-                 progress=lambda ended: _stage_ended(job, ended))
-    _set_status(job, stage="export", progress=0.95)
-    _save_outputs(job, result)
-    _set_status(job, **_rig_summary(result), state="done", stage="done", progress=1.0,
+                 progress=lambda ended: _stage_ended(job, attempt, ended))
+    _set_status(job, attempt, stage="export", progress=0.95)
+    _save_outputs(job, result, attempt)
+    _set_status(job, attempt, **_rig_summary(result), state="done", stage="done", progress=1.0,
                 version=_status(job).get("version", 0) + 1, finished=time.time())
+
+
+def _stage_ended(job: Path, attempt: str, ended: str) -> None:
+    stage, fraction = NEXT_STAGE.get(ended, ("export", 0.9))
+    _set_status(job, attempt, stage=stage, progress=fraction)
 
 
 def _rig_summary(result) -> dict:
@@ -189,11 +236,9 @@ def _rig_summary(result) -> dict:
 def _edit_job(job_dir: str, moved: dict) -> str | None:
     """Move joints and recompute the skin and files; returns an error message or None."""
     job = Path(job_dir)
-    with open(job / "rig.pkl", "rb") as f:
-        result = pickle.load(f)
     try:
-        result = result.with_joints(moved)
-    except ValueError as error:
+        result = _load_rig(job).with_joints(moved)
+    except (ValueError, ScanError) as error:
         return str(error)
     _save_outputs(job, result)
     _set_status(job, **_rig_summary(result), version=_status(job).get("version", 0) + 1)
@@ -297,9 +342,14 @@ class Jobs:
         return job_id, job
 
     def submit(self, job_id: str):
+        """Queue the job for a rig worker, as a new attempt: a worker still on an older
+        one (a server killed without its workers) can write nothing more."""
+        attempt = uuid.uuid4().hex
+        _set_status(self.root / job_id, attempt=attempt)
         self.queue.append(job_id)
         pool = self.rig_pool
-        future = asyncio.get_running_loop().run_in_executor(pool, _rig_job, str(self.root / job_id), self.limits)
+        future = asyncio.get_running_loop().run_in_executor(pool, _rig_job, str(self.root / job_id), self.limits,
+                                                            attempt)
         future.add_done_callback(lambda f: self._finished(job_id, f, pool))
 
     def _finished(self, job_id, future, pool):
@@ -359,8 +409,6 @@ def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1,
     (`/?token=...`, kept in a same-site cookie), API clients send `Authorization:
     Bearer <token>`. three.js comes from `web_dir`/node_modules/three when given, else
     from the package (a wheel ships it; a checkout has it after `npm ci`)."""
-    import contextlib
-
     from fastapi import FastAPI, Request
     from fastapi.exceptions import RequestValidationError
     from fastapi.responses import FileResponse, JSONResponse, Response
