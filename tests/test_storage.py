@@ -118,7 +118,7 @@ def test_a_scan_over_its_limits_fails_with_the_reason(tmp_path, capsys):
     (tmp_path / "in" / "scan.ply").write_bytes(EXAMPLE.read_bytes())
     out = tmp_path / "out"
     for flags, reason in ((["--max-seconds", "0.5"], "took over the limit of 0.5 s"),
-                          (["--max-memory-gb", "0.05"], "needed over the memory limit of 51.2 MB"),
+                          (["--max-memory-gb", "0.01"], "needed over the memory limit of 10.2 MB"),
                           (["--max-faces", "1000"], "faces is over the limit of 1,000")):
         assert main(["batch", str(tmp_path / "in"), "--out", str(out), "--quiet", "--workers", "1", *flags]) == 2
         assert reason in capsys.readouterr().err
