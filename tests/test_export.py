@@ -101,6 +101,54 @@ def test_animation_moves_the_posed_limbs_only(tmp_path, example, validator):
     assert foot_move > head_move
 
 
+def _twist(matrices):
+    """Degrees about +Y of each (.., 3, 3) rotation (the twist of a swing-twist split)."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(matrices.reshape(-1, 3, 3)).as_quat()
+    return np.degrees(2 * np.arctan2(q[:, 1], q[:, 3]))
+
+
+def _wrapped(degrees):
+    return (np.asarray(degrees) + 180) % 360 - 180
+
+
+@pytest.mark.parametrize("clip", ["cmu_mb_02_01_walk", "mh_pose_fight01"])
+def test_the_torso_turns_with_the_clip_and_never_flips(tmp_path, example, clip):
+    """The chest follows the clip's shoulder line about the spine, the neck and head the
+    clip's own turn relative to its chest, frame after frame (the walk's clip puts its
+    shoulders at its chest, which once left the chest's turn to chance: up to 180 deg)."""
+    from scanrig.animate import _facing_yaw, _upright, retarget
+    from scanrig.bvh import read_bvh_transforms
+
+    rig = load_rig_glb(example.save(tmp_path / "scan.rig.glb"))
+    turns, positions = read_bvh_transforms(MOTIONS / f"{clip}.bvh")
+    upright = _upright(positions)
+    upright = _facing_yaw(positions @ upright.T) @ upright
+    positions, turns = positions @ upright.T, upright @ turns @ upright.T
+    rotation = rig.root[:3, :3] / np.cbrt(np.linalg.det(rig.root[:3, :3]))
+    rest = rig.joints @ rotation.T
+    world = retarget(rest, positions, turns)
+    posed = np.zeros_like(positions)
+    for k, parent in enumerate(PARENTS):
+        posed[:, k] = positions[:, 0] if parent < 0 else \
+            posed[:, parent] + np.einsum("fij,j->fi", world[:, parent], rest[k] - rest[parent])
+    j = JOINT_INDEX
+
+    def line_turn(x):  # the shoulder line's turn from the hip line, about +Y
+        shoulders, hips = x[:, j["l_shoulder"]] - x[:, j["r_shoulder"]], x[:, j["l_hip"]] - x[:, j["r_hip"]]
+        return np.degrees(np.arctan2(shoulders[:, 2], shoulders[:, 0]) - np.arctan2(hips[:, 2], hips[:, 0]))
+
+    assert np.abs(_wrapped(line_turn(posed) - line_turn(positions))).max() < 5
+    for name in ("neck", "head"):
+        ours = _twist(np.swapaxes(world[:, j["chest"]], -1, -2) @ world[:, j[name]])
+        theirs = _twist(np.swapaxes(turns[:, j["chest"]], -1, -2) @ turns[:, j[name]])
+        assert np.abs(_wrapped(ours - theirs)).max() < 5
+    for name in ("chest", "neck", "head"):
+        turn = _twist(np.swapaxes(world[:, 0], -1, -2) @ world[:, j[name]])
+        assert np.abs(_wrapped(np.diff(turn))).max(initial=0) < 10  # no flip from one frame to the next
+
+
 def test_a_z_up_pose_is_stood_upright(tmp_path, example):
     rig_path = example.save(tmp_path / "scan.rig.glb")
     out = tmp_path / "fight.glb"

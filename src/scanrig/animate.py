@@ -1,11 +1,13 @@
 """`scanrig animate RIG.glb MOTION.bvh -o OUT.glb`: retarget a BVH clip onto a rig.
 
-Retargeting by bone directions: in every frame each joint turns so that its bones
-point where the clip's bones point (a joint with one child: the smallest turn from
-its parent's; with several, as the hips and chest: the best fit of all of them), so
-bone lengths stay the rig's own. The clip is turned upright (its up axis found from
-its first frame: BVH is mostly Y-up, MakeHuman's Z-up) and to face +Z; the hips path
-is scaled by the ratio of hip heights. Clips ship in `scanrig/motions/`.
+Retargeting by bones and frames: in every frame the torso's joints (hips, spine,
+chest) take the clip's frame, bone and body line together, so its twist carries over,
+and the neck and head the clip's own turn relative to the chest; every other joint
+turns so that its bone points where the clip's bone points, by the smallest turn from
+where its parent put it; bone lengths stay the rig's own. The clip is turned upright
+(its up axis found from its first frame: BVH is mostly Y-up, MakeHuman's Z-up) and to
+face +Z; the hips path is scaled by the ratio of hip heights. Clips ship in
+`scanrig/motions/`.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .bvh import read_bvh, read_bvh_joints
+from .bvh import read_bvh, read_bvh_transforms
 from .geometry import rotation_between, unit
 from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS
 
@@ -76,34 +78,55 @@ def _facing_yaw(positions) -> np.ndarray:
     return rotation_between(unit(left), [1.0, 0.0, 0.0])
 
 
-def _fit_rotation(rest, target) -> np.ndarray:
-    """(3, 3): the rotation that best takes the rest directions (m, 3) to the target ones."""
-    if len(rest) == 1:
-        return rotation_between(rest[0], target[0])
-    u, _, vt = np.linalg.svd(np.asarray(target).T @ np.asarray(rest))
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
+# The torso's joints turn as whole frames: the bone to their main child, and the body's
+# left (the hip line, the shoulder line, or both for the spine between them) as the
+# second axis, so that the clip's twist about the spine carries over. Their child
+# directions alone cannot say it: clips often put the shoulders at the chest itself
+# (CMU's), which left the chest's turn about the spine to chance (up to 180 deg).
+MAIN_CHILD = {"hips": "spine", "spine": "chest", "chest": "neck"}
+HIPS, SHOULDERS = ("l_hip", "r_hip"), ("l_shoulder", "r_shoulder")
+SIDE_LINES = {"hips": (HIPS,), "spine": (HIPS, SHOULDERS), "chest": (SHOULDERS,)}
+# The neck and head say nothing of their turn through positions (the head is an end):
+# they take the clip's own turn relative to the chest, from its rotations.
+FROM_CHEST = ("neck", "head")
 
 
-def retarget(rest_upright, clip_upright):
+def _torso_frame(positions, name) -> np.ndarray:
+    """(3, 3) columns: the body's left (made square to the bone), the bone to the main
+    child, their cross product; positions (21, 3)."""
+    k = JOINT_INDEX[name]
+    along = unit(positions[JOINT_INDEX[MAIN_CHILD[name]]] - positions[k])
+    side = sum(unit(positions[JOINT_INDEX[l]] - positions[JOINT_INDEX[r]]) for l, r in SIDE_LINES[name])
+    side = unit(side - (side @ along) * along)
+    return np.stack([side, along, np.cross(side, along)], axis=1)
+
+
+def retarget(rest_upright, clip_upright, clip_turns):
     """Per-frame global rotations (f, 21, 3, 3) of the rig's joints, upright frame, so
-    that its bones follow the clip's (both (.., 21, 3), the clip scaled already)."""
+    that its bones follow the clip's (both (.., 21, 3), the clip scaled already;
+    clip_turns (f, 21, 3, 3) the clip's global rotations in the same frame): the
+    torso's joints by whole frames, the neck and head by the clip's turn relative to
+    its chest, every other joint with a child by the smallest turn of its bone from
+    where its parent put it, end joints as their parent."""
     frames = len(clip_upright)
     out = np.tile(np.eye(3), (frames, len(JOINT_NAMES), 1, 1))
+    torso = {name: _torso_frame(rest_upright, name) for name in SIDE_LINES}
+    chest = JOINT_INDEX["chest"]
     for f in range(frames):
-        for k in range(len(JOINT_NAMES)):  # parents come before their children
+        for k, name in enumerate(JOINT_NAMES):  # parents come before their children
             parent = PARENTS[k]
             inherited = out[f, parent] if parent >= 0 else np.eye(3)
-            kids = CHILDREN[k]
-            if not kids:
-                out[f, k] = inherited
-                continue
-            rest = np.array([unit(rest_upright[c] - rest_upright[k]) for c in kids])
-            want = np.array([unit(clip_upright[f, c] - clip_upright[f, k]) for c in kids])
-            if len(kids) == 1:  # the smallest turn from where the parent put the bone
-                out[f, k] = rotation_between(inherited @ rest[0], want[0]) @ inherited
+            if name in torso:
+                out[f, k] = _torso_frame(clip_upright[f], name) @ torso[name].T
+            elif name in FROM_CHEST:
+                out[f, k] = out[f, chest] @ clip_turns[f, chest].T @ clip_turns[f, k]
+            elif CHILDREN[k]:
+                child = CHILDREN[k][0]
+                rest = unit(rest_upright[child] - rest_upright[k])
+                want = unit(clip_upright[f, child] - clip_upright[f, k])
+                out[f, k] = rotation_between(inherited @ rest, want) @ inherited
             else:
-                out[f, k] = _fit_rotation(rest, want)
+                out[f, k] = inherited
     return out
 
 
@@ -113,13 +136,14 @@ def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
     from .io import atomic_write
 
     rig = load_rig_glb(rig_path)
-    clip = read_bvh_joints(motion_path)
+    turns, clip = read_bvh_transforms(motion_path)
     frame_time = read_bvh(motion_path).frame_time
     step = max(1, int(np.ceil(len(clip) / max_frames)))
-    clip = clip[::step]
+    turns, clip = turns[::step], clip[::step]
     # the clip upright and facing +Z, its hips scaled to the rig's
-    clip = clip @ _upright(clip).T
-    clip = clip @ _facing_yaw(clip).T
+    upright = _upright(clip)
+    upright = _facing_yaw(clip @ upright.T) @ upright
+    clip, turns = clip @ upright.T, upright @ turns @ upright.T
     rotation = rig.root[:3, :3] / np.cbrt(np.linalg.det(rig.root[:3, :3]))  # input -> upright, no scale
     rest = rig.joints @ rotation.T                                            # upright, input units
     feet = min(rest[JOINT_INDEX["l_toe"], 1], rest[JOINT_INDEX["r_toe"], 1])
@@ -127,7 +151,7 @@ def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
     ratio = (rest[0, 1] - feet) / max(clip[0, 0, 1] - clip_floor, 1e-9)
     clip = (clip - [0.0, clip_floor, 0.0]) * ratio + [rest[0, 0] - clip[0, 0, 0] * ratio, feet,
                                                       rest[0, 2] - clip[0, 0, 2] * ratio]
-    world = retarget(rest, clip)
+    world = retarget(rest, clip, turns)
     # back to the input frame (the root turns it upright), then local to each parent
     world_input = np.einsum("ij,fkjl,lm->fkim", rotation.T, world, rotation)
     local = world_input.copy()

@@ -69,6 +69,11 @@ class Motion:
 
     def world_positions(self) -> np.ndarray:
         """(f, j, 3) float: every joint's position in every frame."""
+        return self.world_transforms()[1]
+
+    def world_transforms(self) -> tuple[np.ndarray, np.ndarray]:
+        """((f, j, 3, 3), (f, j, 3)) float: every joint's global rotation (identity in
+        the rest pose) and position in every frame."""
         n_frames = len(self.frames)
         rotation = np.zeros((n_frames, len(self.names), 3, 3))
         position = np.zeros((n_frames, len(self.names), 3))
@@ -89,7 +94,7 @@ class Motion:
             else:
                 rotation[:, j] = rotation[:, parent] @ local_r
                 position[:, j] = position[:, parent] + np.einsum("fij,fj->fi", rotation[:, parent], local_t)
-        return position
+        return rotation, position
 
 
 def _axis_rotation(axis, angles):
@@ -160,7 +165,14 @@ def skeleton_of(motion: Motion) -> str:
 
 def read_bvh_joints(path) -> np.ndarray:
     """(f, 21, 3) float: our 21 joints in every frame of a BVH file, in its own frame."""
+    return read_bvh_transforms(path)[1]
+
+
+def read_bvh_transforms(path) -> tuple[np.ndarray, np.ndarray]:
+    """((f, 21, 3, 3), (f, 21, 3)) float: our 21 joints' global rotations (identity in
+    the file's rest pose) and positions in every frame, in the file's own frame."""
     motion = read_bvh(path)
     mapping = JOINT_MAPS[skeleton_of(motion)]
-    positions = motion.world_positions()
-    return positions[:, [motion.names.index(mapping[n]) for n in JOINT_NAMES]]
+    rotations, positions = motion.world_transforms()
+    picks = [motion.names.index(mapping[n]) for n in JOINT_NAMES]
+    return rotations[:, picks], positions[:, picks]
