@@ -118,10 +118,11 @@ def test_a_scan_over_its_limits_fails_with_the_reason(tmp_path, capsys):
     (tmp_path / "in" / "scan.ply").write_bytes(EXAMPLE.read_bytes())
     out = tmp_path / "out"
     for flags, reason in ((["--max-seconds", "0.5"], "took over the limit of 0.5 s"),
-                          (["--max-memory-gb", "0.01"], "needed over the memory limit of 10.2 MB"),
+                          (["--max-memory-gb", "0.002"], "needed over the memory limit of 2.05 MB"),
                           (["--max-faces", "1000"], "faces is over the limit of 1,000")):
-        assert main(["batch", str(tmp_path / "in"), "--out", str(out), "--quiet", "--workers", "1", *flags]) == 2
-        assert reason in capsys.readouterr().err
+        code = main(["batch", str(tmp_path / "in"), "--out", str(out), "--quiet", "--workers", "1", *flags])
+        err = capsys.readouterr().err
+        assert code == 2 and reason in err, (flags, err)
         assert sorted(p.name for p in out.iterdir()) == ["batch.jsonl"]  # nothing partial
     assert main(["batch", str(tmp_path / "in"), "--out", str(out), "--max-seconds", "0"]) == 2
     assert "max-seconds must be positive" in capsys.readouterr().err

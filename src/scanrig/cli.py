@@ -337,7 +337,7 @@ def _add_limits(parser):
     group.add_argument("--max-seconds", type=float, default=default.max_seconds,
                        help="to rig one scan and write its files (default %(default)g)")
     group.add_argument("--max-memory-gb", type=float, default=default.max_memory / 2 ** 30,
-                       help="memory that rigging one scan adds to its worker (default %(default)g)")
+                       help="memory of its own while rigging one scan (default %(default)g)")
 
 
 def _limits(args) -> ScanLimits | None:

@@ -34,7 +34,9 @@ class ScanLimits:
     max_faces: int = 20_000_000       # a mesh's
     max_points: int = 3_000_000       # a point cloud's
     max_seconds: float = 300.0        # rigging one scan, its outputs written
-    max_memory: int = 8 << 30         # resident bytes the process rigging it adds to its worker's
+    # the memory of the process rigging it that is its own (USS: not the pages it still
+    # shares with its worker, the models among them), read in under a millisecond
+    max_memory: int = 8 << 30
 
     def __post_init__(self):
         for field in dataclasses.fields(self):
@@ -91,7 +93,7 @@ def run_limited(function: Callable, *args, limits: ScanLimits, cancelled: Callab
                 if time.monotonic() - start > limits.max_seconds:
                     raise LimitError(f"took over the limit of {limits.max_seconds:g} s")
                 with contextlib.suppress(psutil.Error):
-                    if watched.memory_info().rss - helper.inherited > limits.max_memory:
+                    if watched.memory_full_info().uss > limits.max_memory:
                         raise LimitError(f"needed over the memory limit of {format_bytes(limits.max_memory)}")
                 if cancelled is not None and cancelled():
                     raise Cancelled()
@@ -115,13 +117,8 @@ class _Helper:
     def __init__(self):
         import multiprocessing
 
-        import psutil
-
         self.connection, theirs = multiprocessing.Pipe()
         parent = os.getpid()
-        # the pages it shares with this process at first (the models, ...) count in its RSS
-        # but are not the scan's: the memory limit is on what it adds
-        self.inherited = psutil.Process(parent).memory_info().rss
         with warnings.catch_warnings():  # Python >= 3.12 warns about fork in a threaded process
             warnings.simplefilter("ignore", DeprecationWarning)
             self.pid = os.fork()
