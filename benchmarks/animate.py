@@ -104,6 +104,8 @@ def main():
     args = parser.parse_args()
     clips = [Path(args.motions) / f"{c}.bvh" for c in args.clips.split(",")]
     meshes = sorted(Path(args.data).glob("*/rest.ply"))
+    if not meshes or not all(c.exists() for c in clips):
+        raise SystemExit(f"benchmarks/animate.py: no */rest.ply in {args.data}, or a clip missing from {args.motions}")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
     print(f"data: {len(meshes)} meshes of {args.data} x {len(clips)} clips ({', '.join(c.stem for c in clips)})")
     rows, start = [], time.perf_counter()

@@ -69,12 +69,15 @@ def test_bvh_round_trip(tmp_path, example):
     for name, parent in zip(motion.names, motion.parents):  # the hierarchy is ours
         if not name.endswith("/end") and name != "hips":
             assert motion.names[parent] == JOINT_NAMES[PARENTS[JOINT_NAMES.index(name)]]
-    # offsets: parent to child lengths are the rig's bone lengths (input units)
+    # offsets: parent to child lengths are the rig's bone lengths, in centimetres (the
+    # example is in millimetres), or metres when asked
     index = {n: i for i, n in enumerate(motion.names)}
+    in_metres = read_bvh(example.save(tmp_path / "m.rig.bvh", bvh_units="m"))
     for k, parent in enumerate(PARENTS):
         if parent >= 0:
-            length = np.linalg.norm(motion.offsets[index[JOINT_NAMES[k]]])
-            assert np.isclose(length, np.linalg.norm(example.joints[k] - example.joints[parent]), rtol=1e-4)
+            bone = np.linalg.norm(example.joints[k] - example.joints[parent]) * example.scan.scale  # metres
+            assert np.isclose(np.linalg.norm(motion.offsets[index[JOINT_NAMES[k]]]), 100 * bone, rtol=1e-4)
+            assert np.isclose(np.linalg.norm(in_metres.offsets[index[JOINT_NAMES[k]]]), bone, rtol=1e-4)
     rest = motion.world_positions()[0][[index[n] for n in JOINT_NAMES]]
     assert rest[JOINT_INDEX["head"], 1] > rest[JOINT_INDEX["l_knee"], 1]  # upright, +Y up
 

@@ -104,7 +104,7 @@ def _rig(args) -> int:
         folder = args.out or storage.parent(name)
         outputs = [storage.join(folder, f"{storage.stem(name)}.rig.{f}") for f in formats]
         outputs += [storage.join(folder, f"{storage.stem(name)}.rig.png")] if args.preview else []
-        rigged = rig_files(name, outputs, options)
+        rigged = rig_files(name, outputs, options, args.bvh_units)
         low = rigged["low_confidence"]
         return (f"21 joints (units {rigged['units']}{', low confidence: ' + ' '.join(low) if low else ''}) -> "
                 f"{', '.join(outputs)}")
@@ -129,7 +129,8 @@ def _batch(args) -> int:
     options = dataclasses.replace(options, limits=limits)
     try:
         summary = run_batch(args.inputs, args.out, formats=formats, preview=args.preview, options=options,
-                            workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
+                            workers=args.workers, scheduler=args.scheduler, progress=not args.quiet,
+                            bvh_units=args.bvh_units)
     except (ConnectionError, OSError, ScanError) as error:
         print(f"scanrig: error: {args.out}: {error}" if isinstance(error, ScanError) else f"scanrig: error: {error}",
               file=sys.stderr)
@@ -364,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     rig.add_argument("--format", default="glb,json", help=f"outputs, comma-separated: {', '.join(RIG_FORMATS)}")
     rig.add_argument("--preview", action="store_true", help="also write <stem>.rig.png (front and side)")
     rig.add_argument("--skeleton", default="scanrig", help=SKELETON_HELP)
+    rig.add_argument("--bvh-units", default="cm", choices=["cm", "m"], help="the .rig.bvh's units (default cm)")
     rig.set_defaults(run=_rig)
 
     batch = sub.add_parser("batch", help="rig many scans on a Dask cluster, resumably")
@@ -377,6 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     batch.add_argument("--format", default="glb,json", help=f"outputs, comma-separated: {', '.join(RIG_FORMATS)}")
     batch.add_argument("--preview", action="store_true", help="also write <name>.rig.png")
     batch.add_argument("--skeleton", default="scanrig", help=SKELETON_HELP)
+    batch.add_argument("--bvh-units", default="cm", choices=["cm", "m"], help="the .rig.bvh's units (default cm)")
     batch.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_limits(batch)
     batch.set_defaults(run=_batch)

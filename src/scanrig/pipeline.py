@@ -158,9 +158,10 @@ class Rig:
             **({"skeleton": self.skeleton} if self.skeleton != DEFAULT else {}),
         }
 
-    def save(self, path) -> Path:
-        """Write the rig: `.json` (the skeleton), `.glb` (the skinned scan), `.bvh` (the
-        skeleton in rest pose) or `.png` (the preview)."""
+    def save(self, path, *, bvh_units: str = "cm") -> Path:
+        """Write the rig: `.json` (the skeleton, the input's frame and units), `.glb`
+        (the skinned scan), `.bvh` (the skeleton in rest pose, in `bvh_units`: 'cm' or
+        'm') or `.png` (the preview)."""
         path = Path(path)
         if path.suffix == ".json":
             with atomic_write(path, "w") as f:
@@ -173,7 +174,7 @@ class Rig:
             write_glb(self, path)
         elif path.suffix == ".bvh":
             from .export.bvh import write_bvh
-            write_bvh(self, path)
+            write_bvh(self, path, bvh_units)
         else:
             raise ValueError(f"cannot save a rig as {path.suffix!r}; use .json, .glb, .bvh or .png")
         return path

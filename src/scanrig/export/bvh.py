@@ -1,7 +1,8 @@
 """`<stem>.rig.bvh`: the skeleton in rest pose as a BVH file.
 
-Upright axes (+Y up, facing +Z, the character's left +X), in the input's units, the
-hips at their height above the feet; one frame of zero rotations. Leaf joints (head,
+Upright axes (+Y up, facing +Z, the character's left +X), in centimetres (what BVH
+tools assume) or metres, the hips at their height above the feet; one frame of zero
+rotations. Leaf joints (head,
 hands, toes) end in an End Site a short way past them.
 """
 from __future__ import annotations
@@ -49,13 +50,16 @@ def bvh_text(joints_upright, leaf_ends) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_bvh(rig, path) -> None:
-    """The rig's skeleton as BVH, atomically (see the module docstring for the frame)."""
+BVH_UNITS = {"cm": 100.0, "m": 1.0}  # per metre
+
+
+def write_bvh(rig, path, units: str = "cm") -> None:
+    """The rig's skeleton as BVH in `units` ('cm' or 'm'), atomically (see the module
+    docstring for the frame)."""
     from .glb import root_matrix
 
-    matrix = root_matrix(rig)
-    # the glTF root takes input units to metres; the BVH keeps input units
-    upright = (rig.joints @ matrix[:3, :3].T + matrix[:3, 3]) / rig.scan.scale
+    matrix = root_matrix(rig)  # input units -> upright metres
+    upright = (rig.joints @ matrix[:3, :3].T + matrix[:3, 3]) * BVH_UNITS[units]
     ends, first, last = bone_segments(upright)
     leaf_ends = {int(f): e[1] for e, f, l in zip(ends, first, last) if l < 0}
     with atomic_write(path, "w") as f:
