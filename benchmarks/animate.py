@@ -32,8 +32,8 @@ from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-from scanrig.animate import _facing_yaw, _upright, accessor_array, animate, load_rig_glb, posed_vertices, retarget  # noqa: E402,E501
-from scanrig.bvh import read_bvh_transforms  # noqa: E402
+from scanrig.animate import (animate, load_rig_glb, posed_vertices, rest_edges, retarget, upright_clip,  # noqa: E402
+                             upright_rest)
 from scanrig.pipeline import rig  # noqa: E402
 from scanrig.skeleton import JOINT_INDEX as J, PARENTS  # noqa: E402
 
@@ -54,12 +54,8 @@ def _line_turn(x):
 
 def turns(rig_file, motion):
     """(chest, neck and head, flips) in degrees, as animate would retarget the clip."""
-    clip_turns, positions = read_bvh_transforms(motion)
-    upright = _upright(positions)
-    upright = _facing_yaw(positions @ upright.T) @ upright
-    positions, clip_turns = positions @ upright.T, upright @ clip_turns @ upright.T
-    rotation = rig_file.root[:3, :3] / np.cbrt(np.linalg.det(rig_file.root[:3, :3]))
-    rest = rig_file.joints @ rotation.T
+    clip_turns, positions = upright_clip(motion)
+    rest = upright_rest(rig_file)[1]
     world = retarget(rest, positions, clip_turns)
     posed = np.zeros_like(positions)
     for k, parent in enumerate(PARENTS):
@@ -81,13 +77,8 @@ def turns(rig_file, motion):
 
 def torn(path, frames_wanted=40) -> float:
     rig_file = load_rig_glb(path)
-    document = rig_file.document
-    primitive = document.meshes[0].primitives[0]
-    faces = accessor_array(document, primitive.indices).reshape(-1, 3).astype(np.int64)
-    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
-    rest = accessor_array(document, primitive.attributes.POSITION).astype(np.float64) @ rig_file.root[:3, :3].T
-    before = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
-    count = document.accessors[document.animations[0].samplers[0].input].count
+    edges, before, _ = rest_edges(rig_file)
+    count = rig_file.document.accessors[rig_file.document.animations[0].samplers[0].input].count
     worst = 0.0
     for frame in np.unique(np.linspace(0, count - 1, frames_wanted).astype(int)):
         posed = posed_vertices(rig_file, frame)

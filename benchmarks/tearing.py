@@ -27,7 +27,6 @@ import scanrig  # noqa: E402
 from scanrig import animate  # noqa: E402
 from scanrig.export.glb import write_glb  # noqa: E402
 from scanrig.skeleton import JOINT_NAMES  # noqa: E402
-from scanrig.skin import _mesh_edges  # noqa: E402
 
 POSES = ("mh_pose_fight01", "mh_pose_sit01", "mh_pose_run01", "mh_pose_gym01")
 
@@ -36,16 +35,9 @@ def torn_edges(rig_glb: Path, posed_glb: Path, motion: Path):
     """The pose's torn edges (e, 2) and each vertex's main joint."""
     animate.animate(rig_glb, motion, posed_glb)
     rig = animate.load_rig_glb(posed_glb)
-    primitive = rig.document.meshes[0].primitives[0]
-    rest = animate.accessor_array(rig.document, primitive.attributes.POSITION).astype(float) @ rig.root[:3, :3].T
+    edges, before, main = animate.rest_edges(rig)
     posed = animate.posed_vertices(rig, 0)
-    faces = animate.accessor_array(rig.document, primitive.indices).reshape(-1, 3).astype(int)
-    edges = np.unique(np.sort(_mesh_edges(faces), axis=1), axis=0)
-    before = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
     after = np.linalg.norm(posed[edges[:, 0]] - posed[edges[:, 1]], axis=1)
-    joints = animate.accessor_array(rig.document, primitive.attributes.JOINTS_0).astype(int)
-    weights = animate.accessor_array(rig.document, primitive.attributes.WEIGHTS_0)
-    main = joints[np.arange(len(joints)), weights.argmax(axis=1)]
     return edges[after > 3 * before + 0.01], main
 
 

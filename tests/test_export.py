@@ -121,16 +121,11 @@ def test_the_torso_turns_with_the_clip_and_never_flips(tmp_path, example, clip):
     """The chest follows the clip's shoulder line about the spine, the neck and head the
     clip's own turn relative to its chest, frame after frame (the walk's clip puts its
     shoulders at its chest, which once left the chest's turn to chance: up to 180 deg)."""
-    from scanrig.animate import _facing_yaw, _upright, retarget
-    from scanrig.bvh import read_bvh_transforms
+    from scanrig.animate import retarget, upright_clip, upright_rest
 
     rig = load_rig_glb(example.save(tmp_path / "scan.rig.glb"))
-    turns, positions = read_bvh_transforms(MOTIONS / f"{clip}.bvh")
-    upright = _upright(positions)
-    upright = _facing_yaw(positions @ upright.T) @ upright
-    positions, turns = positions @ upright.T, upright @ turns @ upright.T
-    rotation = rig.root[:3, :3] / np.cbrt(np.linalg.det(rig.root[:3, :3]))
-    rest = rig.joints @ rotation.T
+    turns, positions = upright_clip(MOTIONS / f"{clip}.bvh")
+    rest = upright_rest(rig)[1]
     world = retarget(rest, positions, turns)
     posed = np.zeros_like(positions)
     for k, parent in enumerate(PARENTS):

@@ -130,22 +130,48 @@ def retarget(rest_upright, clip_upright, clip_turns):
     return out
 
 
+def upright_clip(motion_path, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """A clip's rotations (f, 21, 3, 3) and joints (f, 21, 3), every `step`-th frame,
+    turned upright and to face +Z (in its own units)."""
+    turns, clip = read_bvh_transforms(motion_path)
+    turns, clip = turns[::step], clip[::step]
+    upright = _upright(clip)
+    upright = _facing_yaw(clip @ upright.T) @ upright
+    return upright @ turns @ upright.T, clip @ upright.T
+
+
+def upright_rest(rig: RigFile) -> tuple[np.ndarray, np.ndarray]:
+    """(the turn from the rig's input frame to upright, without scale (3, 3); the rest
+    joints upright, in input units (21, 3))."""
+    rotation = rig.root[:3, :3] / np.cbrt(np.linalg.det(rig.root[:3, :3]))
+    return rotation, rig.joints @ rotation.T
+
+
+def rest_edges(rig: RigFile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The skinned mesh's edges (e, 2), their rest lengths (e,) in upright metres, and
+    each vertex's main joint (v,): what a check for torn skin compares a pose with."""
+    document = rig.document
+    primitive = document.meshes[0].primitives[0]
+    faces = accessor_array(document, primitive.indices).reshape(-1, 3).astype(np.int64)
+    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
+    rest = accessor_array(document, primitive.attributes.POSITION).astype(np.float64) @ rig.root[:3, :3].T
+    joints = accessor_array(document, primitive.attributes.JOINTS_0).astype(np.int64)
+    weights = accessor_array(document, primitive.attributes.WEIGHTS_0)
+    main = joints[np.arange(len(joints)), weights.argmax(axis=1)]
+    return edges, np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1), main
+
+
 def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
     """Bake a BVH clip onto a rigged GLB (long clips keep every n-th frame, at most
     `max_frames`); returns (frames, seconds)."""
     from .io import atomic_write
 
     rig = load_rig_glb(rig_path)
-    turns, clip = read_bvh_transforms(motion_path)
-    frame_time = read_bvh(motion_path).frame_time
-    step = max(1, int(np.ceil(len(clip) / max_frames)))
-    turns, clip = turns[::step], clip[::step]
-    # the clip upright and facing +Z, its hips scaled to the rig's
-    upright = _upright(clip)
-    upright = _facing_yaw(clip @ upright.T) @ upright
-    clip, turns = clip @ upright.T, upright @ turns @ upright.T
-    rotation = rig.root[:3, :3] / np.cbrt(np.linalg.det(rig.root[:3, :3]))  # input -> upright, no scale
-    rest = rig.joints @ rotation.T                                            # upright, input units
+    motion = read_bvh(motion_path)
+    step = max(1, int(np.ceil(len(motion.frames) / max_frames)))
+    turns, clip = upright_clip(motion_path, step)
+    rotation, rest = upright_rest(rig)
+    # the clip's hips scaled to the rig's
     feet = min(rest[JOINT_INDEX["l_toe"], 1], rest[JOINT_INDEX["r_toe"], 1])
     clip_floor = clip[:, [JOINT_INDEX["l_toe"], JOINT_INDEX["r_toe"]], 1].min()
     ratio = (rest[0, 1] - feet) / max(clip[0, 0, 1] - clip_floor, 1e-9)
@@ -160,7 +186,7 @@ def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
             local[:, k] = np.swapaxes(world_input[:, parent], 1, 2) @ world_input[:, k]
     quaternions = Rotation.from_matrix(local.reshape(-1, 3, 3)).as_quat().reshape(len(clip), -1, 4)
     hips = clip[:, 0] @ rotation  # upright -> input frame, input units
-    times = np.arange(len(clip)) * frame_time * step
+    times = np.arange(len(clip)) * motion.frame_time * step
     _append_animation(rig, Path(motion_path).stem, times, quaternions, hips)
     with atomic_write(out_path, "wb") as f:
         f.write(b"".join(rig.document.save_to_bytes()))
