@@ -126,3 +126,15 @@ def test_a_scan_over_its_limits_fails_with_the_reason(tmp_path, capsys):
         assert sorted(p.name for p in out.iterdir()) == ["batch.jsonl"]  # nothing partial
     assert main(["batch", str(tmp_path / "in"), "--out", str(out), "--max-seconds", "0"]) == 2
     assert "max-seconds must be positive" in capsys.readouterr().err
+
+
+def test_a_store_out_of_reach_is_one_line(tmp_path, capsys):
+    from s3_server import environment
+
+    unreachable = {"AWS_ACCESS_KEY_ID": "x", "AWS_SECRET_ACCESS_KEY": "y", "AWS_DEFAULT_REGION": "us-east-1",
+                   "AWS_ENDPOINT_URL": "http://127.0.0.1:1"}
+    with environment(unreachable):
+        assert main(["rig", "s3://bucket/in/scan.ply"]) == 2
+        assert main(["batch", "s3://bucket/in", "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("Could not connect to the endpoint" in line for line in err), err

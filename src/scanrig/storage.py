@@ -18,6 +18,19 @@ from pathlib import Path, PurePosixPath
 from .errors import ScanError
 
 
+@contextlib.contextmanager
+def reaching(name: str):
+    """A store's own errors (botocore's: no credentials, no connection, access denied)
+    as an OSError with one line that names `name`, as a disk's would be."""
+    try:
+        yield
+    except (ScanError, OSError):
+        raise
+    except Exception as error:
+        reason = (str(error).splitlines() or [""])[0] or type(error).__name__
+        raise OSError(f"{name}: {reason}") from None
+
+
 def is_url(name: str) -> bool:
     return "://" in str(name)
 
@@ -67,7 +80,11 @@ def find(pattern: str) -> tuple[list[tuple[str, PurePosixPath]], str]:
     Returns ([(name, relative)], kind): kind 'file' (one file, its own name), 'folder'
     (every file under it), 'glob' (the files matching), or 'missing' (none)."""
     fs, path = filesystem(pattern)
-    rename = (lambda p: p) if not is_url(pattern) else fs.unstrip_protocol
+    with reaching(pattern):
+        return _find(fs, path, (lambda p: p) if not is_url(pattern) else fs.unstrip_protocol)
+
+
+def _find(fs, path, rename):
     if fs.isdir(path):
         root = PurePosixPath(path)
         return [(rename(p), PurePosixPath(p).relative_to(root)) for p in sorted(fs.find(path))], "folder"
@@ -84,11 +101,12 @@ def listing(folder: str) -> set[str]:
     """Every file under `folder` as a name `join` would give (one listing, however many
     files: a million finished scans are one paged request on an object store)."""
     fs, path = filesystem(folder)
-    if not fs.exists(path):
-        return set()
-    fs.invalidate_cache(path)
-    root = PurePosixPath(path)
-    return {join(folder, PurePosixPath(p).relative_to(root)) for p in fs.find(path)}
+    with reaching(folder):
+        fs.invalidate_cache(path)
+        if not fs.exists(path):
+            return set()
+        root = PurePosixPath(path)
+        return {join(folder, PurePosixPath(p).relative_to(root)) for p in fs.find(path)}
 
 
 @contextlib.contextmanager
@@ -102,14 +120,15 @@ def local_copy(name: str, max_bytes: int | None = None) -> Iterator[Path]:
     from .limits import ScanLimits
 
     fs, path = filesystem(name)
-    fs.invalidate_cache(path)  # a listing this process made earlier is no proof of absence
-    if not fs.exists(path):
-        raise ScanError("file not found")
-    if max_bytes is not None:
-        ScanLimits(max_bytes=max_bytes).check_bytes(fs.size(path))
     with tempfile.TemporaryDirectory(prefix="scanrig-") as folder:
         local = Path(folder) / PurePosixPath(path).name
-        fs.get_file(path, str(local))
+        with reaching(name):
+            fs.invalidate_cache(path)  # a listing this process made earlier is no proof of absence
+            if not fs.exists(path):
+                raise ScanError("file not found")
+            if max_bytes is not None:
+                ScanLimits(max_bytes=max_bytes).check_bytes(fs.size(path))
+            fs.get_file(path, str(local))
         yield local
 
 
@@ -124,7 +143,8 @@ def writer(name: str) -> Iterator[Path]:
     with tempfile.TemporaryDirectory(prefix="scanrig-") as folder:
         local = Path(folder) / PurePosixPath(path).name
         yield local
-        fs.put_file(str(local), path)
+        with reaching(name):
+            fs.put_file(str(local), path)
 
 
 def remove(name: str) -> None:
@@ -137,7 +157,7 @@ def remove(name: str) -> None:
             temp.unlink(missing_ok=True)
         return
     fs, path = filesystem(name)
-    with contextlib.suppress(FileNotFoundError):
+    with reaching(name), contextlib.suppress(FileNotFoundError):
         fs.rm_file(path)
 
 
@@ -151,6 +171,7 @@ def append_text(name: str, text: str) -> None:
             file.write(text)
         return
     fs, path = filesystem(name)
-    fs.invalidate_cache(path)
-    old = fs.cat_file(path).decode() if fs.exists(path) else ""
-    fs.pipe_file(path, (old + text).encode())
+    with reaching(name):
+        fs.invalidate_cache(path)
+        old = fs.cat_file(path).decode() if fs.exists(path) else ""
+        fs.pipe_file(path, (old + text).encode())
