@@ -53,6 +53,18 @@ def test_glb_is_valid_and_skinned(tmp_path, example, validator):
     assert 1.2 < upright[j["head"], 1] - upright[j["l_ankle"], 1] < 2.0
 
 
+def test_the_glb_is_named_after_the_input(tmp_path, example):
+    import dataclasses
+
+    import pygltflib
+
+    path = dataclasses.replace(example, source="/scans/alice_0042.ply").save(tmp_path / "out.glb")
+    document = pygltflib.GLTF2().load(str(path))
+    mesh_node = next(n for n in document.nodes if n.mesh is not None)
+    assert mesh_node.name == document.meshes[0].name == "alice_0042"
+    assert document.skins[0].name == "alice_0042_skeleton"
+
+
 def test_point_cloud_glb_is_valid(tmp_path, validator, body):
     points = trimesh.sample.sample_surface(body, 20000, seed=0)[0] * 100.0  # cm, no normals
     rig = scanrig.rig(points, units="cm")

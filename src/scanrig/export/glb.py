@@ -8,6 +8,8 @@ parents), with inverse bind matrices that make the rest pose the bind pose.
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from ..io import atomic_write
@@ -40,6 +42,7 @@ def gltf_document(rig):
     UVs, texture or colours, when the input had them; else the cleaned scan."""
     import pygltflib as g
 
+    stem = Path(rig.source).stem if rig.source != "<array>" else "scan"  # the names tools show
     original = rig.scan.original if rig.original_weights is not None else None
     if original is not None:
         vertices, faces, normals = original.vertices, original.faces, original.vertex_normals
@@ -74,7 +77,7 @@ def gltf_document(rig):
             uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down the image
             attributes.TEXCOORD_0 = add(uv, FLOAT, "VEC2", ARRAY_BUFFER)
             image = _texture_png(visual)
-            material = g.Material(name="scan", pbrMetallicRoughness=g.PbrMetallicRoughness(
+            material = g.Material(name=stem, pbrMetallicRoughness=g.PbrMetallicRoughness(
                 metallicFactor=0.0, roughnessFactor=1.0))
             if image is not None:
                 images.append(g.Image(bufferView=buffer.view(image), mimeType="image/png"))
@@ -97,7 +100,7 @@ def gltf_document(rig):
     # 1 the root that turns the skeleton upright, 2.. the joints in skeleton order; the
     # skin then places the mesh by the root's transform too
     joint_node = {k: 2 + k for k in range(len(JOINT_NAMES))}
-    nodes = [g.Node(name="scan", mesh=0, skin=0),
+    nodes = [g.Node(name=stem, mesh=0, skin=0),
              g.Node(name="scanrig_root", matrix=root_matrix(rig).T.reshape(-1).tolist(), children=[2])]
     for k, name in enumerate(JOINT_NAMES):
         parent = PARENTS[k]
@@ -105,8 +108,8 @@ def gltf_document(rig):
         children = [joint_node[c] for c, p in enumerate(PARENTS) if p == k]
         nodes.append(g.Node(name=name, translation=[float(x) for x in offset], children=children or None))
     document.scene, document.scenes, document.nodes = 0, [g.Scene(nodes=[0, 1])], nodes
-    document.meshes = [g.Mesh(name="scan", primitives=[primitive])]
-    document.skins = [g.Skin(name="scanrig", joints=[joint_node[k] for k in range(len(JOINT_NAMES))],
+    document.meshes = [g.Mesh(name=stem, primitives=[primitive])]
+    document.skins = [g.Skin(name=f"{stem}_skeleton", joints=[joint_node[k] for k in range(len(JOINT_NAMES))],
                              inverseBindMatrices=ibm, skeleton=joint_node[0])]
     document.materials, document.textures, document.images, document.samplers = materials, textures, images, samplers
     buffer.finish()
