@@ -43,6 +43,9 @@ def dask_client(workers: int = 2, scheduler: str | None = None, setup: Callable[
         # sampling profiler (the GIL every 10 ms) and MALLOC_TRIM_THRESHOLD_=64k
         # (memory handed back to the OS after every big array).
         settings.enter_context(dask.config.set({
+            # a task whose worker dies is tried once more, then reported (a scan that kills
+            # every worker it lands on must not take the whole cluster down in turn)
+            "distributed.scheduler.allowed-failures": 1,
             "distributed.worker.profile.enabled": False,
             "distributed.nanny.pre-spawn-environ": {name: WORKER_THREADS for name in THREAD_VARIABLES}}))
         with warnings.catch_warnings():  # "port 8787 is in use" is no concern of ours
@@ -81,8 +84,9 @@ def _setup_plugin(function):
 def map_unordered(client, function: Callable, items: Iterable, *args) -> Iterator[tuple[object, object, Exception | None]]:
     """Run `function(item, *args)` for every item on the cluster and yield
     (item, result, None) or (item, None, error) as each finishes, in finishing order.
-    A task whose worker dies is retried on another (Dask's allowed-failures), then
-    reported as failed; one failure never stops the others."""
+    A task whose worker dies is retried once on another (Dask's allowed-failures, set
+    for a local cluster; a running scheduler keeps its own), then reported as failed;
+    one failure never stops the others."""
     from dask.distributed import as_completed
 
     items = list(items)
