@@ -27,9 +27,10 @@ POLL_S = 0.05  # how often the child's time, memory and cancellation are looked 
 
 @dataclasses.dataclass(frozen=True)
 class ScanLimits:
-    """What one scan may use. A 2M-point cloud takes about 50 s and 4.7 GB on one core
-    (benchmarks/limits.py): the defaults let through every body scan we know of and
-    stop a 25M-point cloud before it holds a worker for many minutes."""
+    """What one scan may use. Point clouds cost the most: surface samples of the example
+    scan took 21 s and 1.3 GB at 0.5 M points, 50 s and 4.7 GB at 2 M, on one core. The
+    defaults let through every body scan we know of and refuse a 25 M-point cloud
+    before it holds a worker for many minutes."""
     max_bytes: int = 1 << 30          # the scan's file
     max_faces: int = 20_000_000       # a mesh's
     max_points: int = 3_000_000       # a point cloud's
