@@ -16,6 +16,7 @@ import pytest
 from scanrig import storage
 from scanrig.batch import run_batch
 from scanrig.cli import main
+from scanrig.limits import ScanLimits
 
 pytestmark = pytest.mark.slow  # an S3 server, Dask clusters and worker processes
 EXAMPLE = Path(__file__).parents[1] / "examples" / "scan.ply"
@@ -51,7 +52,7 @@ def test_names_and_listings_are_the_same_for_paths_and_urls(s3, tmp_path):
         storage.remove(log)
         assert log not in storage.listing(root)
     with pytest.raises(ValueError, match="over the limit of 1 KB"):
-        with storage.local_copy("s3://scans/in/scan00.ply", max_bytes=1024):
+        with storage.local_copy("s3://scans/in/scan00.ply", ScanLimits(max_bytes=1024)):
             pass
 
 

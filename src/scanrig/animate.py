@@ -130,10 +130,10 @@ def retarget(rest_upright, clip_upright, clip_turns):
     return out
 
 
-def upright_clip(motion_path, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """A clip's rotations (f, 21, 3, 3) and joints (f, 21, 3), every `step`-th frame,
-    turned upright and to face +Z (in its own units)."""
-    turns, clip = read_bvh_transforms(motion_path)
+def upright_clip(motion, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """A clip's (a BVH file's, or a bvh.Motion's) rotations (f, 21, 3, 3) and joints
+    (f, 21, 3), every `step`-th frame, turned upright and to face +Z (in its own units)."""
+    turns, clip = read_bvh_transforms(motion)
     turns, clip = turns[::step], clip[::step]
     upright = _upright(clip)
     upright = _facing_yaw(clip @ upright.T) @ upright
@@ -169,7 +169,7 @@ def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
     rig = load_rig_glb(rig_path)
     motion = read_bvh(motion_path)
     step = max(1, int(np.ceil(len(motion.frames) / max_frames)))
-    turns, clip = upright_clip(motion_path, step)
+    turns, clip = upright_clip(motion, step)
     rotation, rest = upright_rest(rig)
     # the clip's hips scaled to the rig's
     feet = min(rest[JOINT_INDEX["l_toe"], 1], rest[JOINT_INDEX["r_toe"], 1])

@@ -17,7 +17,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 import time
 from pathlib import PurePosixPath
 
@@ -104,7 +103,7 @@ def rig_files(source: str, outputs: list[str], options, bvh_units: str = "cm") -
     `.png`; paths or URLs) in that order. Returns what the log keeps of the rig."""
     from .pipeline import rig
 
-    with storage.local_copy(source, options.limits.max_bytes) as path:
+    with storage.local_copy(source, options.limits) as path:
         result = rig(path, options)
     for name in outputs:
         with storage.writer(name) as local:
@@ -166,16 +165,17 @@ def run_batch(patterns, out, *, formats=("glb", "json"), preview=False, options=
     jobs, missing = plan(patterns, out, formats, preview, bvh_units)
     summary = {"done": [], "skipped": [], "failed": list(missing)}
     log_name = storage.join(out, LOG_NAME)
-    if storage.is_local(log_name):  # written as the scans finish
-        storage.local_path(log_name).parent.mkdir(parents=True, exist_ok=True)
-        log = open(storage.local_path(log_name), "a")
-    else:  # an object store has no append: the run's lines go up at its end
-        log = tempfile.TemporaryFile("w+")
+    # a local log grows as the scans finish; an object store has no append, so the
+    # run's lines go up at its end
+    local_log, unsent = storage.is_local(log_name), []
 
     def note(record):
         record["time"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-        log.write(json.dumps(record) + "\n")
-        log.flush()
+        line = json.dumps(record) + "\n"
+        if local_log:
+            storage.append_text(log_name, line)
+        else:
+            unsent.append(line)
 
     try:
         for pattern, reason in missing:
@@ -205,10 +205,8 @@ def run_batch(patterns, out, *, formats=("glb", "json"), preview=False, options=
             finally:
                 bar.close()
     finally:
-        if not storage.is_local(log_name):
-            log.seek(0)
-            storage.append_text(log_name, log.read())
-        log.close()
+        if unsent:
+            storage.append_text(log_name, "".join(unsent))
     summary["seconds"] = time.perf_counter() - start
     return summary
 

@@ -168,10 +168,11 @@ def read_bvh_joints(path) -> np.ndarray:
     return read_bvh_transforms(path)[1]
 
 
-def read_bvh_transforms(path) -> tuple[np.ndarray, np.ndarray]:
+def read_bvh_transforms(source) -> tuple[np.ndarray, np.ndarray]:
     """((f, 21, 3, 3), (f, 21, 3)) float: our 21 joints' global rotations (identity in
-    the file's rest pose) and positions in every frame, in the file's own frame."""
-    motion = read_bvh(path)
+    the file's rest pose) and positions in every frame, in the file's own frame; source
+    is a BVH file or a Motion read from one."""
+    motion = source if isinstance(source, Motion) else read_bvh(source)
     mapping = JOINT_MAPS[skeleton_of(motion)]
     rotations, positions = motion.world_transforms()
     picks = [motion.names.index(mapping[n]) for n in JOINT_NAMES]

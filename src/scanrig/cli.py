@@ -145,10 +145,11 @@ def _batch(args) -> int:
 def _serve(args) -> int:
     from .serve import serve
 
-    if _limits(args) is None:
+    limits = _limits(args)
+    if limits is None:
         return EXIT_USAGE
     try:
-        serve(args.host, args.port, jobs_dir=args.jobs, limits=_limits(args), workers=args.workers,
+        serve(args.host, args.port, jobs_dir=args.jobs, limits=limits, workers=args.workers,
               token=args.token or os.environ.get("SCANRIG_TOKEN"), web_dir=args.web_dir, keep_days=args.keep_days)
     except ScanError as error:
         print(f"scanrig: error: {error}", file=sys.stderr)

@@ -120,10 +120,15 @@ class Stale(Exception):
     restart): it must write nothing more."""
 
 
+def _superseded(job: Path, status: dict, attempt: str | None) -> bool:
+    """Whether `attempt` is no longer the job's own (None: a write outside any attempt)."""
+    return attempt is not None and (not job.is_dir() or status.get("attempt") != attempt)
+
+
 def _fence(job: Path, attempt: str | None) -> dict:
     """The job's status; Stale when `attempt` is no longer the job's own."""
     status = _status(job)
-    if attempt is not None and (not job.is_dir() or status.get("attempt") != attempt):
+    if _superseded(job, status, attempt):
         raise Stale()
     return status
 
@@ -195,7 +200,7 @@ def _rig_job(job_dir: str, limits: ScanLimits, attempt: str) -> None:
     try:
         _set_status(job, attempt, state="running", stage="load", progress=0.02, started=time.time())
         run_limited(_rig_and_save, job_dir, limits, attempt, limits=limits,
-                    cancelled=lambda: not job.is_dir() or _status(job).get("attempt") != attempt)
+                    cancelled=lambda: _superseded(job, _status(job), attempt))
     except (Cancelled, Stale):
         return
     except ScanError as error:
@@ -355,9 +360,7 @@ class Jobs:
     def _finished(self, job_id, future, pool):
         if job_id in self.queue:
             self.queue.remove(job_id)
-        if job_id in self.deleted:  # what its worker wrote before it stopped goes too
-            self.deleted.discard(job_id)
-            shutil.rmtree(self.root / job_id, ignore_errors=True)
+        if self._remove_if_deleted(job_id):
             return
         error = None if future.cancelled() else future.exception()
         if isinstance(error, BrokenProcessPool):
@@ -386,9 +389,17 @@ class Jobs:
             return await asyncio.get_running_loop().run_in_executor(self.edit_pool, function, *args)
         finally:
             self.editing.discard(job_id)
-            if job_id in self.deleted and job_id not in self.queue:
-                self.deleted.discard(job_id)
-                shutil.rmtree(self.root / job_id, ignore_errors=True)
+            if job_id not in self.queue:
+                self._remove_if_deleted(job_id)
+
+    def _remove_if_deleted(self, job_id: str) -> bool:
+        """After a worker is done with a job: when the job was deleted meanwhile, what
+        the worker wrote before it stopped goes too. Returns whether it was deleted."""
+        if job_id not in self.deleted:
+            return False
+        self.deleted.discard(job_id)
+        shutil.rmtree(self.root / job_id, ignore_errors=True)
+        return True
 
     def delete(self, job_id: str):
         """Remove the job now; a worker busy on it stops within a poll (its rigging

@@ -110,24 +110,28 @@ def listing(folder: str) -> set[str]:
 
 
 @contextlib.contextmanager
-def local_copy(name: str, max_bytes: int | None = None) -> Iterator[Path]:
+def _scratch(path: str) -> Iterator[Path]:
+    """A path in a temp folder under `path`'s own file name, the folder deleted after."""
+    with tempfile.TemporaryDirectory(prefix="scanrig-") as folder:
+        yield Path(folder) / PurePosixPath(path).name
+
+
+@contextlib.contextmanager
+def local_copy(name: str, limits=None) -> Iterator[Path]:
     """A local path holding the file `name` (downloaded to a temp folder under its own
-    file name, and deleted after, when it is not local already). Files over
-    `max_bytes` are refused before they are downloaded."""
+    file name, and deleted after, when it is not local already). A file over
+    `limits.max_bytes` (a limits.ScanLimits) is refused before it is downloaded."""
     if is_local(name):
         yield local_path(name)
         return
-    from .limits import ScanLimits
-
     fs, path = filesystem(name)
-    with tempfile.TemporaryDirectory(prefix="scanrig-") as folder:
-        local = Path(folder) / PurePosixPath(path).name
+    with _scratch(path) as local:
         with reaching(name):
             fs.invalidate_cache(path)  # a listing this process made earlier is no proof of absence
             if not fs.exists(path):
                 raise ScanError("file not found")
-            if max_bytes is not None:
-                ScanLimits(max_bytes=max_bytes).check_bytes(fs.size(path))
+            if limits is not None:
+                limits.check_bytes(fs.size(path))
             fs.get_file(path, str(local))
         yield local
 
@@ -140,8 +144,7 @@ def writer(name: str) -> Iterator[Path]:
         yield local_path(name)
         return
     fs, path = filesystem(name)
-    with tempfile.TemporaryDirectory(prefix="scanrig-") as folder:
-        local = Path(folder) / PurePosixPath(path).name
+    with _scratch(path) as local:
         yield local
         with reaching(name):
             fs.put_file(str(local), path)
