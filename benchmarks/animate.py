@@ -1,25 +1,32 @@
-"""Retargeted animation on real meshes: the torso's turns against the clip's, flips from
-frame to frame, and torn skin.
+"""Retargeted animation on real meshes, as our numpy skinning and as Blender plays it:
+the torso's turns against the clip's, flips from frame to frame, torn skin, bones
+against limbs, and the Khronos glTF Validator.
 
     python benchmarks/animate.py [--data ../shared/data/realval] [--motions ../shared/data/motions]
                                  [--clips cmu_mb_02_01_walk,mh_pose_fight01,cmu_mb_05_06_dance_pirouettes]
+                                 [--blender] [--validate] [--limit N]
 
 Each realval mesh (as it is: upright, its own units) is rigged, then each clip (a walk,
-a MakeHuman pose, an acrobatic clip) baked onto it with `scanrig animate`, and the GLB
-read back (the numpy skinning of animate.posed_vertices, which matched Blender's
-evaluated mesh to 0.0000 m). Per mesh and clip, over every frame:
+a MakeHuman pose, an acrobatic clip) baked onto it with `scanrig animate`. Per mesh and
+clip, at up to 40 of the clip's frames:
 - chest: the posed rig's shoulder line turned from its hip line, about the up axis,
   against the clip's own (degrees, the largest difference);
 - neck and head: their turn about the up axis relative to the chest, against the
   clip's own rotations (degrees);
 - flips: the largest change of the chest's, neck's or head's turn relative to the
   hips from one frame to the next beyond the clip's own change (degrees);
-- torn skin: the largest share of the mesh's edges stretched over 2x in one frame (of
-  up to 40 evenly spaced frames).
+- torn skin: the largest share of the mesh's edges stretched over 2x in one frame.
+With --blender the same figures come from the mesh and bones Blender evaluated after
+its default glTF import (tools/blender_check.py; Debian's `blender`), with the largest
+angle between a bone and its limb in Blender, any object Blender scaled or turned,
+and the action's frames against the scene's. --validate runs the glTF Validator
+(tools/gltf) on every rig and animation.
 Targets (the animation issue): turns within 10 deg, no flips, at most 0.1 % of edges
-over 2x.
+over 2x, bones within 5 deg of their limbs, 0 validator errors and warnings.
 """
 import argparse
+import json
+import subprocess
 import os
 import platform
 import sys
@@ -32,10 +39,11 @@ from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-from scanrig.animate import (animate, load_rig_glb, posed_vertices, rest_edges, retarget, upright_clip,  # noqa: E402
-                             upright_rest)
+from scanrig.animate import (animate, frame_step, load_rig_glb, posed_vertices, rest_edges, retarget,  # noqa: E402
+                             upright_clip)
+from scanrig.bvh import read_bvh  # noqa: E402
 from scanrig.pipeline import rig  # noqa: E402
-from scanrig.skeleton import JOINT_INDEX as J, PARENTS  # noqa: E402
+from scanrig.skeleton import JOINT_INDEX as J, JOINT_NAMES, PARENTS  # noqa: E402
 
 
 def _twist(matrices):
@@ -52,27 +60,36 @@ def _line_turn(x):
     return np.degrees(np.arctan2(shoulders[:, 2], shoulders[:, 0]) - np.arctan2(hips[:, 2], hips[:, 0]))
 
 
-def turns(rig_file, motion):
-    """(chest, neck and head, flips) in degrees, as animate would retarget the clip."""
-    clip_turns, positions = upright_clip(motion)
-    rest = upright_rest(rig_file)[1]
+def compare(heads, turns, keys, motion):
+    """(chest, neck and head, flips) in degrees: the posed rig's joints (n, 21, 3) and
+    their turns from rest (n, 21, 3, 3), upright, at the clip's frames `keys` (n,)."""
+    clip_turns, positions = upright_clip(motion, frame_step(read_bvh(motion)))  # the frames animate baked
+    clip_turns, positions = clip_turns[keys], positions[keys]
+    chest = np.abs(_wrapped(_line_turn(heads) - _line_turn(positions))).max()
+    head = 0.0
+    for name in ("neck", "head"):
+        ours = _twist(np.swapaxes(turns[:, J["chest"]], -1, -2) @ turns[:, J[name]])
+        theirs = _twist(np.swapaxes(clip_turns[:, J["chest"]], -1, -2) @ clip_turns[:, J[name]])
+        head = max(head, np.abs(_wrapped(ours - theirs)).max())
+    flips = 0.0  # a step of the rig's turn from frame to frame beyond the clip's own step
+    for name in ("chest", "neck", "head"):
+        ours = np.diff(_twist(np.swapaxes(turns[:, 0], -1, -2) @ turns[:, J[name]]))
+        theirs = np.diff(_twist(np.swapaxes(clip_turns[:, 0], -1, -2) @ clip_turns[:, J[name]]))
+        flips = max(flips, np.abs(_wrapped(ours - theirs)).max(initial=0))
+    return chest, head, flips
+
+
+def ours(rig_file, out, motion, wanted=40):
+    """(chest, neck and head, flips, torn) from our retargeting and numpy skinning."""
+    clip_turns, positions = upright_clip(motion, frame_step(read_bvh(motion)))
+    rest = rig_file.upright_joints()
     world = retarget(rest, positions, clip_turns)
     posed = np.zeros_like(positions)
     for k, parent in enumerate(PARENTS):
         posed[:, k] = positions[:, 0] if parent < 0 else \
             posed[:, parent] + np.einsum("fij,j->fi", world[:, parent], rest[k] - rest[parent])
-    chest = np.abs(_wrapped(_line_turn(posed) - _line_turn(positions))).max()
-    head = 0.0
-    for name in ("neck", "head"):
-        ours = _twist(np.swapaxes(world[:, J["chest"]], -1, -2) @ world[:, J[name]])
-        theirs = _twist(np.swapaxes(clip_turns[:, J["chest"]], -1, -2) @ clip_turns[:, J[name]])
-        head = max(head, np.abs(_wrapped(ours - theirs)).max())
-    flips = 0.0  # a step of the rig's turn from frame to frame beyond the clip's own step
-    for name in ("chest", "neck", "head"):
-        ours = np.diff(_twist(np.swapaxes(world[:, 0], -1, -2) @ world[:, J[name]]))
-        theirs = np.diff(_twist(np.swapaxes(clip_turns[:, 0], -1, -2) @ clip_turns[:, J[name]]))
-        flips = max(flips, np.abs(_wrapped(ours - theirs)).max(initial=0))
-    return chest, head, flips
+    keys = np.arange(len(positions))
+    return (*compare(posed, world, keys, motion), torn(out, wanted))
 
 
 def torn(path, frames_wanted=40) -> float:
@@ -87,38 +104,94 @@ def torn(path, frames_wanted=40) -> float:
     return worst
 
 
+BLENDER_CHECK = ROOT / "tools" / "blender_check.py"
+
+
+def blender(path, folder, wanted=40) -> dict:
+    """tools/blender_check.py's report on a GLB."""
+    out = Path(folder) / (Path(path).stem + ".blender.json")
+    subprocess.run(["blender", "-b", "--factory-startup", "--python-exit-code", "1", "--python", str(BLENDER_CHECK),
+                    "--", str(path), str(out), str(wanted)], check=True, capture_output=True, timeout=600)
+    return json.loads(out.read_text())
+
+
+def in_blender(report, motion):
+    """(chest, neck and head, flips, torn, bone-limb deg, objects moved, action frames,
+    scene frames) from what Blender evaluated."""
+    frames = report["frames"]
+    keys = np.array([f["key"] for f in frames])
+    heads = np.array([[f["heads"][n] for n in JOINT_NAMES] for f in frames])
+    turns = np.array([[f["turns"][n] for n in JOINT_NAMES] for f in frames])
+    moved = [name for name, o in report["objects"].items()
+             if not np.allclose(o["scale"], 1, atol=1e-4) or o["rotation_deg"] > 1e-3]
+    return (*compare(heads, turns, keys, motion), max(f["over_2x"] for f in frames),
+            max(report["bone_limb_deg"].values()), moved, report["action_range"], report["frame_range"])
+
+
+def validate(path) -> tuple[int, int]:
+    """(errors, warnings) of the Khronos glTF Validator (tools/gltf, after `npm ci` there)."""
+    out = subprocess.run(["node", str(ROOT / "tools" / "gltf" / "validate.mjs"), str(path)], capture_output=True,
+                         text=True, check=True)
+    issues = json.loads(out.stdout)["issues"]
+    return issues["numErrors"], issues["numWarnings"]
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "realval"))
     parser.add_argument("--motions", default=str(ROOT.parent / "shared" / "data" / "motions"))
     parser.add_argument("--clips", default="cmu_mb_02_01_walk,mh_pose_fight01,cmu_mb_05_06_dance_pirouettes")
+    parser.add_argument("--blender", action="store_true", help="also measure what Blender plays")
+    parser.add_argument("--validate", action="store_true", help="also run the glTF Validator on every file")
+    parser.add_argument("--limit", type=int, help="the first N meshes only")
     args = parser.parse_args()
     clips = [Path(args.motions) / f"{c}.bvh" for c in args.clips.split(",")]
-    meshes = sorted(Path(args.data).glob("*/rest.ply"))
+    meshes = sorted(Path(args.data).glob("*/rest.ply"))[: args.limit]
     if not meshes or not all(c.exists() for c in clips):
         raise SystemExit(f"benchmarks/animate.py: no */rest.ply in {args.data}, or a clip missing from {args.motions}")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
     print(f"data: {len(meshes)} meshes of {args.data} x {len(clips)} clips ({', '.join(c.stem for c in clips)})")
-    rows, start = [], time.perf_counter()
+    rows, checks, start = [], [], time.perf_counter()
     with tempfile.TemporaryDirectory() as folder:
         for mesh in meshes:
             rig_path = rig(mesh).save(Path(folder) / f"{mesh.parent.name}.rig.glb")
             rig_file = load_rig_glb(rig_path)
+            if args.validate:
+                checks.append((rig_path.name, *validate(rig_path)))
             for clip in clips:
                 out = Path(folder) / f"{mesh.parent.name}.{clip.stem}.glb"
                 animate(rig_path, clip, out)
-                rows.append((mesh.parent.name, clip.stem, *turns(rig_file, clip), torn(out)))
-    print("\n| mesh | clip | chest deg | neck, head deg | flip deg | edges over 2x % |\n|---|---|---:|---:|---:|---:|")
-    for name, clip, chest, head, flips, tear in rows:
-        print(f"| {name} | {clip} | {chest:.1f} | {head:.1f} | {flips:.1f} | {100 * tear:.3f} |")
-    print("\n| clip | chest deg, max | neck, head deg, max | flip deg, max | edges over 2x %, median | max |"
-          "\n|---|---:|---:|---:|---:|---:|")
-    for clip in clips:
-        part = np.array([r[2:] for r in rows if r[1] == clip.stem])
-        print(f"| {clip.stem} | {part[:, 0].max():.1f} | {part[:, 1].max():.1f} | {part[:, 2].max():.1f} | "
-              f"{100 * np.median(part[:, 3]):.3f} | {100 * part[:, 3].max():.3f} |")
-    print(f"\n{len(rows)} animations in {time.perf_counter() - start:.0f} s; targets: turns <= 10 deg, "
-          "no flips, edges over 2x <= 0.1 %")
+                rows.append(("ours", mesh.parent.name, clip.stem, *ours(rig_file, out, clip)))
+                if args.blender:
+                    report = in_blender(blender(out, folder), clip)
+                    rows.append(("blender", mesh.parent.name, clip.stem, *report[:4]))
+                    checks.append((out.name, *report[4:]))
+                if args.validate:
+                    checks.append((out.name, *validate(out)))
+    print("\n| seen by | mesh | clip | chest deg | neck, head deg | flip deg | edges over 2x % |"
+          "\n|---|---|---|---:|---:|---:|---:|")
+    for by, name, clip, chest, head, flips, tear in rows:
+        print(f"| {by} | {name} | {clip} | {chest:.1f} | {head:.1f} | {flips:.1f} | {100 * tear:.3f} |")
+    print("\n| seen by | clip | chest deg, max | neck, head deg, max | flip deg, max | edges over 2x %, median | max |"
+          "\n|---|---|---:|---:|---:|---:|---:|")
+    for by in ("ours", "blender"):
+        for clip in clips:
+            part = np.array([r[3:] for r in rows if r[0] == by and r[2] == clip.stem])
+            if len(part):
+                print(f"| {by} | {clip.stem} | {part[:, 0].max():.1f} | {part[:, 1].max():.1f} | "
+                      f"{part[:, 2].max():.1f} | {100 * np.median(part[:, 3]):.3f} | {100 * part[:, 3].max():.3f} |")
+    if args.blender:
+        blend = [c for c in checks if len(c) == 5]
+        print(f"\nBlender: bones against limbs up to {max(c[1] for c in blend):.2f} deg; "
+              f"objects scaled or turned: {sorted({o for c in blend for o in c[2]}) or 'none'}; "
+              f"action frames {min(c[3][0] for c in blend):.1f}-{max(c[3][1] for c in blend):.1f}, "
+              f"scene frames {sorted({tuple(c[4]) for c in blend})}")
+    if args.validate:
+        valid = [c for c in checks if len(c) == 3]
+        print(f"glTF Validator: {len(valid)} files, {sum(c[1] for c in valid)} errors, "
+              f"{sum(c[2] for c in valid)} warnings")
+    print(f"\n{len(meshes) * len(clips)} animations in {time.perf_counter() - start:.0f} s; targets: turns <= 10 deg, "
+          "no flips, edges over 2x <= 0.1 %, bones within 5 deg of their limbs, 0 validator errors and warnings")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 import scanrig
-from scanrig.animate import animate, load_rig_glb, posed_vertices
+from scanrig.animate import accessor_array, animate, load_rig_glb, posed_vertices
 from scanrig.bvh import read_bvh
 from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS
 from scanrig.skin import NEIGHBOURHOOD
@@ -40,17 +40,52 @@ def test_weight_invariants(example):
     assert (on.sum(1) <= 1).all()
 
 
+def _rest_local(document, node):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(document.nodes[node].rotation).as_matrix()
+
+
 def test_glb_is_valid_and_skinned(tmp_path, example, validator):
+    """DESIGN.md 3b: metres, +Y up, facing +Z, feet on the floor at the origin, no
+    scaled or rotated node above the joints, every bone's +Y along its bone."""
+    from scanrig.export.glb import upright_matrix
+    from scanrig.skeleton import bone_directions
+
     path = example.save(tmp_path / "scan.rig.glb")
     issues = validator(path)
-    assert issues["numErrors"] == 0, issues["messages"][:5]
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"][:5]
     rig = load_rig_glb(path)
-    assert np.allclose(rig.joints, example.joints, atol=1e-3)  # mm, in the input frame
-    # the root turns the body upright: head above hips above ankles, in metres
-    upright = rig.joints @ rig.root[:3, :3].T + rig.root[:3, 3]
+    assert np.allclose(rig.to_upright, np.eye(4))
+    matrix = upright_matrix(example)
+    assert np.allclose(rig.joints, example.joints @ matrix[:3, :3].T + matrix[:3, 3], atol=1e-5)
+    assert np.allclose(rig.joints @ rig.to_input[:3, :3].T + rig.to_input[:3, 3], example.joints, atol=1e-3)  # mm
     j = JOINT_INDEX
-    assert upright[j["head"], 1] > upright[j["hips"], 1] > upright[j["l_ankle"], 1]
-    assert 1.2 < upright[j["head"], 1] - upright[j["l_ankle"], 1] < 2.0
+    assert rig.joints[j["head"], 1] > rig.joints[j["hips"], 1] > rig.joints[j["l_ankle"], 1]
+    assert 1.2 < rig.joints[j["head"], 1] - rig.joints[j["l_ankle"], 1] < 2.0  # metres
+    assert rig.joints[j["l_hip"], 0] > rig.joints[j["r_hip"], 0]  # its left on +X: it faces +Z
+    vertices = accessor_array(rig.document, rig.document.meshes[0].primitives[0].attributes.POSITION)
+    assert abs(vertices[:, 1].min()) < 1e-4  # feet on the floor
+    assert np.allclose(rig.rotations[:, :, 1], bone_directions(rig.joints), atol=1e-5)
+    assert np.allclose(np.linalg.det(rig.rotations), 1.0, atol=1e-5)
+    for node in rig.document.nodes:
+        assert node.matrix is None and node.scale is None
+    skeleton_root = next(n for n in rig.document.nodes if n.children == [rig.joint_nodes[0]])
+    assert skeleton_root.rotation is None and skeleton_root.translation is None
+
+
+def test_millimetre_and_metre_scans_give_one_glb_and_keep_frame_gives_the_input_frame(tmp_path, example):
+    from scanrig.export import ExportOptions
+
+    in_metres = scanrig.rig((example.scan.vertices * example.scan.scale, example.scan.faces), units="m")
+    a = load_rig_glb(example.save(tmp_path / "mm.rig.glb"))
+    b = load_rig_glb(in_metres.save(tmp_path / "m.rig.glb"))
+    assert np.abs(a.joints - b.joints).max() < 0.01
+    kept = load_rig_glb(example.save(tmp_path / "kept.rig.glb", ExportOptions(keep_frame=True)))
+    assert np.allclose(kept.joints, example.joints, atol=1e-3) and np.allclose(kept.to_input, np.eye(4))
+    assert np.allclose(kept.upright_joints(), a.joints, atol=1e-5)
+    for node in kept.document.nodes:
+        assert node.matrix is None and node.scale is None
 
 
 def test_the_glb_is_named_after_the_input(tmp_path, example):
@@ -74,6 +109,8 @@ def test_point_cloud_glb_is_valid(tmp_path, validator, body):
 
 
 def test_bvh_round_trip(tmp_path, example):
+    from scanrig.export import ExportOptions
+
     path = example.save(tmp_path / "scan.rig.bvh")
     motion = read_bvh(path)
     names = [n for n in motion.names if not n.endswith("/end")]
@@ -84,7 +121,7 @@ def test_bvh_round_trip(tmp_path, example):
     # offsets: parent to child lengths are the rig's bone lengths, in centimetres (the
     # example is in millimetres), or metres when asked
     index = {n: i for i, n in enumerate(motion.names)}
-    in_metres = read_bvh(example.save(tmp_path / "m.rig.bvh", bvh_units="m"))
+    in_metres = read_bvh(example.save(tmp_path / "m.rig.bvh", ExportOptions(bvh_units="m")))
     for k, parent in enumerate(PARENTS):
         if parent >= 0:
             bone = np.linalg.norm(example.joints[k] - example.joints[parent]) * example.scan.scale  # metres
@@ -133,11 +170,11 @@ def test_the_torso_turns_with_the_clip_and_never_flips(tmp_path, example, clip):
     """The chest follows the clip's shoulder line about the spine, the neck and head the
     clip's own turn relative to its chest, frame after frame (the walk's clip puts its
     shoulders at its chest, which once left the chest's turn to chance: up to 180 deg)."""
-    from scanrig.animate import retarget, upright_clip, upright_rest
+    from scanrig.animate import retarget, upright_clip
 
     rig = load_rig_glb(example.save(tmp_path / "scan.rig.glb"))
     turns, positions = upright_clip(MOTIONS / f"{clip}.bvh")
-    rest = upright_rest(rig)[1]
+    rest = rig.upright_joints()
     world = retarget(rest, positions, turns)
     posed = np.zeros_like(positions)
     for k, parent in enumerate(PARENTS):
@@ -222,8 +259,9 @@ def test_posing_one_bone_moves_only_its_vertices(tmp_path, example):
 
     rig = load_rig_glb(example.save(tmp_path / "scan.rig.glb"))
     k = JOINT_INDEX["l_elbow"]
-    quaternions = np.tile([0.0, 0.0, 0.0, 1.0], (1, 21, 1))
-    quaternions[0, k] = Rotation.from_euler("z", 45, degrees=True).as_quat()
+    local = np.array([_rest_local(rig.document, n) for n in rig.joint_nodes])
+    local[k] = local[k] @ Rotation.from_euler("x", 45, degrees=True).as_matrix()
+    quaternions = Rotation.from_matrix(local).as_quat()[None]
     hips = rig.joints[None, 0]
     _append_animation(rig, "elbow", np.zeros(1), quaternions, hips)
     rest = example.frame.to_canonical(example.scan.vertices)  # upright metres, as posed_vertices
@@ -233,3 +271,66 @@ def test_posing_one_bone_moves_only_its_vertices(tmp_path, example):
     below = example.weights[:, [k, JOINT_INDEX["l_hand"]]].sum(1)
     assert (moved[below == 0] < 1e-5).all()        # nothing else moves
     assert np.median(moved[below > 0.9]) > 0.05    # the forearm and hand swing (metres)
+
+
+@pytest.mark.parametrize("standard", ["mixamo", "unreal"])
+def test_bone_names_follow_the_standard_asked_and_still_animate(tmp_path, example, validator, standard):
+    from scanrig.bvh import JOINT_MAPS
+    from scanrig.export import ExportOptions
+
+    export = ExportOptions(bone_names=standard)
+    path = example.save(tmp_path / "scan.rig.glb", export)
+    rig = load_rig_glb(path)
+    names = [rig.document.nodes[n].name for n in rig.joint_nodes]
+    assert names == [JOINT_MAPS[standard][n] for n in JOINT_NAMES]
+    assert read_bvh(example.save(tmp_path / "scan.rig.bvh", export)).names[0] == JOINT_MAPS[standard]["hips"]
+    out = tmp_path / "walk.glb"
+    assert animate(path, MOTIONS / "cmu_mb_02_01_walk.bvh", out)[0] > 10
+    issues = validator(out)
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"][:5]
+
+
+@pytest.mark.parametrize("pose", ["t", "a"])
+def test_a_rest_pose_turns_the_arms_and_leaves_the_rest(tmp_path, example, validator, pose):
+    from scanrig.export import ExportOptions
+    from scanrig.export.glb import REST_ARMS
+
+    scan = load_rig_glb(example.save(tmp_path / "scan.rig.glb"))
+    posed = load_rig_glb(example.save(tmp_path / f"{pose}.rig.glb", ExportOptions(rest_pose=pose)))
+    issues = validator(tmp_path / f"{pose}.rig.glb")
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"][:5]
+    j, x = JOINT_INDEX, posed.joints
+    for side, sign in (("l", 1.0), ("r", -1.0)):
+        want = REST_ARMS[pose] * [sign, 1.0, 1.0]
+        for a, b in (("shoulder", "elbow"), ("elbow", "hand")):
+            bone = x[j[f"{side}_{b}"]] - x[j[f"{side}_{a}"]]
+            assert np.degrees(np.arccos(np.clip(bone @ want / np.linalg.norm(bone), -1, 1))) < 0.5
+    still = [k for k in range(21) if not JOINT_NAMES[k][2:] in ("shoulder", "elbow", "hand")]
+    assert np.allclose(x[still], scan.joints[still], atol=1e-6)
+    # the mesh follows: a hand's own vertices move with the hand, the legs' stay
+    weights = example.original_weights if example.original_weights is not None else example.weights
+    position = posed.document.meshes[0].primitives[0].attributes.POSITION
+    before, after = accessor_array(scan.document, position), accessor_array(posed.document, position)
+    hand = weights[:, j["l_hand"]] > 0.99
+    assert np.allclose(np.linalg.norm(after[hand] - x[j["l_hand"]], axis=1),
+                       np.linalg.norm(before[hand] - scan.joints[j["l_hand"]], axis=1), atol=1e-4)
+    legs = weights[:, [j[n] for n in ("l_knee", "l_ankle", "r_knee", "r_ankle")]].sum(1) > 0.999
+    assert np.allclose(after[legs], before[legs], atol=1e-5)
+
+
+def test_rig_command_writes_the_glb_and_bvh_as_asked(tmp_path, capsys):
+    from scanrig.cli import main
+
+    args = ["rig", str(EXAMPLE), "--out", str(tmp_path), "--format", "glb,bvh,json"]
+    assert main(args + ["--bone-names", "mixamo", "--rest-pose", "a", "--keep-frame", "--bvh-units", "m"]) == 0
+    rig = load_rig_glb(tmp_path / "scan.rig.glb")
+    assert rig.document.nodes[rig.joint_nodes[0]].name == "mixamorig:Hips"
+    assert not np.allclose(rig.to_upright, np.eye(4))  # the input's own frame
+    bvh = read_bvh(tmp_path / "scan.rig.bvh")
+    assert bvh.names[0] == "mixamorig:Hips" and 1.0 < np.ptp(bvh.world_positions()[0][:, 1]) < 2.5  # metres
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stopped:
+        main(args + ["--bone-names", "maya"])
+    assert stopped.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--bone-names" in err[0]

@@ -81,7 +81,8 @@ def test_a_moved_joint_recomputes_the_skin(server, rigged, tmp_path):
     def weights(path):
         rig = load_rig_glb(path)
         primitive = rig.document.meshes[0].primitives[0]
-        return accessor_array(rig.document, primitive.attributes.WEIGHTS_0), rig.joints
+        joints = rig.joints @ rig.to_input[:3, :3].T + rig.to_input[:3, 3]  # the input's frame, as the JSON
+        return accessor_array(rig.document, primitive.attributes.WEIGHTS_0), joints
 
     (w0, j0), (w1, j1) = weights(before), weights(after)
     assert np.abs(w0 - w1).max() > 0.1          # some vertices now follow other bones

@@ -28,32 +28,44 @@ CHILDREN = {k: [c for c, p in enumerate(PARENTS) if p == k] for k in range(len(J
 @dataclasses.dataclass
 class RigFile:
     """What animate needs from a rigged GLB: its document, the joints' rest positions
-    below the root (input units), the root's matrix (input -> upright metres) and
-    the joint node indices."""
+    (21, 3) and rotations (21, 3, 3) in the file's frame (from the inverse bind
+    matrices), the maps (4, 4) from that frame to upright metres and to the input's
+    frame and units (from the scene's extras), and the joint nodes in skeleton order."""
     document: object
     joints: np.ndarray
-    root: np.ndarray
+    rotations: np.ndarray
+    to_upright: np.ndarray
+    to_input: np.ndarray
     joint_nodes: list
+
+    def upright_joints(self) -> np.ndarray:
+        """(21, 3) the rest joints in upright metres."""
+        return self.joints @ self.to_upright[:3, :3].T + self.to_upright[:3, 3]
+
+    def turn(self) -> np.ndarray:
+        """(3, 3) the file's frame -> upright, without its scale."""
+        return self.to_upright[:3, :3] / np.cbrt(np.linalg.det(self.to_upright[:3, :3]))
 
 
 def load_rig_glb(path) -> RigFile:
     import pygltflib
 
+    from .export import BONE_NAMES
+    from .export.glb import bone_name_list
+
     document = pygltflib.GLTF2().load(str(path))
     if not document.skins:
         raise ValueError("not a skinned glTF (no skin)")
-    nodes = document.nodes
-    joint_nodes = list(document.skins[0].joints)
-    names = [nodes[i].name for i in joint_nodes]
-    if names != list(JOINT_NAMES):
+    skin = document.skins[0]
+    joint_nodes = list(skin.joints)
+    names = [document.nodes[i].name for i in joint_nodes]
+    if not any(names == bone_name_list(standard) for standard in BONE_NAMES):
         raise ValueError("not a scanrig rig (its skin's joints are not the 21 scanrig joints)")
-    local = np.array([nodes[i].translation or [0.0, 0.0, 0.0] for i in joint_nodes], float)
-    joints = np.zeros_like(local)
-    for k, parent in enumerate(PARENTS):
-        joints[k] = local[k] + (joints[parent] if parent >= 0 else 0.0)
-    root = next(n for n in nodes if n.name == "scanrig_root")
-    matrix = np.array(root.matrix, float).reshape(4, 4).T
-    return RigFile(document, joints, matrix, joint_nodes)
+    bind = np.linalg.inv(accessor_array(document, skin.inverseBindMatrices).reshape(-1, 4, 4).transpose(0, 2, 1))
+    extras = (document.scenes[document.scene or 0].extras or {}).get("scanrig", {})
+    maps = [np.array(extras.get(key, np.eye(4).reshape(-1)), float).reshape(4, 4).T
+            for key in ("to_upright", "to_input")]
+    return RigFile(document, bind[:, :3, 3].astype(float), bind[:, :3, :3].astype(float), *maps, joint_nodes)
 
 
 def _upright(positions) -> np.ndarray:
@@ -140,13 +152,6 @@ def upright_clip(motion, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
     return upright @ turns @ upright.T, clip @ upright.T
 
 
-def upright_rest(rig: RigFile) -> tuple[np.ndarray, np.ndarray]:
-    """(the turn from the rig's input frame to upright, without scale (3, 3); the rest
-    joints upright, in input units (21, 3))."""
-    rotation = rig.root[:3, :3] / np.cbrt(np.linalg.det(rig.root[:3, :3]))
-    return rotation, rig.joints @ rotation.T
-
-
 def rest_edges(rig: RigFile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The skinned mesh's edges (e, 2), their rest lengths (e,) in upright metres, and
     each vertex's main joint (v,): what a check for torn skin compares a pose with."""
@@ -154,23 +159,28 @@ def rest_edges(rig: RigFile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     primitive = document.meshes[0].primitives[0]
     faces = accessor_array(document, primitive.indices).reshape(-1, 3).astype(np.int64)
     edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
-    rest = accessor_array(document, primitive.attributes.POSITION).astype(np.float64) @ rig.root[:3, :3].T
+    rest = accessor_array(document, primitive.attributes.POSITION).astype(np.float64) @ rig.to_upright[:3, :3].T
     joints = accessor_array(document, primitive.attributes.JOINTS_0).astype(np.int64)
     weights = accessor_array(document, primitive.attributes.WEIGHTS_0)
     main = joints[np.arange(len(joints)), weights.argmax(axis=1)]
     return edges, np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1), main
 
 
+def frame_step(motion, max_frames: int = 600) -> int:
+    """Every how many frames a clip (a bvh.Motion) is baked: long clips keep every n-th
+    frame, at most `max_frames`."""
+    return max(1, int(np.ceil(len(motion.frames) / max_frames)))
+
+
 def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
-    """Bake a BVH clip onto a rigged GLB (long clips keep every n-th frame, at most
-    `max_frames`); returns (frames, seconds)."""
+    """Bake a BVH clip onto a rigged GLB (see frame_step); returns (frames, seconds)."""
     from .io import atomic_write
 
     rig = load_rig_glb(rig_path)
     motion = read_bvh(motion_path)
-    step = max(1, int(np.ceil(len(motion.frames) / max_frames)))
+    step = frame_step(motion, max_frames)
     turns, clip = upright_clip(motion, step)
-    rotation, rest = upright_rest(rig)
+    rest = rig.upright_joints()
     # the clip's hips scaled to the rig's
     feet = min(rest[JOINT_INDEX["l_toe"], 1], rest[JOINT_INDEX["r_toe"], 1])
     clip_floor = clip[:, [JOINT_INDEX["l_toe"], JOINT_INDEX["r_toe"]], 1].min()
@@ -178,19 +188,26 @@ def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
     clip = (clip - [0.0, clip_floor, 0.0]) * ratio + [rest[0, 0] - clip[0, 0, 0] * ratio, feet,
                                                       rest[0, 2] - clip[0, 0, 2] * ratio]
     world = retarget(rest, clip, turns)
-    # back to the input frame (the root turns it upright), then local to each parent
-    world_input = np.einsum("ij,fkjl,lm->fkim", rotation.T, world, rotation)
-    local = world_input.copy()
+    # each joint's turn from its rest frame, in the file's frame; then local to its parent
+    turn = rig.turn()
+    posed = np.einsum("ij,fkjl,lm,kmn->fkin", turn.T, world, turn, rig.rotations)
+    local = posed.copy()
     for k, parent in enumerate(PARENTS):
         if parent >= 0:
-            local[:, k] = np.swapaxes(world_input[:, parent], 1, 2) @ world_input[:, k]
+            local[:, k] = np.swapaxes(posed[:, parent], 1, 2) @ posed[:, k]
     quaternions = Rotation.from_matrix(local.reshape(-1, 3, 3)).as_quat().reshape(len(clip), -1, 4)
-    hips = clip[:, 0] @ rotation  # upright -> input frame, input units
+    back = np.linalg.inv(rig.to_upright)
+    hips = clip[:, 0] @ back[:3, :3].T + back[:3, 3]  # upright metres -> the file's frame
     times = np.arange(len(clip)) * motion.frame_time * step
-    _append_animation(rig, Path(motion_path).stem, times, quaternions, hips)
+    _append_animation(rig, f"{_stem(rig)}_{Path(motion_path).stem}", times, quaternions, hips)
     with atomic_write(out_path, "wb") as f:
         f.write(b"".join(rig.document.save_to_bytes()))
     return len(clip), float(times[-1])
+
+
+def _stem(rig: RigFile) -> str:
+    """The rigged scan's name, as its mesh is named."""
+    return rig.document.meshes[0].name or "scan"
 
 
 def _append_animation(rig, name, times, quaternions, hips):
@@ -233,35 +250,42 @@ def accessor_array(document, index) -> np.ndarray:
     return data.reshape(accessor.count, width) if width > 1 else data
 
 
+def posed_joints(rig: RigFile, frame: int) -> np.ndarray:
+    """(21, 4, 4) each joint's transform in one frame of the file's first animation, in
+    the file's frame (the skeleton's root node has no transform)."""
+    document = rig.document
+    nodes = [document.nodes[n] for n in rig.joint_nodes]
+    local = np.tile(np.eye(4), (len(nodes), 1, 1))
+    local[:, :3, :3] = Rotation.from_quat([n.rotation or [0.0, 0.0, 0.0, 1.0] for n in nodes]).as_matrix()
+    local[:, :3, 3] = [n.translation or [0.0, 0.0, 0.0] for n in nodes]
+    for channel in document.animations[0].channels:
+        k = rig.joint_nodes.index(channel.target.node)
+        value = accessor_array(document, document.animations[0].samplers[channel.sampler].output)[frame]
+        if channel.target.path == "rotation":
+            local[k, :3, :3] = Rotation.from_quat(value).as_matrix()
+        else:
+            local[k, :3, 3] = value
+    world = local.copy()
+    for k, parent in enumerate(PARENTS):
+        if parent >= 0:
+            world[k] = world[parent] @ local[k]
+    return world
+
+
 def posed_vertices(rig: RigFile, frame: int) -> np.ndarray:
     """(v, 3) the skinned mesh in one frame of its first animation, upright metres
-    (linear blend skinning, as a glTF viewer does)."""
+    (linear blend skinning by the glTF spec, as a viewer does)."""
     document = rig.document
     primitive = document.meshes[0].primitives[0]
     vertices = accessor_array(document, primitive.attributes.POSITION).astype(np.float64)
     joints = accessor_array(document, primitive.attributes.JOINTS_0).astype(np.int64)
     weights = accessor_array(document, primitive.attributes.WEIGHTS_0).astype(np.float64)
-    local_r = np.tile(np.eye(3), (len(JOINT_NAMES), 1, 1))
-    local_t = np.array([document.nodes[n].translation for n in rig.joint_nodes], float)
-    for channel in document.animations[0].channels:
-        k = rig.joint_nodes.index(channel.target.node)
-        value = accessor_array(document, document.animations[0].samplers[channel.sampler].output)[frame]
-        if channel.target.path == "rotation":
-            local_r[k] = Rotation.from_quat(value).as_matrix()
-        else:
-            local_t[k] = value
-    global_r, global_t = np.zeros_like(local_r), np.zeros_like(local_t)
-    for k, parent in enumerate(PARENTS):
-        if parent < 0:
-            global_r[k], global_t[k] = local_r[k], local_t[k]
-        else:
-            global_r[k] = global_r[parent] @ local_r[k]
-            global_t[k] = global_t[parent] + global_r[parent] @ local_t[k]
-    # joint matrix x inverse bind (a translation by minus the rest joint)
-    moved = np.einsum("kij,vj->vki", global_r, vertices) - np.einsum("kij,kj->ki", global_r, rig.joints)[None] \
-        + global_t[None]
+    rest = np.tile(np.eye(4), (len(rig.joint_nodes), 1, 1))
+    rest[:, :3, :3], rest[:, :3, 3] = rig.rotations, rig.joints
+    skinning = posed_joints(rig, frame) @ np.linalg.inv(rest)  # joint matrix x inverse bind matrix
+    moved = np.einsum("kij,vj->vki", skinning[:, :3, :3], vertices) + skinning[None, :, :3, 3]
     skinned = np.einsum("vk,vki->vi", weights, moved[np.arange(len(vertices))[:, None], joints])
-    return skinned @ rig.root[:3, :3].T + rig.root[:3, 3]
+    return skinned @ rig.to_upright[:3, :3].T + rig.to_upright[:3, 3]
 
 
 def write_preview_strip(glb_path, png_path, frames: int = 6) -> None:

@@ -21,6 +21,7 @@ import time
 from pathlib import PurePosixPath
 
 from . import storage
+from .export import ExportOptions
 from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError
 from .limits import run_limited
 
@@ -39,7 +40,7 @@ class Job:
     base: str          # OUT/<name>; outputs are base + ".rig.json" etc.
     formats: tuple     # e.g. ("glb", "json")
     preview: bool = False
-    bvh_units: str = "cm"
+    export: ExportOptions = ExportOptions()
 
     def outputs(self) -> list[str]:
         # the JSON last: it marks the scan finished
@@ -81,7 +82,7 @@ def _is_scan(name: str) -> bool:
             and not any(m in name for m in OUTPUT_MARKERS) and not name.startswith("."))
 
 
-def plan(patterns, out, formats, preview=False, bvh_units="cm") -> tuple[list[Job], list[tuple[str, str]]]:
+def plan(patterns, out, formats, preview=False, export=ExportOptions()) -> tuple[list[Job], list[tuple[str, str]]]:
     """The jobs for these inputs, and the patterns that name nothing. Two scans with
     one output name get a short hash of their name added, so neither overwrites the
     other."""
@@ -94,11 +95,11 @@ def plan(patterns, out, formats, preview=False, bvh_units="cm") -> tuple[list[Jo
         if counts[relative] > 1:
             digest = hashlib.sha1(name.encode()).hexdigest()[:6]
             relative = relative.with_name(f"{relative.name}-{digest}")
-        jobs.append(Job(name, storage.join(str(out), relative), tuple(formats), preview, bvh_units))
+        jobs.append(Job(name, storage.join(str(out), relative), tuple(formats), preview, export))
     return jobs, missing
 
 
-def rig_files(source: str, outputs: list[str], options, bvh_units: str = "cm") -> dict:
+def rig_files(source: str, outputs: list[str], options, export=ExportOptions()) -> dict:
     """Rig the scan `source` and write each of `outputs` (`.json`, `.glb`, `.bvh`,
     `.png`; paths or URLs) in that order. Returns what the log keeps of the rig."""
     from .pipeline import rig
@@ -107,7 +108,7 @@ def rig_files(source: str, outputs: list[str], options, bvh_units: str = "cm") -
         result = rig(path, options)
     for name in outputs:
         with storage.writer(name) as local:
-            result.save(local, bvh_units=bvh_units)
+            result.save(local, export)
     return {"units": result.units, "low_confidence": result.low_confidence,
             "timings_s": {k: round(v, 4) for k, v in result.timings.items()}}
 
@@ -119,7 +120,7 @@ def rig_job(job: Job, options) -> dict:
     record = {"input": job.input, "worker_pid": os.getpid()}
     job.remove_outputs()  # a half-finished earlier try
     try:
-        record.update(run_limited(rig_files, job.input, job.outputs(), options, job.bvh_units,
+        record.update(run_limited(rig_files, job.input, job.outputs(), options, job.export,
                                           limits=options.limits),
                       status="done", outputs=job.outputs())
     except Exception as error:
@@ -149,7 +150,7 @@ def _worker_setup():
 
 
 def run_batch(patterns, out, *, formats=("glb", "json"), preview=False, options=None, workers: int = 2,
-              scheduler: str | None = None, progress: bool = True, bvh_units: str = "cm") -> dict:
+              scheduler: str | None = None, progress: bool = True, export=ExportOptions()) -> dict:
     """Rig every scan the patterns name into `out`, skipping finished ones.
 
     Returns {"done": [...], "skipped": [...], "failed": [(input, reason)], "seconds": s},
@@ -162,7 +163,7 @@ def run_batch(patterns, out, *, formats=("glb", "json"), preview=False, options=
     options = options or RigOptions()
     out = str(out)
     start = time.perf_counter()
-    jobs, missing = plan(patterns, out, formats, preview, bvh_units)
+    jobs, missing = plan(patterns, out, formats, preview, export)
     summary = {"done": [], "skipped": [], "failed": list(missing)}
     log_name = storage.join(out, LOG_NAME)
     # a local log grows as the scans finish; an object store has no append, so the

@@ -69,9 +69,10 @@ SKELETON_HELP = ("where the joints go: scanrig (the training skeleton, the defau
 
 
 def _rig_request(args):
-    """(formats, RigOptions) from the options `rig` and `batch` share, or None after one
-    error line for a bad --format, --up or --skeleton."""
+    """(formats, RigOptions, ExportOptions) from the options `rig` and `batch` share, or
+    None after one error line for a bad --format, --up or --skeleton."""
     from .conventions import resolve
+    from .export import ExportOptions
     from .pipeline import RigOptions, parse_up
 
     formats = [f.strip() for f in args.format.split(",") if f.strip()]
@@ -88,7 +89,9 @@ def _rig_request(args):
     except ScanError as error:
         print(f"scanrig: error: --skeleton {args.skeleton}: {error}", file=sys.stderr)
         return None
-    return formats, RigOptions(units=args.units, up=args.up, orient=not args.no_orient, skeleton=skeleton)
+    export = ExportOptions(bvh_units=args.bvh_units, bone_names=args.bone_names, keep_frame=args.keep_frame,
+                           rest_pose=args.rest_pose)
+    return formats, RigOptions(units=args.units, up=args.up, orient=not args.no_orient, skeleton=skeleton), export
 
 
 def _rig(args) -> int:
@@ -98,13 +101,13 @@ def _rig(args) -> int:
     request = _rig_request(args)
     if request is None:
         return EXIT_USAGE
-    formats, options = request
+    formats, options, export = request
 
     def one(name):
         folder = args.out or storage.parent(name)
         outputs = [storage.join(folder, f"{storage.stem(name)}.rig.{f}") for f in formats]
         outputs += [storage.join(folder, f"{storage.stem(name)}.rig.png")] if args.preview else []
-        rigged = rig_files(name, outputs, options, args.bvh_units)
+        rigged = rig_files(name, outputs, options, export)
         low = rigged["low_confidence"]
         return (f"21 joints (units {rigged['units']}{', low confidence: ' + ' '.join(low) if low else ''}) -> "
                 f"{', '.join(outputs)}")
@@ -119,7 +122,7 @@ def _batch(args) -> int:
     request = _rig_request(args)
     if request is None:
         return EXIT_USAGE
-    formats, options = request
+    formats, options, export = request
     if args.workers < 1:
         print("scanrig: error: --workers must be at least 1", file=sys.stderr)
         return EXIT_USAGE
@@ -130,7 +133,7 @@ def _batch(args) -> int:
     try:
         summary = run_batch(args.inputs, args.out, formats=formats, preview=args.preview, options=options,
                             workers=args.workers, scheduler=args.scheduler, progress=not args.quiet,
-                            bvh_units=args.bvh_units)
+                            export=export)
     except (ConnectionError, OSError, ScanError) as error:
         print(f"scanrig: error: {args.out}: {error}" if isinstance(error, ScanError) else f"scanrig: error: {error}",
               file=sys.stderr)
@@ -329,6 +332,18 @@ def _train(args) -> int:
     return EXIT_OK
 
 
+def _add_export(parser):
+    from .export import BONE_NAMES, BVH_UNITS, REST_POSES
+
+    parser.add_argument("--bone-names", default="scanrig", choices=BONE_NAMES,
+                        help="the GLB's and BVH's bone names (default scanrig: the 21 names of the JSON)")
+    parser.add_argument("--rest-pose", default="scan", choices=REST_POSES,
+                        help="the GLB's and BVH's rest pose: the scan's own (default), or re-posed to a T- or A-pose")
+    parser.add_argument("--keep-frame", action="store_true",
+                        help="write the GLB in the input's own frame and units (default: metres, +Y up, facing +Z)")
+    parser.add_argument("--bvh-units", default="cm", choices=tuple(BVH_UNITS), help="the .rig.bvh's units (default cm)")
+
+
 def _add_limits(parser):
     """The per-scan limits (limits.ScanLimits) that batch and serve enforce."""
     default = ScanLimits()
@@ -366,7 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
     rig.add_argument("--format", default="glb,json", help=f"outputs, comma-separated: {', '.join(RIG_FORMATS)}")
     rig.add_argument("--preview", action="store_true", help="also write <stem>.rig.png (front and side)")
     rig.add_argument("--skeleton", default="scanrig", help=SKELETON_HELP)
-    rig.add_argument("--bvh-units", default="cm", choices=["cm", "m"], help="the .rig.bvh's units (default cm)")
+    _add_export(rig)
     rig.set_defaults(run=_rig)
 
     batch = sub.add_parser("batch", help="rig many scans on a Dask cluster, resumably")
@@ -380,7 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     batch.add_argument("--format", default="glb,json", help=f"outputs, comma-separated: {', '.join(RIG_FORMATS)}")
     batch.add_argument("--preview", action="store_true", help="also write <name>.rig.png")
     batch.add_argument("--skeleton", default="scanrig", help=SKELETON_HELP)
-    batch.add_argument("--bvh-units", default="cm", choices=["cm", "m"], help="the .rig.bvh's units (default cm)")
+    _add_export(batch)
     batch.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_limits(batch)
     batch.set_defaults(run=_batch)

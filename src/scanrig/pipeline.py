@@ -158,10 +158,13 @@ class Rig:
             **({"skeleton": self.skeleton} if self.skeleton != DEFAULT else {}),
         }
 
-    def save(self, path, *, bvh_units: str = "cm") -> Path:
+    def save(self, path, export=None) -> Path:
         """Write the rig: `.json` (the skeleton, the input's frame and units), `.glb`
-        (the skinned scan), `.bvh` (the skeleton in rest pose, in `bvh_units`: 'cm' or
-        'm') or `.png` (the preview)."""
+        (the skinned scan), `.bvh` (the skeleton in rest pose) or `.png` (the
+        preview); the GLB and BVH as `export` (an ExportOptions) says."""
+        from .export import ExportOptions
+
+        export = export or ExportOptions()
         path = Path(path)
         if path.suffix == ".json":
             with atomic_write(path, "w") as f:
@@ -171,10 +174,10 @@ class Rig:
             write_preview(self, path)
         elif path.suffix == ".glb":
             from .export.glb import write_glb
-            write_glb(self, path)
+            write_glb(self, path, export)
         elif path.suffix == ".bvh":
             from .export.bvh import write_bvh
-            write_bvh(self, path, bvh_units)
+            write_bvh(self, path, export)
         else:
             raise ValueError(f"cannot save a rig as {path.suffix!r}; use .json, .glb, .bvh or .png")
         return path

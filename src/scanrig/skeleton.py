@@ -73,6 +73,19 @@ def bone_segments(joints):
     return np.stack([np.array(starts), np.array(ends)], axis=1), np.array(first), np.array(last)
 
 
+def bone_directions(joints) -> np.ndarray:
+    """(21, 3) unit: each joint's bone, to its first child (the spine for the hips, the
+    neck for the chest), or for an end joint along its leaf bone (as bone_segments)."""
+    joints = np.asarray(joints, float)
+    out = np.empty_like(joints)
+    for k in range(len(joints)):
+        child = next((c for c, p in enumerate(PARENTS) if p == k), None)
+        start, end = (k, child) if child is not None else (PARENTS[k], k)
+        direction = joints[end] - joints[start]
+        out[k] = direction / max(np.linalg.norm(direction), 1e-12)
+    return out
+
+
 def bone_distances(points, joints):
     """Each point's distance (n, s) to each bone segment of bone_segments (same units
     as the input) and its position t (n, s) along the line of the bone, not clipped

@@ -2,19 +2,23 @@
 
 Upright axes (+Y up, facing +Z, the character's left +X), in centimetres (what BVH
 tools assume) or metres, the hips at their height above the feet; one frame of zero
-rotations. Leaf joints (head,
-hands, toes) end in an End Site a short way past them.
+rotations; the joints named and posed as ExportOptions say. Leaf joints (head, hands,
+toes) end in an End Site a short way past them.
 """
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
 from ..io import atomic_write
 from ..skeleton import JOINT_NAMES, PARENTS, bone_segments
+from . import BVH_UNITS, ExportOptions
 
 
-def bvh_text(joints_upright, leaf_ends) -> str:
-    """BVH of a skeleton: joints (21, 3) in upright axes, leaf_ends {joint: (3,) end}."""
+def bvh_text(joints_upright, leaf_ends, names=JOINT_NAMES) -> str:
+    """BVH of a skeleton: joints (21, 3) in upright axes, leaf_ends {joint: (3,) end},
+    the joints' names in skeleton order."""
     children = {k: [c for c, p in enumerate(PARENTS) if p == k] for k in range(len(JOINT_NAMES))}
     lines = ["HIERARCHY"]
     channel_count = 0
@@ -25,11 +29,11 @@ def bvh_text(joints_upright, leaf_ends) -> str:
         parent = PARENTS[k]
         offset = joints_upright[k] - (joints_upright[parent] if parent >= 0 else np.zeros(3))
         if parent < 0:
-            lines.append(f"ROOT {JOINT_NAMES[k]}")
+            lines.append(f"ROOT {names[k]}")
             channels = "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
             channel_count += 6
         else:
-            lines.append(f"{pad}JOINT {JOINT_NAMES[k]}")
+            lines.append(f"{pad}JOINT {names[k]}")
             channels = "CHANNELS 3 Zrotation Xrotation Yrotation"
             channel_count += 3
         lines.append(f"{pad}{{")
@@ -50,17 +54,15 @@ def bvh_text(joints_upright, leaf_ends) -> str:
     return "\n".join(lines) + "\n"
 
 
-BVH_UNITS = {"cm": 100.0, "m": 1.0}  # per metre
+def write_bvh(rig, path, options: ExportOptions = ExportOptions()) -> None:
+    """The rig's skeleton as BVH in options.bvh_units ('cm' or 'm'), in options'
+    rest pose, atomically (see the module docstring for the frame)."""
+    from .glb import bone_name_list, export_pose
 
-
-def write_bvh(rig, path, units: str = "cm") -> None:
-    """The rig's skeleton as BVH in `units` ('cm' or 'm'), atomically (see the module
-    docstring for the frame)."""
-    from .glb import root_matrix
-
-    matrix = root_matrix(rig)  # input units -> upright metres
-    upright = (rig.joints @ matrix[:3, :3].T + matrix[:3, 3]) * BVH_UNITS[units]
-    ends, first, last = bone_segments(upright)
+    upright = dataclasses.replace(options, keep_frame=False)
+    pose = export_pose(rig, np.zeros((0, 3)), None, np.zeros((0, len(JOINT_NAMES))), upright)
+    joints = pose.joints * BVH_UNITS[options.bvh_units]
+    ends, first, last = bone_segments(joints)
     leaf_ends = {int(f): e[1] for e, f, l in zip(ends, first, last) if l < 0}
     with atomic_write(path, "w") as f:
-        f.write(bvh_text(upright, leaf_ends))
+        f.write(bvh_text(joints, leaf_ends, bone_name_list(options.bone_names)))

@@ -1,43 +1,130 @@
-"""`<stem>.rig.glb`: the scan as a skinned glTF 2.0 binary.
+"""`<stem>.rig.glb`: the scan as a skinned glTF 2.0 binary (DESIGN.md 3b).
 
-The mesh keeps the input's own frame and units; a root node carries the transform to
-glTF's convention (metres, +Y up, facing +Z, feet on y = 0), so every viewer shows the
-body upright while the vertex data stay what the user gave. Under the root: the 21
-joints, named as DESIGN.md, in rest pose (identity rotations, translations from their
-parents), with inverse bind matrices that make the rest pose the bind pose.
+By default in glTF's own convention: metres, +Y up, facing +Z, the feet on y = 0 at
+the origin, with no scaled or rotated root, so that an engine's or Blender's importer
+and a retargeter see the body as they expect. `ExportOptions.keep_frame` writes the
+same rig in the input's frame and units. Every joint's rest rotation has +Y along its
+bone (to its first child; an end joint along its leaf bone: the hand along the
+forearm, the toe along the foot, the head along the neck), with inverse bind matrices
+that make the rest pose the bind pose. The scene's extras keep the turn from the
+file's frame to upright metres (`scanrig.to_upright`), which `scanrig animate` reads.
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
+from ..geometry import rotation_between, unit
 from ..io import atomic_write
-from ..skeleton import JOINT_NAMES, PARENTS
+from ..skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, bone_directions
+from . import ExportOptions
 
 # glTF constants
 FLOAT, UNSIGNED_BYTE, UNSIGNED_INT = 5126, 5121, 5125
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 TRIANGLES, POINTS = 4, 0
+LEFT, UP, FRONT = np.eye(3)  # the upright frame's axes: the body's left, up and front
+# the arms' direction from the shoulder in a T- and an A-pose (upright, left arm)
+REST_ARMS = {"t": LEFT, "a": unit(LEFT - UP)}
 
 
-def root_matrix(rig) -> np.ndarray:
-    """(4, 4): input frame and units -> glTF metres, +Y up, facing +Z, feet on y = 0."""
+def upright_matrix(rig) -> np.ndarray:
+    """(4, 4): input frame and units -> metres, +Y up, facing +Z, feet on y = 0."""
     matrix = rig.frame.matrix.copy()
     lowest = rig.frame.to_canonical(rig.scan.vertices)[:, 1].min()
     matrix[1, 3] -= lowest
     return matrix
 
 
-def inverse_bind_matrices(joints) -> np.ndarray:
-    """(21, 4, 4): each joint's rest transform below the root, inverted (a translation
-    by minus the joint), so that joint x bind = root: the rest pose is the bind pose."""
-    out = np.tile(np.eye(4), (len(joints), 1, 1))
-    out[:, :3, 3] = -np.asarray(joints, float)
+@dataclasses.dataclass
+class ExportPose:
+    """The rig as written: the mesh's vertices (v, 3) and normals (or None), the
+    joints (21, 3) and their rest rotations (21, 3, 3) in the file's frame, and the
+    maps (4, 4) from that frame to upright metres and to the input's frame and units."""
+    vertices: np.ndarray
+    normals: np.ndarray | None
+    joints: np.ndarray
+    rotations: np.ndarray
+    to_upright: np.ndarray
+    to_input: np.ndarray
+
+    def extras(self) -> dict:
+        """The maps for the scene's extras, as glTF writes matrices (column-major)."""
+        return {"scanrig": {"to_upright": self.to_upright.T.reshape(-1).tolist(),
+                            "to_input": self.to_input.T.reshape(-1).tolist()}}
+
+
+def rest_rotations(joints) -> np.ndarray:
+    """(21, 3, 3) each joint's rest rotation in the upright frame, columns (x, y, z):
+    y along its bone; the second axis from the body's left (as x) or its front (as z),
+    whichever lies further from the bone (the front for the arms, the left elsewhere),
+    so bones roll alike on every body."""
+    out = np.empty((len(joints), 3, 3))
+    for k, y in enumerate(bone_directions(joints)):
+        if abs(y @ LEFT) < abs(y @ FRONT):
+            x = unit(LEFT - (LEFT @ y) * y)
+            out[k] = np.stack([x, y, np.cross(x, y)], axis=1)
+        else:
+            z = unit(FRONT - (FRONT @ y) * y)
+            out[k] = np.stack([np.cross(y, z), y, z], axis=1)
     return out
 
 
-def gltf_document(rig):
+def repose_arms(vertices, weights, joints, pose: str):
+    """The mesh and joints (upright metres) with both arms turned to a T- or A-pose
+    (REST_ARMS) by linear blend skinning: the upper arm and then the forearm turned
+    onto the pose's direction, the hand with them. Returns (vertices, joints, turns
+    (21, 3, 3) each joint's global turn)."""
+    turns = np.tile(np.eye(3), (len(joints), 1, 1))
+    moved = np.array(joints, float)
+    for side, sign in (("l", 1.0), ("r", -1.0)):
+        want = REST_ARMS[pose] * [sign, 1.0, 1.0]
+        shoulder, elbow, hand = (JOINT_INDEX[f"{side}_{n}"] for n in ("shoulder", "elbow", "hand"))
+        upper = rotation_between(joints[elbow] - joints[shoulder], want)
+        lower = rotation_between(upper @ (joints[hand] - joints[elbow]), want) @ upper
+        turns[shoulder], turns[elbow], turns[hand] = upper, lower, lower
+        moved[elbow] = joints[shoulder] + upper @ (joints[elbow] - joints[shoulder])
+        moved[hand] = moved[elbow] + lower @ (joints[hand] - joints[elbow])
+    # linear blend skinning: each vertex's blend of the joints' turns about their rest
+    # positions and moves to where the joints went
+    blend = np.einsum("vk,kij->vij", weights, turns)
+    shift = weights @ (moved - np.einsum("kij,kj->ki", turns, joints))
+    return np.einsum("vij,vj->vi", blend, vertices) + shift, moved, turns
+
+
+def export_pose(rig, vertices, normals, weights, options: ExportOptions) -> ExportPose:
+    """The mesh (input frame and units) and the rig's skeleton as the file holds them."""
+    to_upright = upright_matrix(rig)
+    turn = to_upright[:3, :3] / rig.frame.scale
+    upright = np.asarray(vertices, float) @ to_upright[:3, :3].T + to_upright[:3, 3]
+    joints = np.asarray(rig.joints, float) @ to_upright[:3, :3].T + to_upright[:3, 3]
+    normals = None if normals is None else np.asarray(normals, float) @ turn.T
+    if options.rest_pose != "scan":
+        weights = np.asarray(weights, float)
+        upright, joints, turns = repose_arms(upright, weights, joints, options.rest_pose)
+        if normals is not None:
+            normals = np.einsum("vij,vj->vi", np.einsum("vk,kij->vij", weights, turns), normals)
+            normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    rotations = rest_rotations(joints)
+    back = np.linalg.inv(to_upright)
+    if not options.keep_frame:
+        return ExportPose(upright, normals, joints, rotations, np.eye(4), back)
+    return ExportPose(upright @ back[:3, :3].T + back[:3, 3], None if normals is None else normals @ turn,
+                      joints @ back[:3, :3].T + back[:3, 3], turn.T @ rotations, to_upright, np.eye(4))
+
+
+def bone_name_list(bone_names: str) -> list[str]:
+    """The 21 joints' node names in a naming standard (ExportOptions.bone_names)."""
+    if bone_names == "scanrig":
+        return list(JOINT_NAMES)
+    from ..bvh import JOINT_MAPS
+
+    return [JOINT_MAPS[bone_names][name] for name in JOINT_NAMES]
+
+
+def gltf_document(rig, options: ExportOptions = ExportOptions()):
     """A pygltflib.GLTF2 with its binary blob set. The mesh is the one given, with its
     UVs, texture or colours, when the input had them; else the cleaned scan."""
     import pygltflib as g
@@ -53,7 +140,7 @@ def gltf_document(rig):
         if normals is None and faces is not None:
             import trimesh
             normals = trimesh.Trimesh(vertices, faces, process=False).vertex_normals
-    vertices = np.asarray(vertices, np.float32)
+    pose = export_pose(rig, vertices, normals, weights, options)
     weights = np.asarray(weights, np.float32)
     order = np.argsort(-weights, axis=1)[:, :4]
     joints0 = order.astype(np.uint8)
@@ -64,11 +151,11 @@ def gltf_document(rig):
     buffer = BufferWriter(document)
     add = buffer.accessor
 
-    attributes = g.Attributes(POSITION=add(vertices, FLOAT, "VEC3", ARRAY_BUFFER, minmax=True),
+    attributes = g.Attributes(POSITION=add(pose.vertices.astype(np.float32), FLOAT, "VEC3", ARRAY_BUFFER, minmax=True),
                               JOINTS_0=add(joints0, UNSIGNED_BYTE, "VEC4", ARRAY_BUFFER),
                               WEIGHTS_0=add(weights0, FLOAT, "VEC4", ARRAY_BUFFER))
-    if normals is not None:
-        attributes.NORMAL = add(np.asarray(normals, np.float32), FLOAT, "VEC3", ARRAY_BUFFER)
+    if pose.normals is not None:
+        attributes.NORMAL = add(pose.normals.astype(np.float32), FLOAT, "VEC3", ARRAY_BUFFER)
     materials, textures, images, samplers = [], [], [], []
     if original is not None:
         visual = original.visual
@@ -94,20 +181,25 @@ def gltf_document(rig):
                                 material=0 if materials else None)
     else:
         primitive = g.Primitive(attributes=attributes, mode=POINTS)
-    ibm = add(inverse_bind_matrices(rig.joints).transpose(0, 2, 1).astype(np.float32), FLOAT, "MAT4")
+    rest = np.tile(np.eye(4), (len(JOINT_NAMES), 1, 1))
+    rest[:, :3, :3], rest[:, :3, 3] = pose.rotations, pose.joints
+    ibm = add(np.linalg.inv(rest).transpose(0, 2, 1).astype(np.float32), FLOAT, "MAT4")
 
-    # nodes: 0 the skinned mesh (a scene root: glTF ignores a skinned mesh's parents),
-    # 1 the root that turns the skeleton upright, 2.. the joints in skeleton order; the
-    # skin then places the mesh by the root's transform too
+    # nodes: 0 the skinned mesh, 1 the skeleton's root (no transform: Blender makes it
+    # the armature, named after the scan), 2.. the joints in skeleton order; both
+    # scene roots, as glTF ignores a skinned mesh's parents
     joint_node = {k: 2 + k for k in range(len(JOINT_NAMES))}
-    nodes = [g.Node(name=stem, mesh=0, skin=0),
-             g.Node(name="scanrig_root", matrix=root_matrix(rig).T.reshape(-1).tolist(), children=[2])]
-    for k, name in enumerate(JOINT_NAMES):
+    nodes = [g.Node(name=stem, mesh=0, skin=0), g.Node(name=f"{stem}_skeleton", children=[2])]
+    for k, name in enumerate(bone_name_list(options.bone_names)):
         parent = PARENTS[k]
-        offset = rig.joints[k] - (rig.joints[parent] if parent >= 0 else 0.0)
+        local = np.linalg.inv(rest[parent]) @ rest[k] if parent >= 0 else rest[k]
+        quaternion = _quaternion(local[:3, :3])
         children = [joint_node[c] for c, p in enumerate(PARENTS) if p == k]
-        nodes.append(g.Node(name=name, translation=[float(x) for x in offset], children=children or None))
-    document.scene, document.scenes, document.nodes = 0, [g.Scene(nodes=[0, 1])], nodes
+        nodes.append(g.Node(name=name, translation=[float(x) for x in local[:3, 3]],
+                            rotation=quaternion, children=children or None))
+    document.scene = 0
+    document.scenes = [g.Scene(name=stem, nodes=[0, 1], extras=pose.extras())]
+    document.nodes = nodes
     document.meshes = [g.Mesh(name=stem, primitives=[primitive])]
     document.skins = [g.Skin(name=f"{stem}_skeleton", joints=[joint_node[k] for k in range(len(JOINT_NAMES))],
                              inverseBindMatrices=ibm, skeleton=joint_node[0])]
@@ -158,6 +250,14 @@ class BufferWriter:
         self.document.set_binary_blob(bytes(self.blob))
 
 
+def _quaternion(matrix) -> list[float]:
+    """glTF's (x, y, z, w) of a rotation matrix, w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(matrix).as_quat()
+    return [float(x) for x in (q if q[3] >= 0 else -q)]
+
+
 def _texture_png(visual) -> bytes | None:
     """The texture image of trimesh TextureVisuals as PNG bytes, or None."""
     import io
@@ -171,8 +271,8 @@ def _texture_png(visual) -> bytes | None:
     return buffer.getvalue()
 
 
-def write_glb(rig, path) -> None:
+def write_glb(rig, path, options: ExportOptions = ExportOptions()) -> None:
     """Write the rig as a skinned GLB, atomically."""
-    document = gltf_document(rig)
+    document = gltf_document(rig, options)
     with atomic_write(path, "wb") as f:
         f.write(b"".join(document.save_to_bytes()))

@@ -291,9 +291,9 @@ canvas.addEventListener('pointerup', async () => {
   if (!dragging) return;
   const { marker } = dragging;
   controls.enabled = true;
-  // the GLB's root node takes the input frame to the view: the server wants input coordinates
-  const root = model.getObjectByName('scanrig_root');
-  const position = marker.position.clone().applyMatrix4(root.matrixWorld.clone().invert());
+  // the server wants input coordinates: the GLB's scene extras hold the map to them
+  const toInput = new THREE.Matrix4().fromArray(model.userData.scanrig.to_input);
+  const position = marker.position.clone().applyMatrix4(toInput);
   say(`Moving ${marker.userData.name}: recomputing the skin…`);
   const response = await fetch(`/api/jobs/${job.id}/joints`, {
     method: 'PUT', headers: { 'Content-Type': 'application/json' },
