@@ -1,18 +1,22 @@
 """End to end in a real browser: Debian's headless Chromium (driven by Selenium with
 /usr/bin/chromium and /usr/bin/chromedriver; no browser download) uploads a scan to
 `scanrig serve`, waits for the rig, checks the viewer draws the skeleton and lists 21
-joints, drags a joint, plays a motion, and downloads a GLB that the glTF Validator
-accepts."""
+joints, drags a joint, plays a motion (three.js poses the joints as the glTF spec's
+evaluation does), and downloads a GLB that the glTF Validator accepts."""
 import os
 import shutil
 import socket
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from scanrig.animate import accessor_array, load_rig_glb, posed_joints
+from scanrig.skeleton import JOINT_NAMES
 
 pytestmark = pytest.mark.slow  # a browser and a server
 
@@ -129,6 +133,16 @@ def test_upload_view_correct_animate_download(server_url, browser, validator, tm
 
     browser.find_element("id", "play").click()
     _wait(lambda: browser.find_element("id", "message").text.startswith("Playing"), timeout=60)
+    # three.js poses the joints where the glTF spec's own evaluation puts them
+    url = browser.execute_script("return window.scanrigViewer.animationUrl")
+    animated = tmp_path / "walk.glb"
+    animated.write_bytes(urllib.request.urlopen(server_url + url).read())
+    rig = load_rig_glb(animated)
+    times = accessor_array(rig.document, rig.document.animations[0].samplers[0].input)
+    for key in (0, len(times) // 3, len(times) - 2):  # (at its end the looping clip is back at its start)
+        seen = browser.execute_script(f"return window.scanrigViewer.jointsAt({float(times[key])})")
+        ours = posed_joints(rig, key)[:, :3, 3]
+        assert np.abs(np.array([seen[name] for name in JOINT_NAMES]) - ours).max() < 1e-3
 
     browser.find_element("id", "dl-glb").click()
     _wait(lambda: [p for p in browser.downloads.iterdir() if p.suffix == ".glb"], timeout=30)

@@ -306,8 +306,16 @@ canvas.addEventListener('pointerup', async () => {
   await showRig(true);
 });
 
-// where a joint is on the page, for the browser test's drag
+// for the browser test: where a joint is on the page (to drag it), and the playing
+// clip's joints as three.js poses them at a time (metres, the GLB's frame)
 window.scanrigViewer = {
+  animationUrl: null,
+  jointsAt(seconds) {
+    mixer.setTime(seconds);
+    model.updateMatrixWorld(true);
+    return Object.fromEntries(markers.map((m) => [m.userData.name,
+      m.userData.bone.getWorldPosition(new THREE.Vector3()).toArray()]));
+  },
   jointOnPage(name) {
     const marker = markers.find((m) => m.userData.name === name);
     const p = marker.position.clone().project(camera);
@@ -340,6 +348,7 @@ $('play').addEventListener('click', async () => {
   followed.last = null;
   mixer = new THREE.AnimationMixer(model);
   mixer.clipAction(gltf.animations[0]).play();
+  window.scanrigViewer.animationUrl = body.url;
   say(`Playing ${$('motion').value}.`, 'ok');
 });
 
