@@ -15,6 +15,7 @@ from .geometry import unit, volume_centroid
 from .interior import interior_cloud
 from .io import Scan, ScanError, atomic_write, load_scan
 from .joints import JointOptions, extract_joints
+from .limbs import limb_ends
 from .limits import ScanLimits
 from .metrics import angle_deg
 from .orient import (MAX_SKELETON_TILT_DEG, MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation, level_up,
@@ -84,6 +85,7 @@ class RigOptions:
     upside_down_check: bool = True       # try the frame upside down when the skeleton is implausible
     lopsided_check: bool = True          # try frames tilted and turned when the skeleton is lopsided
     skeleton_frame: bool = True          # last, up and facing from the refined joints (needs refine_joints)
+    limb_ends: bool = True               # end joints off their limbs go to the limbs' ends (needs refine_joints)
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
     skeleton: str | Convention = DEFAULT  # where the joints go: a convention's name, its .json or itself
@@ -375,7 +377,12 @@ def _segment_and_extract(cloud, frame, options, clock):
 def _segment_and_refine(cloud, frame, options, clock):
     """_segment_and_extract, then the refinement: (frame, joints, confidence, parts, refined)."""
     frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
-    refined = refine_joints(frame.to_canonical(cloud.centers), cloud.radii, parts, joints)
+    canonical = frame.to_canonical(cloud.centers)
+    refined = refine_joints(canonical, cloud.radii, parts, joints)
+    if options.limb_ends:
+        ended, moved = limb_ends(canonical, cloud.radii, refined)
+        if moved.any():
+            refined = np.where(moved[:, None], refine_joints(canonical, cloud.radii, parts, ended), refined)
     clock.lap("joints")
     return frame, joints, confidence, parts, refined
 
