@@ -6,8 +6,8 @@ the torso, 40 cm and more from the mesh's hand, with high confidence. The geomet
 says otherwise: going through the inside of the body, the way from the shoulder to
 such a hand does not pass the elbow. So for every end joint (the hands, the toes, the
 head) whose shortest way inside the body from its grandparent misses its parent by
-more than the parent's own bone (a hand resting on the hip misses its elbow by a few
-centimetres at most), the joint is moved to the far end of its limb: the sphere
+more than the parent's own bone, or that it does not reach at all (a hand resting on
+the hip misses its elbow by a few centimetres at most), the joint is moved to the far end of its limb: the sphere
 farthest from the parent among those reached from the grandparent through the parent,
 within twice the parent's bone. The refinement network then takes it from there to the
 joint, as it does for every joint.
@@ -54,8 +54,9 @@ def limb_ends(centers, radii, joints) -> tuple[np.ndarray, np.ndarray]:
         bone = float(np.linalg.norm(joints[parent] - joints[grandparent]))
         nodes = tree.query(joints[[grandparent, parent, end]])[1]
         from_grandparent, from_parent = dijkstra(graph, indices=nodes[:2])
-        through_parent = from_grandparent[nodes[1]] + from_parent - from_grandparent  # 0: the way passes it
-        if not through_parent[nodes[2]] > bone:  # (inf: not reached at all, left as it is)
+        with np.errstate(invalid="ignore"):  # inf - inf: a sphere the grandparent does not reach
+            through_parent = from_grandparent[nodes[1]] + from_parent - from_grandparent  # 0: the way passes it
+        if through_parent[nodes[2]] <= bone:  # (nan, not reached from the grandparent, is off the limb too)
             continue
         beyond = (through_parent <= bone) & (from_parent <= 2 * bone)
         if not beyond.any():
