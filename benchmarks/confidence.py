@@ -42,8 +42,8 @@ def commit() -> str:
     return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
 
-def collect(args) -> list[dict]:
-    folder = Path(args.cache) / commit()
+def collect(args, version) -> list[dict]:
+    folder = Path(args.cache) / version
     folder.mkdir(parents=True, exist_ok=True)
     cases = list(load_cases(args.data, rotate_mode="so3", damage="scan", repeats=args.repeats, seed=args.seed))
     options = RigOptions(skin=False)
@@ -65,13 +65,13 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cache", default=str(ROOT / "data" / "confidence"))
     args = parser.parse_args()
-    start = time.perf_counter()
-    records = collect(args)
+    start, version = time.perf_counter(), commit()
+    records = collect(args, version)
     rigged = [r for r in records if "error" not in r]
     errors = np.array([r["joint_errors_m"] for r in rigged])
     confidence = np.array([r["confidence"] for r in rigged])
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}; "
-          f"commit {commit()}")
+          f"commit {version}")
     print(f"data: {args.data}, {len(records)} cases (SO(3), scan damage, {args.repeats} turns each, seed {args.seed}); "
           f"{len(records) - len(rigged)} refused")
     gross = [(r["name"], JOINT_NAMES[k], e, c) for r, row, conf in zip(rigged, errors, confidence)

@@ -25,6 +25,7 @@ The paper's first stage, made fast and robust to raw scans:
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import point_cloud_utils as pcu
@@ -67,6 +68,13 @@ class InteriorCloud:
     def centers_in_input(self) -> np.ndarray:
         """(n, 3) float: the centres in the input's own frame and units."""
         return self.centers / self.scale
+
+    @functools.cached_property
+    def graph(self):
+        """limbs.sphere_graph of the spheres (once per cloud: it does not depend on the frame)."""
+        from .limbs import sphere_graph
+
+        return sphere_graph(self.centers, self.radii)
 
     def __len__(self) -> int:
         return len(self.radii)

@@ -42,10 +42,11 @@ def sphere_graph(centers, radii) -> sp.csr_matrix:
     return graph.maximum(graph.T)
 
 
-def limb_ends(centers, radii, joints) -> tuple[np.ndarray, np.ndarray]:
+def limb_ends(centers, radii, joints, graph=None) -> tuple[np.ndarray, np.ndarray]:
     """(joints (21, 3) with the end joints that lie off their limbs moved to their
-    limbs' far ends, moved (21,) bool). Canonical frame, metres."""
-    graph = sphere_graph(centers, radii)
+    limbs' far ends, moved (21,) bool). Canonical frame, metres; graph: the spheres'
+    sphere_graph when already built."""
+    graph = sphere_graph(centers, radii) if graph is None else graph
     tree = cKDTree(centers)
     out, moved = np.array(joints, float), np.zeros(len(joints), bool)
     for end in END_JOINTS:

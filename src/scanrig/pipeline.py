@@ -380,7 +380,7 @@ def _segment_and_refine(cloud, frame, options, clock):
     canonical = frame.to_canonical(cloud.centers)
     refined = refine_joints(canonical, cloud.radii, parts, joints)
     if options.limb_ends:
-        ended, moved = limb_ends(canonical, cloud.radii, refined)
+        ended, moved = limb_ends(canonical, cloud.radii, refined, cloud.graph)
         if moved.any():
             refined = np.where(moved[:, None], refine_joints(canonical, cloud.radii, parts, ended), refined)
     clock.lap("joints")

@@ -1,0 +1,67 @@
+"""End joints at the far ends of their limbs (limbs.py): a hand folded onto the belly
+goes back to the end of its arm, and the refinement takes it to the wrist; a right
+skeleton is left alone."""
+import numpy as np
+import pytest
+
+import scanrig
+from scanrig.limbs import limb_ends, sphere_graph
+from scanrig.skeleton import JOINT_INDEX
+
+
+@pytest.fixture(scope="module")
+def rigged(body):
+    rig = scanrig.rig(body, skin=False)
+    return rig, rig.frame.to_canonical(rig.joints)
+
+
+def test_the_body_is_one_piece_inside(rigged):
+    from scipy.sparse.csgraph import connected_components
+
+    rig, _ = rigged
+    _, piece = connected_components(sphere_graph(rig.centers, rig.radii), directed=False)
+    assert np.bincount(piece).max() > 0.97 * len(rig.centers)
+
+
+def test_a_right_skeleton_is_left_alone(rigged):
+    rig, joints = rigged
+    ended, moved = limb_ends(rig.centers, rig.radii, joints)
+    assert not moved.any() and np.array_equal(ended, joints)
+
+
+@pytest.mark.parametrize("side", ["l", "r"])
+def test_a_hand_on_the_belly_goes_back_to_the_end_of_its_arm(rigged, side):
+    rig, joints = rigged
+    j = JOINT_INDEX
+    hand = j[f"{side}_hand"]
+    folded = joints.copy()
+    # folded back from the elbow onto the belly, where a wrong segmentation puts it
+    folded[hand] = (joints[j["spine"]] + joints[j["hips"]]) / 2 + [0.0, 0.0, 0.08]
+    ended, moved = limb_ends(rig.centers, rig.radii, folded)
+    assert moved.tolist() == [k == hand for k in range(21)]
+    # the arm's far end: past the wrist, at most a hand's length beyond it
+    assert np.linalg.norm(ended[hand] - joints[hand]) < 0.2
+    beyond = (ended[hand] - joints[j[f"{side}_elbow"]]) @ (joints[hand] - joints[j[f"{side}_elbow"]])
+    assert beyond > 0
+
+
+def test_the_refinement_takes_the_moved_hand_to_the_wrist(body):
+    from scanrig.geometry import volume_centroid
+    from scanrig.interior import interior_cloud
+    from scanrig.io import load_scan
+    from scanrig.orient import CanonicalFrame
+    from scanrig.pipeline import RigOptions, _Clock, _segment_and_extract
+    from scanrig.refine import refine_joints
+
+    cloud = interior_cloud(load_scan(body))
+    frame = CanonicalFrame.from_orientation([0, 1, 0], [0, 0, 1], volume_centroid(cloud.centers, cloud.radii))
+    frame, joints, _, parts = _segment_and_extract(cloud, frame, RigOptions(refine_facing=False), _Clock())
+    centers = frame.to_canonical(cloud.centers)
+    right = refine_joints(centers, cloud.radii, parts, joints)
+    j = JOINT_INDEX
+    folded = right.copy()
+    folded[j["l_hand"]] = (right[j["spine"]] + right[j["hips"]]) / 2 + [0.0, 0.0, 0.08]
+    ended, moved = limb_ends(centers, cloud.radii, folded)
+    assert moved[j["l_hand"]]
+    again = refine_joints(centers, cloud.radii, parts, ended)
+    assert np.linalg.norm(again[j["l_hand"]] - right[j["l_hand"]]) < 0.05
