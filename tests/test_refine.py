@@ -192,7 +192,7 @@ def test_the_lopsided_check_tilts_a_frame_that_is_off_back(body, monkeypatch):
     monkeypatch.setattr(pipeline, "estimate_orientation", lambda cloud, up=None: Orientation(
         wrong_up, np.array([0.0, 0, 1])))
     options = dict(skin=False, refine_facing=False, skeleton_frame=False, turn_round_check=False,
-                   upside_down_check=False)
+                   upside_down_check=False, limb_ends=False)  # the lopsided check alone
     unchecked = scanrig.rig(body, lopsided_check=False, **options)
     assert limb_asymmetry(unchecked.joints) > pipeline.LOPSIDED_ASYMMETRY
     checked = scanrig.rig(body, **options)
