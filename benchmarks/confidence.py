@@ -74,6 +74,9 @@ def main():
           f"commit {version}")
     print(f"data: {args.data}, {len(records)} cases (SO(3), scan damage, {args.repeats} turns each, seed {args.seed}); "
           f"{len(records) - len(rigged)} refused")
+    print(f"CD-J2J {np.mean([r['cd_j2j'] for r in rigged]):.2f} %, precision@5cm "
+          f"{100 * np.mean([r['precision'] for r in rigged]):.1f} %, PCK@5cm {100 * np.mean(errors <= 0.05):.1f} %, "
+          f"L/R swaps {sum(r['lr_swap'] for r in rigged)}, facing median {np.median([r['facing_deg'] for r in rigged]):.1f} deg")
     gross = [(r["name"], JOINT_NAMES[k], e, c) for r, row, conf in zip(rigged, errors, confidence)
              for k, (e, c) in enumerate(zip(row, conf)) if e > 0.20]
     scans = sorted({g[0] for g in gross})

@@ -164,6 +164,7 @@ def variants(ablations: bool) -> dict:
             "no upside-down check": RigOptions(upside_down_check=False, skin=False),
             "no lopsided check": RigOptions(lopsided_check=False, skin=False),
             "no skeleton frame": RigOptions(skeleton_frame=False, skin=False),
+            "no limb ends": RigOptions(limb_ends=False, skin=False),
             "no floor or pole up": RigOptions(level_up=False, skin=False),
             "no orientation": RigOptions(orient=False, skin=False),
             "template baseline": RigOptions(method="template", skin=False),
