@@ -11,9 +11,9 @@ with normals, a virtual scanner of 8, 4 and 1 views), seeded per mesh, turn and 
 then it is turned by a seeded uniform SO(3) rotation, put in random units and moved,
 and rigged as `scanrig.rig` does (joints only: no skin). Each case is appended to
 OUT/cases.jsonl as it ends, so a stopped run goes on where it stopped. Prints one row
-per kind: PCK@5cm, precision@5cm, CD-J2J, left/right swaps, refusals (with the
-commonest reason), mean joint confidence, the least coverage (InteriorCloud.coverage)
-and the median time; OUT/matrix.md keeps it, and --report puts it in that Markdown
+per kind: PCK@5cm, precision@5cm, CD-J2J, left/right swaps, scans with a joint over 20 cm
+off, refusals (with the commonest reason), mean joint confidence, the least coverage
+(InteriorCloud.coverage) and the median time; OUT/matrix.md keeps it, and --report puts it in that Markdown
 file's robustness section.
 """
 import argparse
@@ -76,14 +76,14 @@ def run_case(name, vertices, faces, joints, kind, rng):
     scores = score(case, rig)
     return {"pck": scores["pck"], "precision": scores["precision"], "cd_j2j": scores["cd_j2j"],
             "lr_swap": scores["lr_swap"], "up_deg": scores["up_deg"], "facing_deg": scores["facing_deg"],
-            "confidence": float(np.mean(rig.confidence)), "coverage": coverage, "seconds": seconds,
+            "worst_joint_m": max(scores["joint_errors_m"]), "confidence": float(np.mean(rig.confidence)), "coverage": coverage, "seconds": seconds,
             "inputs": len(points), "faces": 0 if tris is None else len(tris)}
 
 
 def summarise(records, kinds):
     """Markdown table, one row per kind."""
-    lines = ["| input | cases | PCK@5cm | precision@5cm | CD-J2J % | L/R swaps | refused | confidence | coverage min "
-             "| median s |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| input | cases | PCK@5cm | precision@5cm | CD-J2J % | L/R swaps | a joint over 20 cm | refused "
+             "| confidence | coverage min | median s |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for kind in kinds:
         mine = [r for r in records if r["kind"] == kind]
         if not mine:
@@ -94,7 +94,9 @@ def summarise(records, kinds):
         # the commonest reason, without its figures in brackets
         reason = f" ({collections.Counter(r.split(' (')[0] for r in refused).most_common(1)[0][0]})" if refused else ""
         lines.append(f"| {kind} | {len(mine)} | {mean('pck'):.3f} | {mean('precision'):.3f} | {mean('cd_j2j'):.2f} "
-                     f"| {sum(r['lr_swap'] for r in rigged)} / {len(rigged)} | {len(refused)} / {len(mine)}{reason} "
+                     f"| {sum(r['lr_swap'] for r in rigged)} / {len(rigged)} "
+                     f"| {sum(r.get('worst_joint_m', np.nan) > 0.2 for r in rigged)} / {len(rigged)} "
+                     f"| {len(refused)} / {len(mine)}{reason} "
                      f"| {mean('confidence'):.2f} | {min(r['coverage'] or 0 for r in mine):.3f} "
                      f"| {np.median([r['seconds'] for r in mine]):.2f} |")
     return "\n".join(lines)

@@ -3,19 +3,26 @@
 The segmentation can spread a hand's label over the belly of a body whose arms hang
 free (layered, low-poly or sleeved arms): the hand is then placed folded back against
 the torso, 40 cm and more from the mesh's hand, with high confidence. The geometry
-says otherwise: going through the inside of the body, the way from the shoulder to
-such a hand does not pass the elbow. So for every end joint (the hands, the toes, the
-head) whose shortest way inside the body from its grandparent misses its parent by
-more than the parent's own bone, or that it does not reach at all (a hand resting on
-the hip misses its elbow by a few centimetres at most), the joint is moved to the far end of its limb: the sphere
-farthest from the parent among those reached from the grandparent through the parent,
-within twice the parent's bone. The refinement network then takes it from there to the
-joint, as it does for every joint.
+says otherwise, twice: going through the inside of the body, the way from the
+shoulder to such a hand does not pass the elbow, and the forearm it makes runs
+through the air. So an end joint (a hand, a toe, the head) is off its limb when its
+shortest way inside the body from its grandparent misses its parent by more than the
+parent's own bone, and most of its own bone lies outside the body. One the grandparent
+does not reach at all (a head in a piece of its own) is left where it is. A hand on the chest fails the first test only (the way
+from the shoulder runs over the chest) and keeps its place. A joint off its limb goes
+to the far end of the limb, the sphere farthest from the parent among those reached
+from the grandparent through the parent, within twice the parent's bone, and the
+refinement network takes it from there to the joint, as it does for every joint.
 
 "Inside the body" is the spheres' graph: two spheres are joined when their centres
 are within GRAPH_REACH x (r_i + r_j): the packing keeps accepted spheres at least
 0.85 (r_i + r_j) apart, so neighbours inside the body lie just beyond that, while a
-gap between an arm and the torso is wider.
+gap between an arm and the torso is wider; a point is inside when it lies within
+GRAPH_REACH x r of a sphere. Swept on realval (60 cases, SO(3) and scan damage;
+benchmarks/confidence.py), with the first test alone: 1.25 leaves damaged clouds in
+pieces and moves a head and two hands wrongly (3 scans with a joint over 20 cm); 1.5
+and 2.0 leave one (4 without this step). On those cases the hands it moved had 67-83 %
+of their bone outside, the others at most 25 %.
 """
 from __future__ import annotations
 
@@ -28,6 +35,7 @@ from .skeleton import JOINT_INDEX, PARENTS
 
 GRAPH_REACH = 1.5
 GRAPH_NEIGHBOURS = 16
+BONE_SAMPLES = 12       # points along a bone for the inside test
 END_JOINTS = tuple(JOINT_INDEX[n] for n in ("l_hand", "r_hand", "l_toe", "r_toe", "head"))
 
 
@@ -40,6 +48,14 @@ def sphere_graph(centers, radii) -> sp.csr_matrix:
     keep = (rows != cols) & (distance <= GRAPH_REACH * (radii[rows] + radii[cols]))
     graph = sp.coo_matrix((distance[keep], (rows[keep], cols[keep])), shape=(len(centers),) * 2).tocsr()
     return graph.maximum(graph.T)
+
+
+def outside_share(tree, radii, start, end) -> float:
+    """The share of a segment's points (BONE_SAMPLES, short of its ends) outside the
+    spheres, each grown by GRAPH_REACH as in the graph; tree: a cKDTree of the centres."""
+    points = start + np.linspace(0.1, 0.9, BONE_SAMPLES)[:, None] * (np.asarray(end) - start)
+    distance, index = tree.query(points, k=min(8, len(radii)))
+    return float(np.mean(~(distance <= GRAPH_REACH * radii[index]).any(axis=1)))
 
 
 def limb_ends(centers, radii, joints, graph=None) -> tuple[np.ndarray, np.ndarray]:
@@ -57,8 +73,10 @@ def limb_ends(centers, radii, joints, graph=None) -> tuple[np.ndarray, np.ndarra
         from_grandparent, from_parent = dijkstra(graph, indices=nodes[:2])
         with np.errstate(invalid="ignore"):  # inf - inf: a sphere the grandparent does not reach
             through_parent = from_grandparent[nodes[1]] + from_parent - from_grandparent  # 0: the way passes it
-        if through_parent[nodes[2]] <= bone:  # (nan, not reached from the grandparent, is off the limb too)
-            continue
+        if not through_parent[nodes[2]] > bone:  # (nan: the grandparent does not reach it; a head in a
+            continue                              # piece of its own says nothing)
+        if outside_share(tree, radii, joints[parent], joints[end]) <= 0.5:  # a hand on the chest, by the way of
+            continue                                                         # its forearm: its bone is inside
         beyond = (through_parent <= bone) & (from_parent <= 2 * bone)
         if not beyond.any():
             continue
