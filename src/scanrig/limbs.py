@@ -5,9 +5,13 @@ free (layered, low-poly or sleeved arms): the hand is then placed folded back ag
 the torso, 40 cm and more from the mesh's hand, with high confidence. The geometry
 says otherwise, twice: going through the inside of the body, the way from the
 shoulder to such a hand does not pass the elbow, and the forearm it makes runs
-through the air. So an end joint (a hand, a toe, the head) is off its limb when its
-shortest way inside the body from its grandparent misses its parent by more than the
-parent's own bone, and most of its own bone lies outside the body. One the grandparent
+through the air. So an end joint is off its limb when its shortest way inside the
+body from its grandparent misses its parent by more than the parent's own bone, and
+most of its own bone lies outside the body. The end joints tested are the hands
+(END_JOINTS): on 100 synthetic test scans x 2 turns the toes were moved 7 times, never
+for the better and once 40 cm away from a right toe (a foot's bone runs along the
+sole, which a floor's removal or a thin shoe leaves without spheres), and the head
+never rightly, once wrongly (a head the cloud had cut off from its neck). One the grandparent
 does not reach at all (a head in a piece of its own) is left where it is. A hand on the chest fails the first test only (the way
 from the shoulder runs over the chest) and keeps its place. A joint off its limb goes
 to the far end of the limb, the sphere farthest from the parent among those reached
@@ -36,7 +40,7 @@ from .skeleton import JOINT_INDEX, PARENTS
 GRAPH_REACH = 1.5
 GRAPH_NEIGHBOURS = 16
 BONE_SAMPLES = 12       # points along a bone for the inside test
-END_JOINTS = tuple(JOINT_INDEX[n] for n in ("l_hand", "r_hand", "l_toe", "r_toe", "head"))
+END_JOINTS = tuple(JOINT_INDEX[n] for n in ("l_hand", "r_hand"))
 
 
 def sphere_graph(centers, radii) -> sp.csr_matrix:
