@@ -61,3 +61,14 @@ def test_blender_plays_the_animation_as_the_file_says(walk):
         posed = posed_vertices(rig, key)
         stretched = np.mean(np.linalg.norm(posed[edges[:, 0]] - posed[edges[:, 1]], axis=1) > 2 * rest)
         assert abs(stretched - frame["over_2x"]) < 2e-3
+
+
+def test_blender_imports_a_mixamo_named_t_pose(tmp_path):
+    from scanrig.bvh import JOINT_MAPS
+    from scanrig.export import ExportOptions
+
+    rig = scanrig.rig(EXAMPLE)
+    path = rig.save(tmp_path / "scan.rig.glb", ExportOptions(bone_names="mixamo", rest_pose="t"))
+    report = blender_report(path, tmp_path / "t.json")
+    assert sorted(report["bones"]) == sorted(JOINT_MAPS["mixamo"].values())
+    assert max(report["bone_limb_deg"].values()) < 5
