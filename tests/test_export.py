@@ -334,3 +334,18 @@ def test_rig_command_writes_the_glb_and_bvh_as_asked(tmp_path, capsys):
     assert stopped.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--bone-names" in err[0]
+
+
+def test_a_kept_frame_animates_as_the_upright_glb(tmp_path, example):
+    """animate works in the file's own frame: the same clip on the GLB in the input's
+    frame and units moves the body exactly as on the upright one."""
+    from scanrig.export import ExportOptions
+
+    upright = example.save(tmp_path / "a.rig.glb")
+    kept = example.save(tmp_path / "b.rig.glb", ExportOptions(keep_frame=True))
+    clip = MOTIONS / "cmu_mb_02_01_walk.bvh"
+    frames = animate(upright, clip, tmp_path / "a.glb")[0]
+    animate(kept, clip, tmp_path / "b.glb")
+    a, b = load_rig_glb(tmp_path / "a.glb"), load_rig_glb(tmp_path / "b.glb")
+    for frame in (0, frames // 2):
+        assert np.abs(posed_vertices(a, frame) - posed_vertices(b, frame)).max() < 1e-4
