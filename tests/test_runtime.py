@@ -116,11 +116,18 @@ def test_turn_slices_samples_as_torch_grid_sample():
 
 @pytest.mark.slow  # a fresh interpreter
 def test_rigging_never_imports_torch(tmp_path):
-    """The command rigs the bundled example with torch made unimportable."""
-    script = ("import sys; sys.modules['torch'] = None\n"
+    """The command rigs the bundled example with torch made unimportable, as where it is
+    not installed (an import hook refuses it: a None in sys.modules would read to
+    scipy's array-API checks as a torch that is loaded)."""
+    script = ("import sys\n"
+              "class NoTorch:\n"
+              "    def find_spec(self, name, path=None, target=None):\n"
+              "        if name.split('.')[0] == 'torch':\n"
+              "            raise ModuleNotFoundError(\"No module named 'torch'\", name=name)\n"
+              "sys.meta_path.insert(0, NoTorch())\n"
               "from scanrig.cli import main\n"
               f"code = main(['rig', 'examples/scan.ply', '--out', {str(tmp_path)!r}])\n"
-              "assert 'torch' not in sys.modules or sys.modules['torch'] is None\n"
+              "assert 'torch' not in sys.modules\n"
               "sys.exit(code)\n")
     done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
