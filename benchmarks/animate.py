@@ -60,11 +60,17 @@ def _line_turn(x):
     return np.degrees(np.arctan2(shoulders[:, 2], shoulders[:, 0]) - np.arctan2(hips[:, 2], hips[:, 0]))
 
 
-def compare(heads, turns, keys, motion):
+def baked(path):
+    """A clip's rotations and joints, upright, at the frames animate bakes."""
+    motion = read_bvh(path)
+    return upright_clip(motion, frame_step(motion))
+
+
+def compare(heads, turns, keys, clip):
     """(chest, neck and head, flips) in degrees: the posed rig's joints (n, 21, 3) and
-    their turns from rest (n, 21, 3, 3), upright, at the clip's frames `keys` (n,)."""
-    clip_turns, positions = upright_clip(motion, frame_step(read_bvh(motion)))  # the frames animate baked
-    clip_turns, positions = clip_turns[keys], positions[keys]
+    their turns from rest (n, 21, 3, 3), upright, at the clip's frames `keys` (n,);
+    clip: baked(BVH)."""
+    clip_turns, positions = clip[0][keys], clip[1][keys]
     chest = np.abs(_wrapped(_line_turn(heads) - _line_turn(positions))).max()
     head = 0.0
     for name in ("neck", "head"):
@@ -79,9 +85,9 @@ def compare(heads, turns, keys, motion):
     return chest, head, flips
 
 
-def ours(rig_file, out, motion, wanted=40):
+def ours(rig_file, out, clip, wanted=40):
     """(chest, neck and head, flips, torn) from our retargeting and numpy skinning."""
-    clip_turns, positions = upright_clip(motion, frame_step(read_bvh(motion)))
+    clip_turns, positions = clip
     rest = rig_file.upright_joints()
     world = retarget(rest, positions, clip_turns)
     posed = np.zeros_like(positions)
@@ -89,7 +95,7 @@ def ours(rig_file, out, motion, wanted=40):
         posed[:, k] = positions[:, 0] if parent < 0 else \
             posed[:, parent] + np.einsum("fij,j->fi", world[:, parent], rest[k] - rest[parent])
     keys = np.arange(len(positions))
-    return (*compare(posed, world, keys, motion), torn(out, wanted))
+    return (*compare(posed, world, keys, clip), torn(out, wanted))
 
 
 def torn(path, frames_wanted=40) -> float:
@@ -115,7 +121,7 @@ def blender(path, folder, wanted=40) -> dict:
     return json.loads(out.read_text())
 
 
-def in_blender(report, motion):
+def in_blender(report, clip):
     """(chest, neck and head, flips, torn, bone-limb deg, objects moved, action frames,
     scene frames) from what Blender evaluated."""
     frames = report["frames"]
@@ -124,7 +130,7 @@ def in_blender(report, motion):
     turns = np.array([[f["turns"][n] for n in JOINT_NAMES] for f in frames])
     moved = [name for name, o in report["objects"].items()
              if not np.allclose(o["scale"], 1, atol=1e-4) or o["rotation_deg"] > 1e-3]
-    return (*compare(heads, turns, keys, motion), max(f["over_2x"] for f in frames),
+    return (*compare(heads, turns, keys, clip), max(f["over_2x"] for f in frames),
             max(report["bone_limb_deg"].values()), moved, report["action_range"], report["frame_range"])
 
 
@@ -152,6 +158,7 @@ def main():
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
     print(f"data: {len(meshes)} meshes of {args.data} x {len(clips)} clips ({', '.join(c.stem for c in clips)})")
     rows, checks, start = [], [], time.perf_counter()
+    clips_baked = {clip: baked(clip) for clip in clips}
     with tempfile.TemporaryDirectory() as folder:
         for mesh in meshes:
             rig_path = rig(mesh).save(Path(folder) / f"{mesh.parent.name}.rig.glb")
@@ -161,9 +168,9 @@ def main():
             for clip in clips:
                 out = Path(folder) / f"{mesh.parent.name}.{clip.stem}.glb"
                 animate(rig_path, clip, out)
-                rows.append(("ours", mesh.parent.name, clip.stem, *ours(rig_file, out, clip)))
+                rows.append(("ours", mesh.parent.name, clip.stem, *ours(rig_file, out, clips_baked[clip])))
                 if args.blender:
-                    report = in_blender(blender(out, folder), clip)
+                    report = in_blender(blender(out, folder), clips_baked[clip])
                     rows.append(("blender", mesh.parent.name, clip.stem, *report[:4]))
                     checks.append((out.name, *report[4:]))
                 if args.validate:

@@ -19,24 +19,32 @@ from scipy.spatial.transform import Rotation
 
 from .bvh import read_bvh, read_bvh_transforms
 from .geometry import rotation_between, unit
-from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS
+from .skeleton import CHILDREN, JOINT_INDEX, JOINT_NAMES, PARENTS
 
 MOTIONS = Path(__file__).parent / "motions"
-CHILDREN = {k: [c for c, p in enumerate(PARENTS) if p == k] for k in range(len(JOINT_NAMES))}
 
 
 @dataclasses.dataclass
 class RigFile:
-    """What animate needs from a rigged GLB: its document, the joints' rest positions
-    (21, 3) and rotations (21, 3, 3) in the file's frame (from the inverse bind
-    matrices), the maps (4, 4) from that frame to upright metres and to the input's
-    frame and units (from the scene's extras), and the joint nodes in skeleton order."""
+    """What animate needs from a rigged GLB: its document, each joint's rest transform
+    (21, 4, 4) in the file's frame (the inverse of its inverse bind matrix), the maps
+    (4, 4) from that frame to upright metres and to the input's frame and units (from
+    the scene's extras), and the joint nodes in skeleton order."""
     document: object
-    joints: np.ndarray
-    rotations: np.ndarray
+    bind: np.ndarray
     to_upright: np.ndarray
     to_input: np.ndarray
     joint_nodes: list
+
+    @property
+    def joints(self) -> np.ndarray:
+        """(21, 3) the rest joints in the file's frame."""
+        return self.bind[:, :3, 3]
+
+    @property
+    def rotations(self) -> np.ndarray:
+        """(21, 3, 3) the joints' rest rotations in the file's frame."""
+        return self.bind[:, :3, :3]
 
     def upright_joints(self) -> np.ndarray:
         """(21, 3) the rest joints in upright metres."""
@@ -65,7 +73,7 @@ def load_rig_glb(path) -> RigFile:
     extras = (document.scenes[document.scene or 0].extras or {}).get("scanrig", {})
     maps = [np.array(extras.get(key, np.eye(4).reshape(-1)), float).reshape(4, 4).T
             for key in ("to_upright", "to_input")]
-    return RigFile(document, bind[:, :3, 3].astype(float), bind[:, :3, :3].astype(float), *maps, joint_nodes)
+    return RigFile(document, bind.astype(float), *maps, joint_nodes)
 
 
 def _upright(positions) -> np.ndarray:
@@ -280,9 +288,7 @@ def posed_vertices(rig: RigFile, frame: int) -> np.ndarray:
     vertices = accessor_array(document, primitive.attributes.POSITION).astype(np.float64)
     joints = accessor_array(document, primitive.attributes.JOINTS_0).astype(np.int64)
     weights = accessor_array(document, primitive.attributes.WEIGHTS_0).astype(np.float64)
-    rest = np.tile(np.eye(4), (len(rig.joint_nodes), 1, 1))
-    rest[:, :3, :3], rest[:, :3, 3] = rig.rotations, rig.joints
-    skinning = posed_joints(rig, frame) @ np.linalg.inv(rest)  # joint matrix x inverse bind matrix
+    skinning = posed_joints(rig, frame) @ np.linalg.inv(rig.bind)  # joint matrix x inverse bind matrix
     moved = np.einsum("kij,vj->vki", skinning[:, :3, :3], vertices) + skinning[None, :, :3, 3]
     skinned = np.einsum("vk,vki->vi", weights, moved[np.arange(len(vertices))[:, None], joints])
     return skinned @ rig.to_upright[:3, :3].T + rig.to_upright[:3, 3]

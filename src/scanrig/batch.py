@@ -120,8 +120,7 @@ def rig_job(job: Job, options) -> dict:
     record = {"input": job.input, "worker_pid": os.getpid()}
     job.remove_outputs()  # a half-finished earlier try
     try:
-        record.update(run_limited(rig_files, job.input, job.outputs(), options, job.export,
-                                          limits=options.limits),
+        record.update(run_limited(rig_files, job.input, job.outputs(), options, job.export, limits=options.limits),
                       status="done", outputs=job.outputs())
     except Exception as error:
         job.remove_outputs()

@@ -20,7 +20,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .io import ScanError
-from .skeleton import JOINT_NAMES, MIRROR, N_JOINTS, PARENTS
+from .skeleton import CHILDREN, JOINT_NAMES, MIRROR, N_JOINTS, PARENTS
 
 
 @dataclasses.dataclass
@@ -103,13 +103,12 @@ def _fill_missing(joints, missing):
     from its ankle: the mirror joint itself is on the other foot, which in a stride
     is half a metre away); else the mirror joint reflected across the body's
     midline; else at the parent."""
-    children = {k: [c for c, p in enumerate(PARENTS) if p == k] for k in range(N_JOINTS)}
     found = ~missing
     midline = joints[[i for i, n in enumerate(JOINT_NAMES) if not n[:2] in ("l_", "r_") and found[i]]]
     for _ in range(N_JOINTS):  # repeat until every chain is filled
         for k in np.flatnonzero(np.isnan(joints[:, 0])):
             parent = PARENTS[k]
-            kids = [c for c in children[k] if not np.isnan(joints[c, 0])]
+            kids = [c for c in CHILDREN[k] if not np.isnan(joints[c, 0])]
             mirror = MIRROR[k]
             if parent >= 0 and not np.isnan(joints[parent, 0]) and kids:
                 joints[k] = (joints[parent] + joints[kids[0]]) / 2

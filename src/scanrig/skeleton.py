@@ -35,6 +35,10 @@ def _mirror(name: str) -> str:
     return name
 
 
+# each joint's children, in skeleton order (the first is the one its bone points to)
+CHILDREN = tuple(tuple(c for c, p in enumerate(PARENTS) if p == k) for k in range(N_JOINTS))
+
+
 # index of each joint's left/right counterpart (itself on the midline)
 MIRROR = tuple(JOINT_INDEX[_mirror(n)] for n in JOINT_NAMES)
 
@@ -79,8 +83,7 @@ def bone_directions(joints) -> np.ndarray:
     joints = np.asarray(joints, float)
     out = np.empty_like(joints)
     for k in range(len(joints)):
-        child = next((c for c, p in enumerate(PARENTS) if p == k), None)
-        start, end = (k, child) if child is not None else (PARENTS[k], k)
+        start, end = (k, CHILDREN[k][0]) if CHILDREN[k] else (PARENTS[k], k)
         direction = joints[end] - joints[start]
         out[k] = direction / max(np.linalg.norm(direction), 1e-12)
     return out

@@ -12,14 +12,13 @@ import dataclasses
 import numpy as np
 
 from ..io import atomic_write
-from ..skeleton import JOINT_NAMES, PARENTS, bone_segments
+from ..skeleton import CHILDREN, JOINT_NAMES, PARENTS, bone_segments
 from . import BVH_UNITS, ExportOptions
 
 
 def bvh_text(joints_upright, leaf_ends, names=JOINT_NAMES) -> str:
     """BVH of a skeleton: joints (21, 3) in upright axes, leaf_ends {joint: (3,) end},
     the joints' names in skeleton order."""
-    children = {k: [c for c, p in enumerate(PARENTS) if p == k] for k in range(len(JOINT_NAMES))}
     lines = ["HIERARCHY"]
     channel_count = 0
 
@@ -39,9 +38,9 @@ def bvh_text(joints_upright, leaf_ends, names=JOINT_NAMES) -> str:
         lines.append(f"{pad}{{")
         lines.append(f"{pad}  OFFSET {offset[0]:.6f} {offset[1]:.6f} {offset[2]:.6f}")
         lines.append(f"{pad}  {channels}")
-        for c in children[k]:
+        for c in CHILDREN[k]:
             emit(c, depth + 1)
-        if not children[k]:
+        if not CHILDREN[k]:
             end = leaf_ends[k] - joints_upright[k]
             lines.extend([f"{pad}  End Site", f"{pad}  {{",
                           f"{pad}    OFFSET {end[0]:.6f} {end[1]:.6f} {end[2]:.6f}", f"{pad}  }}"])

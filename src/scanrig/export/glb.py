@@ -18,7 +18,7 @@ import numpy as np
 
 from ..geometry import rotation_between, unit
 from ..io import atomic_write
-from ..skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, bone_directions
+from ..skeleton import CHILDREN, JOINT_INDEX, JOINT_NAMES, PARENTS, bone_directions
 from . import ExportOptions
 
 # glTF constants
@@ -194,7 +194,7 @@ def gltf_document(rig, options: ExportOptions = ExportOptions()):
         parent = PARENTS[k]
         local = np.linalg.inv(rest[parent]) @ rest[k] if parent >= 0 else rest[k]
         quaternion = _quaternion(local[:3, :3])
-        children = [joint_node[c] for c, p in enumerate(PARENTS) if p == k]
+        children = [joint_node[c] for c in CHILDREN[k]]
         nodes.append(g.Node(name=name, translation=[float(x) for x in local[:3, 3]],
                             rotation=quaternion, children=children or None))
     document.scene = 0
