@@ -2,14 +2,20 @@
 turns with scan damage, as `scanrig eval` makes its cases.
 
     python benchmarks/confidence.py [--data ../shared/data/realval] [--repeats 10] [--seed 0]
-                                    [--cache data/confidence]
+                                    [--cache data/confidence] [--calibration FILE]
+                                    [--fit-data SYNTH_DIR --fit-turns 2]
 
-Per case it keeps each joint's error and confidence (resumable: one file per case in
+Per case it keeps each joint's error and evidence (resumable: one file per case in
 --cache, named by the code's git commit, so a re-run after a change starts afresh).
 Prints the scans with a joint over 20 cm off (which joint, how far, its confidence),
 PCK@5cm of the hands and elbows, and the calibration of the confidence as the
-probability that a joint is within 5 cm: a reliability table (confidence bins: joints,
-mean confidence, share within 5 cm), the expected calibration error, the share of
+probability that a joint is within 5 cm, for the shipped calibration (or
+--calibration's) and for the segmentation's attention alone (the evidence's first
+feature). The shipped calibration was fitted on realval: with --fit-data, each
+subject's confidence comes instead from a calibration fitted as the shipped one was
+(`scanrig train confidence`: SYNTH_DIR's val split and realval) without that subject,
+so that the figures are those of scans the fit never saw. For each: a reliability table (ten equal confidence bins: joints, mean confidence,
+share within 5 cm), the expected calibration error over those bins, the share of
 joints over 10 cm off that have confidence under 0.5, and the share of joints with
 confidence 0.8 or more that are within 5 cm.
 Targets (the gross-errors issue): no joint over 20 cm on any scan, hands PCK@5cm >=
@@ -29,11 +35,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-from scanrig.eval import load_cases, rig_each, score  # noqa: E402
-from scanrig.pipeline import RigOptions  # noqa: E402
+from scanrig.confidence import (NEAR_M, SYNTHETIC_WEIGHT, Calibration, calibration_error, fit_sets,  # noqa: E402
+                                fitting_set, rigged_evidence, shipped_calibration)
+from scanrig.eval import load_cases  # noqa: E402
 from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES  # noqa: E402
 
-BINS = np.array([0.0, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 1.0001])
+BINS = 10
 
 
 def commit() -> str:
@@ -42,20 +49,19 @@ def commit() -> str:
     return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
 
-def collect(args, version) -> list[dict]:
-    folder = Path(args.cache) / version
-    folder.mkdir(parents=True, exist_ok=True)
-    cases = list(load_cases(args.data, rotate_mode="so3", damage="scan", repeats=args.repeats, seed=args.seed))
-    options = RigOptions(skin=False)
-    todo = [c for c in cases if not (folder / (c.name.replace("/", "__") + ".json")).exists()]
-    for case, found in rig_each(todo, options, progress=True, total=len(todo)):
-        path = folder / (case.name.replace("/", "__") + ".json")
-        if isinstance(found, str):
-            record = {"name": case.name, "error": found}
-        else:
-            record = {**score(case, found), "confidence": [float(c) for c in found.confidence]}
-        path.write_text(json.dumps(record))
-    return [json.loads((folder / (c.name.replace("/", "__") + ".json")).read_text()) for c in cases]
+def calibration_report(title, confidence, errors) -> None:
+    near, conf = (errors <= NEAR_M).reshape(-1), confidence.reshape(-1)
+    print(f"\n{title}\n\n| confidence | joints | mean confidence | within 5 cm |\n|---|---:|---:|---:|")
+    which = np.minimum((conf * BINS).astype(int), BINS - 1)
+    for b in range(BINS):
+        inside = which == b
+        if inside.any():
+            print(f"| {b / BINS:.1f}-{(b + 1) / BINS:.1f} | {inside.sum()} | {conf[inside].mean():.3f} | "
+                  f"{near[inside].mean():.3f} |")
+    far, sure = errors.reshape(-1) > 0.10, conf >= 0.8
+    print(f"\nexpected calibration error: {calibration_error(conf, near, BINS):.3f}")
+    print(f"joints over 10 cm off with confidence < 0.5: {np.mean(conf[far] < 0.5):.3f} ({far.sum()} joints)")
+    print(f"joints with confidence >= 0.8 within 5 cm: {np.mean(near[sure]):.3f} ({sure.sum()} joints)")
 
 
 def main():
@@ -64,16 +70,36 @@ def main():
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cache", default=str(ROOT / "data" / "confidence"))
+    parser.add_argument("--calibration", help="a calibration file to score instead of the shipped one")
+    parser.add_argument("--fit-data", help="a synthetic dataset: score calibrations fitted on its val split and "
+                        "the other subjects of --data, leaving each subject out")
+    parser.add_argument("--fit-turns", type=int, default=2, help="--fit-data's turns per scan")
     args = parser.parse_args()
     start, version = time.perf_counter(), commit()
-    records = collect(args, version)
-    rigged = [r for r in records if "error" not in r]
-    errors = np.array([r["joint_errors_m"] for r in rigged])
-    confidence = np.array([r["confidence"] for r in rigged])
+    cases = list(load_cases(args.data, rotate_mode="so3", damage="scan", repeats=args.repeats, seed=args.seed))
+    got = rigged_evidence(cases, Path(args.cache) / version, progress=True)
+    rigged, errors, evidence = got["records"], got["errors"], got["evidence"]
+    if args.fit_data:
+        synthetic = fitting_set(args.fit_data, Path(args.cache) / version / "fit_data", turns=args.fit_turns,
+                                seed=args.seed, progress=True)
+        subjects = np.array([r["name"].split("/")[0] for r in rigged])
+        real = {"evidence": evidence, "near": errors <= NEAR_M, "subjects": subjects,
+                "weights": np.ones(len(subjects))}
+        confidence = np.zeros(errors.shape)
+        for subject in sorted(set(subjects)):
+            held = subjects == subject
+            confidence[held] = fit_sets([synthetic, real], leave_out=subject).probability(evidence[held])
+        title = (f"the confidence, fitted without the scan's subject ({args.fit_data} val x {args.fit_turns} "
+                 f"at weight {SYNTHETIC_WEIGHT}, and the other subjects)")
+    else:
+        calibration = (Calibration.from_json(json.loads(Path(args.calibration).read_text())) if args.calibration
+                       else shipped_calibration())
+        confidence = calibration.probability(evidence)
+        title = f"the confidence ({args.calibration or 'shipped calibration'})"
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}; "
           f"commit {version}")
-    print(f"data: {args.data}, {len(records)} cases (SO(3), scan damage, {args.repeats} turns each, seed {args.seed}); "
-          f"{len(records) - len(rigged)} refused")
+    print(f"data: {args.data}, {len(cases)} cases (SO(3), scan damage, {args.repeats} turns each, seed {args.seed}); "
+          f"{len(cases) - len(rigged)} refused")
     print(f"CD-J2J {np.mean([r['cd_j2j'] for r in rigged]):.2f} %, precision@5cm "
           f"{100 * np.mean([r['precision'] for r in rigged]):.1f} %, PCK@5cm {100 * np.mean(errors <= 0.05):.1f} %, "
           f"L/R swaps {sum(r['lr_swap'] for r in rigged)}, facing median {np.median([r['facing_deg'] for r in rigged]):.1f} deg")
@@ -87,19 +113,8 @@ def main():
     for name in ("l_hand", "r_hand", "l_elbow", "r_elbow"):
         print(f"| {name} | {np.mean(errors[:, JOINT_INDEX[name]] <= 0.05):.3f} |")
     print(f"| all | {np.mean(errors <= 0.05):.3f} |")
-    near, conf = (errors <= 0.05).reshape(-1), confidence.reshape(-1)
-    print("\n| confidence | joints | mean confidence | within 5 cm |\n|---|---:|---:|---:|")
-    ece = 0.0
-    for lo, hi in zip(BINS[:-1], BINS[1:]):
-        inside = (conf >= lo) & (conf < hi)
-        if inside.any():
-            ece += inside.mean() * abs(conf[inside].mean() - near[inside].mean())
-            print(f"| {lo:.2f}-{min(hi, 1):.2f} | {inside.sum()} | {conf[inside].mean():.3f} | {near[inside].mean():.3f} |")
-    far = errors.reshape(-1) > 0.10
-    sure = conf >= 0.8
-    print(f"\nexpected calibration error: {ece:.3f}")
-    print(f"joints over 10 cm off with confidence < 0.5: {np.mean(conf[far] < 0.5):.3f} ({far.sum()} joints)")
-    print(f"joints with confidence >= 0.8 within 5 cm: {np.mean(near[sure]):.3f} ({sure.sum()} joints)")
+    calibration_report(title, confidence, errors)
+    calibration_report("the segmentation's attention alone", evidence[..., 0], errors)
     print(f"\n{time.perf_counter() - start:.0f} s")
 
 

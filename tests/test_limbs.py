@@ -45,6 +45,25 @@ def test_a_hand_on_the_belly_goes_back_to_the_end_of_its_arm(rigged, side):
     assert beyond > 0
 
 
+def test_a_hand_on_a_piece_of_its_own_goes_back_too(rigged):
+    """The cloud in pieces where the hand was put (the spheres there joined to nothing
+    else, as at a layered sleeve): the shoulder does not reach it at all, which says
+    as much as a way that misses the elbow."""
+    rig, joints = rigged
+    j = JOINT_INDEX
+    folded = joints.copy()
+    folded[j["l_hand"]] = (joints[j["spine"]] + joints[j["hips"]]) / 2 + [0.0, 0.0, 0.08]
+    graph = sphere_graph(rig.centers, rig.radii).tolil()
+    island = np.flatnonzero(np.linalg.norm(rig.centers - folded[j["l_hand"]], axis=1) < 0.08)
+    for i in island:
+        graph.rows[i], graph.data[i] = [], []
+    graph = graph.tocsr()
+    graph = graph.minimum(graph.T)  # cut both ways
+    ended, moved = limb_ends(rig.centers, rig.radii, folded, graph)
+    assert moved.tolist() == [k == j["l_hand"] for k in range(21)]
+    assert np.linalg.norm(ended[j["l_hand"]] - joints[j["l_hand"]]) < 0.2
+
+
 def test_the_refinement_takes_the_moved_hand_to_the_wrist(body):
     from scanrig.geometry import volume_centroid
     from scanrig.interior import interior_cloud

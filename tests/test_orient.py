@@ -194,6 +194,7 @@ def test_skeleton_frame_reads_a_skeleton_with_a_joint_missing(body, monkeypatch)
     skeleton frame from turning the rig's frame."""
     import scanrig
     from scanrig import pipeline
+    from scanrig.confidence import FEATURES
     from scanrig.joints import MISSING_CONFIDENCE
     from scanrig.skeleton import JOINT_INDEX
 
@@ -210,4 +211,4 @@ def test_skeleton_frame_reads_a_skeleton_with_a_joint_missing(body, monkeypatch)
     monkeypatch.setattr(pipeline, "_segment_and_refine", hand_missing)
     monkeypatch.setattr(pipeline, "_skeleton_frame", lambda *a, **k: read.append(1) or skeleton_frame(*a, **k))
     rig = scanrig.rig(body, skin=False)
-    assert read and rig.confidence[JOINT_INDEX["l_hand"]] == MISSING_CONFIDENCE
+    assert read and rig.evidence[JOINT_INDEX["l_hand"], FEATURES.index("attention")] == MISSING_CONFIDENCE

@@ -154,6 +154,7 @@ def test_the_upside_down_check_turns_the_body_back_up(body, monkeypatch, facing)
     puts it back on its feet; a body oriented right is left alone."""
     import scanrig
     from scanrig import pipeline
+    from scanrig.confidence import FEATURES
     from scanrig.metrics import angle_deg
     from scanrig.orient import Orientation
     from scanrig.skeleton import limb_asymmetry
@@ -166,7 +167,7 @@ def test_the_upside_down_check_turns_the_body_back_up(body, monkeypatch, facing)
     unchecked = scanrig.rig(body, skin=False, refine_facing=False, skeleton_frame=False, turn_round_check=False,
                             upside_down_check=False)
     assert limb_asymmetry(unchecked.joints) > pipeline.UPSIDE_DOWN_ASYMMETRY or \
-        np.mean(unchecked.confidence) < pipeline.UPSIDE_DOWN_CONFIDENCE
+        np.mean(unchecked.evidence[:, FEATURES.index("attention")]) < pipeline.UPSIDE_DOWN_CONFIDENCE
     checked = scanrig.rig(body, skin=False, refine_facing=False, skeleton_frame=False, turn_round_check=False)
     assert angle_deg(checked.up, [0, 1, 0]) < 15 and angle_deg(checked.facing, [0, 0, 1]) < 30
     assert checked.joints[JOINT_INDEX["l_shoulder"], 0] > 0  # the body's left is +X

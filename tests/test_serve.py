@@ -53,6 +53,8 @@ def test_upload_rigs_and_serves_the_files(server, rigged):
     assert status["state"] == "done", status.get("error")
     assert status["name"] == "My_Scan_1_.ply"  # the name is shown, never used as a path
     assert len(status["joints"]) == 21 and status["version"] == 1
+    # the joints the page marks for a person to check
+    assert status["low_confidence"] == [n for n, c in status["confidence"].items() if c < 0.5]
     job = server.jobs / first["id"]
     assert (job / "scan.ply").read_bytes() == EXAMPLE.read_bytes()
     glb = server.get(f"/api/jobs/{first['id']}/files/glb")
@@ -74,6 +76,7 @@ def test_a_moved_joint_recomputes_the_skin(server, rigged, tmp_path):
     response = server.put(f"/api/jobs/{job_id}/joints", json={"joints": {"l_elbow": target.tolist()}})
     assert response.status_code == 200, response.text
     assert response.json()["version"] == 2 and response.json()["confidence"]["l_elbow"] == 1.0
+    assert "l_elbow" not in response.json()["low_confidence"]
     assert np.allclose(server.get(f"/api/jobs/{job_id}/files/json").json()["joints"]["l_elbow"], target, atol=1e-3)
     after = tmp_path / "after.glb"
     after.write_bytes(server.get(f"/api/jobs/{job_id}/files/glb").content)

@@ -299,6 +299,8 @@ def _synth(args) -> int:
 
 
 def _train(args) -> int:
+    if args.model == "confidence":
+        return _train_confidence(args)
     if _lacks_extra("train", ("torch",)):
         return EXIT_USAGE
     from .train import train_orient, train_refine, train_segment, train_skeleton_frame, train_skin
@@ -324,11 +326,45 @@ def _train(args) -> int:
                                init=args.init, progress=not args.quiet)
     elif args.model == "frame":
         metrics = train_skeleton_frame(args.data, args.out, epochs=args.epochs or 600, seed=args.seed,
-                                       lr=args.lr or 2e-3, turns=args.turns, progress=not args.quiet)
+                                       lr=args.lr or 2e-3, turns=args.turns[0], progress=not args.quiet)
     else:
         metrics = train_skin(data, args.out, epochs=args.epochs or 40, seed=args.seed,
                              predicted=args.predicted, progress=not args.quiet)
     print(f"{args.out}: validation {metrics}")
+    return EXIT_OK
+
+
+def _train_confidence(args) -> int:
+    """Fit the confidence's calibration on rigged scans of each --data folder (a
+    synthetic dataset's val split, or a folder shaped like realval), --turns SO(3)
+    turns each with scan damage; the rigs are cached beside --out."""
+    import json
+
+    from .confidence import calibration_error, fit_sets, fitting_set
+    from .io import atomic_write
+
+    if len(args.turns) not in (1, len(args.data)):
+        print("scanrig: error: train confidence takes one --turns, or one per --data folder", file=sys.stderr)
+        return EXIT_USAGE
+    turns = args.turns * len(args.data) if len(args.turns) == 1 else args.turns
+    sets = []
+    for folder, turn_count in zip(args.data, turns):
+        if not Path(folder).is_dir():
+            print(f"scanrig: error: {folder}: not a folder", file=sys.stderr)
+            return EXIT_USAGE
+        sets.append(fitting_set(folder, Path(args.out + ".cases") / Path(folder).resolve().name, turns=turn_count,
+                                seed=args.seed, progress=not args.quiet))
+        if not len(sets[-1]["near"]):
+            print(f"scanrig: error: {folder}: no scan to fit on", file=sys.stderr)
+            return EXIT_USAGE
+    meta = {"data": [Path(f).name for f in args.data], "turns": turns, "seed": args.seed,
+            "scans": [len(s["near"]) for s in sets]}
+    calibration = fit_sets(sets, meta=meta)
+    with atomic_write(Path(args.out), "w") as f:
+        json.dump(calibration.to_json(), f, indent=1)
+    for folder, found in zip(args.data, sets):
+        error = calibration_error(calibration.probability(found["evidence"]), found["near"])
+        print(f"{args.out}: {folder}: {len(found['near'])} scans, expected calibration error on them {error:.3f}")
     return EXIT_OK
 
 
@@ -471,9 +507,10 @@ def build_parser() -> argparse.ArgumentParser:
     synth.set_defaults(run=_synth)
 
     train = sub.add_parser("train", help="train the models on a synthetic dataset")
-    train.add_argument("model", choices=["orient", "segment", "refine", "frame", "skin"])
+    train.add_argument("model", choices=["orient", "segment", "refine", "frame", "skin", "confidence"])
     train.add_argument("--data", required=True, nargs="+",
-                       help="a dataset folder from scanrig synth (segment, orient, frame: several, trained on all, validated on the first)")
+                       help="a dataset folder from scanrig synth (segment, orient, frame: several, trained on all, validated on the first; "
+                            "confidence: several, its val split, or folders shaped like realval)")
     train.add_argument("--out", required=True, help="weights file (a checkpoint beside it resumes)")
     train.add_argument("--epochs-up", type=int, default=150)
     train.add_argument("--epochs-facing", type=int, default=180)
@@ -481,8 +518,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--epochs-flip", type=int, default=80, help="orient: half-turn check epochs")
     train.add_argument("--epochs", type=int,
                        help="segment (default 20), refine and skin (default 40), frame (default 600): epochs")
-    train.add_argument("--turns", type=int, default=1,
-                       help="frame: each train scan through the pipeline this many times, randomly turned after the first")
+    train.add_argument("--turns", type=int, nargs="+", default=[1],
+                       help="frame: each train scan through the pipeline this many times, randomly turned after the first; "
+                            "confidence: SO(3) turns per scan, one for all --data folders or one for each")
     train.add_argument("--predicted", action="store_true",
                        help="skin: train on the pipeline's own sphere labels and joints, not the true ones")
     train.add_argument("--lr", type=float, help="peak learning rate, cosine decay (segment, refine: default 1e-3; "

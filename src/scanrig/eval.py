@@ -43,7 +43,7 @@ def is_synthetic(folder) -> bool:
 
 
 def load_cases(folder, *, rotate_mode: str = "so3", damage: str = "scan", repeats: int = 1,
-               seed: int = 0, limit: int | None = None, subjects: str = "*"):
+               seed: int = 0, limit: int | None = None, subjects: str = "*", split: str = "test"):
     """Yield the cases of a dataset folder, each scan `repeats` times, differently turned.
 
     Synthetic samples are already damaged and placed (units mixed); `so3` turns each
@@ -51,11 +51,12 @@ def load_cases(folder, *, rotate_mode: str = "so3", damage: str = "scan", repeat
     up, `none` keeps the placement. Realval meshes get the data engine's scan damage
     (`damage="scan"`), a rotation, a random translation and random units; `subjects`
     (a glob of their folders' names) picks some of them, each seeded as in the whole set.
+    Of a synthetic dataset, `split` is the one taken (test, val).
     """
     if rotate_mode not in ROTATIONS or damage not in DAMAGES:
         raise ValueError(f"rotate must be one of {ROTATIONS}, damage one of {DAMAGES}")
     if is_synthetic(folder):
-        found = _synthetic_cases(Path(folder), rotate_mode, damage, repeats, seed)
+        found = _synthetic_cases(Path(folder), rotate_mode, damage, repeats, seed, split)
     else:
         found = _realval_cases(Path(folder), rotate_mode, damage, repeats, seed, subjects)
     count = 0
@@ -75,12 +76,12 @@ def _turn(rng, mode, up):
     return np.eye(3)
 
 
-def _synthetic_cases(folder, mode, damage, repeats, seed):
+def _synthetic_cases(folder, mode, damage, repeats, seed, split):
     from .synth.dataset import load_sample, split_of
 
     for path in sorted((folder / "samples").glob("*.npz")):
         index = int(path.stem)
-        if split_of(index) != "test":
+        if split_of(index) != split:
             continue
         s = load_sample(path, ("vertices", "faces", "units", "joints", "up", "facing", "height_m", "rotation"))
         for r in range(repeats):

@@ -11,8 +11,9 @@ most of its own bone lies outside the body. The end joints tested are the hands
 (END_JOINTS): on 100 synthetic test scans x 2 turns the toes were moved 7 times, never
 for the better and once 40 cm away from a right toe (a foot's bone runs along the
 sole, which a floor's removal or a thin shoe leaves without spheres), and the head
-never rightly, once wrongly (a head the cloud had cut off from its neck). One the grandparent
-does not reach at all (a head in a piece of its own) is left where it is. A hand on the chest fails the first test only (the way
+never rightly, once wrongly (a head the cloud had cut off from its neck). A hand its
+shoulder does not reach at all (a cloud in pieces at a layered sleeve) misses its elbow
+too, and faces the second test. A hand on the chest fails the first test only (the way
 from the shoulder runs over the chest) and keeps its place. A joint off its limb goes
 to the far end of the limb, the sphere farthest from the parent among those reached
 from the grandparent through the parent, within twice the parent's bone, and the
@@ -77,8 +78,8 @@ def limb_ends(centers, radii, joints, graph=None) -> tuple[np.ndarray, np.ndarra
         from_grandparent, from_parent = dijkstra(graph, indices=nodes[:2])
         with np.errstate(invalid="ignore"):  # inf - inf: a sphere the grandparent does not reach
             through_parent = from_grandparent[nodes[1]] + from_parent - from_grandparent  # 0: the way passes it
-        if not through_parent[nodes[2]] > bone:  # (nan: the grandparent does not reach it; a head in a
-            continue                              # piece of its own says nothing)
+        if through_parent[nodes[2]] <= bone:  # on the way (nan: the grandparent does not reach it at all)
+            continue
         if outside_share(tree, radii, joints[parent], joints[end]) <= 0.5:  # a hand on the chest, by the way of
             continue                                                         # its forearm: its bone is inside
         beyond = (through_parent <= bone) & (from_parent <= 2 * bone)

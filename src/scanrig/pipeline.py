@@ -17,6 +17,7 @@ from .io import Scan, ScanError, atomic_write, load_scan
 from .joints import JointOptions, extract_joints
 from .limbs import limb_ends
 from .limits import ScanLimits
+from .confidence import evidence, shipped_calibration
 from .metrics import angle_deg
 from .orient import (MAX_SKELETON_TILT_DEG, MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation, level_up,
                      estimate_orientation, skeleton_frame, upside_down)
@@ -57,8 +58,9 @@ SYMMETRIC = 0.15
 # turns the facing by this much (degrees) up to SKELETON_RECHECK_MAX_DEG
 SKELETON_RECHECK_DEG = 20.0
 SKELETON_RECHECK_MAX_DEG = 90.0
-# a joint below this confidence is reported (and drawn) as a guess
-LOW_CONFIDENCE = 0.3
+# a joint below this confidence (the probability that it is within 5 cm) is reported,
+# drawn and shown in the web app as one a person should check
+LOW_CONFIDENCE = 0.5
 # the spheres' volume over their convex hull's: up to 0.36 for synthetic bodies and
 # 0.27 for the real ones (limbs leave the hull mostly empty), 0.74 for a ball; a
 # cylinder (0.40) or a capsule (0.49) passes this test, a limitation
@@ -113,6 +115,7 @@ class Rig:
     probabilities: np.ndarray | None = None  # (n, 21) the segmentation's for them (None: the template's)
     up_from: str = "networks"           # or "given", "floor", "pole", "input axes" (no orientation)
     skeleton: str = DEFAULT             # the convention the joints follow
+    evidence: np.ndarray | None = None  # (21, F) what the confidence was read from (confidence.evidence)
     names: tuple = JOINT_NAMES
     parents: tuple = PARENTS
 
@@ -285,6 +288,7 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
     clock.lap("orient")
     frame = CanonicalFrame.from_orientation(orientation.up, orientation.facing,
                                             volume_centroid(cloud.centers, cloud.radii))
+    joint_evidence = None
     if options.method == "template":
         joints, confidence = template_joints(frame.to_canonical(cloud.centers), cloud.radii)
         labels, probabilities = part_labels(frame.to_canonical(cloud.centers), joints), None
@@ -304,15 +308,20 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
             # label): the skeleton frame was trained on such skeletons too (stop 16)
             if options.orient and options.skeleton_frame:
                 found = _skeleton_check(cloud, options, clock, found, given_up=up is not None)
+            attention, parts = found[2], found[3]
+            joint_evidence = evidence(found[0].to_canonical(cloud.centers), cloud.radii, parts, found[1],
+                                      attention, found[4], options.joints.attention_threshold)
+            confidence = shipped_calibration().probability(joint_evidence)
+            if options.orient and options.skeleton_frame:
                 frame, joints = _skeleton_frame(found[0], found[4], given_up=up is not None)
             else:
                 frame, joints = found[0], found[4]
-            confidence, parts = found[2], found[3]
         else:
-            frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
+            frame, joints, attention, parts = _segment_and_extract(cloud, frame, options, clock)
+            confidence = attention
         labels, probabilities = parts.labels, parts.probabilities
-        if float(np.mean(confidence)) < MIN_CONFIDENCE:
-            raise ScanError(f"does not look like a human body (joint confidence {np.mean(confidence):.2f})")
+        if float(np.mean(attention)) < MIN_CONFIDENCE:
+            raise ScanError(f"does not look like a human body (joint confidence {np.mean(attention):.2f})")
     convention = resolve(options.skeleton)
     joints = convention.apply(joints)
     # so far the frame took metres in the scan's axes; the rig's frame takes input units
@@ -327,7 +336,7 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
                facing=frame.rotation[2], units=scan.units, scan=scan, frame=input_frame,
                timings=clock.timings, weights=weights, original_weights=original_weights,
                source=scan.source, centers=centers, radii=cloud.radii, labels=labels,
-               probabilities=probabilities, up_from=up_from, skeleton=convention.name)
+               probabilities=probabilities, up_from=up_from, skeleton=convention.name, evidence=joint_evidence)
 
 
 def skin_scan(scan: Scan, frame: CanonicalFrame, centers, radii, labels, joints, probabilities=None):

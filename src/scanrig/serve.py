@@ -233,9 +233,11 @@ def _stage_ended(job: Path, attempt: str, ended: str) -> None:
 
 
 def _rig_summary(result) -> dict:
-    """What the page shows of a rig: its JSON's units, joints, parents, confidence, timings."""
+    """What the page shows of a rig: its JSON's units, joints, parents, confidence,
+    timings, and the joints a person should check (confidence under LOW_CONFIDENCE)."""
     rig_json = result.to_json()
-    return {k: rig_json[k] for k in ("units", "joints", "parents", "confidence", "timings_s")}
+    return {**{k: rig_json[k] for k in ("units", "joints", "parents", "confidence", "timings_s")},
+            "low_confidence": result.low_confidence}
 
 
 def _edit_job(job_dir: str, moved: dict) -> str | None:

@@ -217,7 +217,7 @@ async function load(url) {
   helper.material.depthTest = false;
   scene.add(helper);
   markers = Object.keys(job.joints).map((name) => {
-    const low = job.confidence[name] < 0.3;
+    const low = job.low_confidence.includes(name);
     const marker = new THREE.Mesh(new THREE.SphereGeometry(0.018, 12, 8),
       new THREE.MeshBasicMaterial({ color: low ? 0xdd7700 : 0xcc2244, depthTest: false }));
     marker.renderOrder = 2;
@@ -252,11 +252,11 @@ async function showRig(keepCamera = false) {
     const item = document.createElement('li');
     item.dataset.joint = name;
     item.textContent = `${name} ${confidence.toFixed(2)}`;
-    if (confidence < 0.3) item.className = 'low';
+    if (job.low_confidence.includes(name)) item.className = 'low';
     if (confidence === 1) item.className = 'moved';
     $('joints').appendChild(item);
   }
-  const low = Object.values(job.confidence).filter((c) => c < 0.3).length;
+  const low = job.low_confidence.length;
   say(`Rigged ${job.name}: 21 joints${low ? `, ${low} with low confidence` : ''} (units ${job.units}).`, 'ok');
   document.body.dataset.state = 'done';
   document.body.dataset.version = job.version;
