@@ -248,6 +248,8 @@ def test_the_wheel_ships_a_working_viewer(tmp_path, viewer_assets):
     names = set(zipfile.ZipFile(wheel).namelist())
     shipped = {n.split("node_modules/three/", 1)[1] for n in names if "node_modules/three/" in n}
     assert {"build/three.module.js", "build/three.core.js", "examples/jsm/loaders/GLTFLoader.js"} <= shipped
+    weights = {n.rsplit("/", 1)[1] for n in names if n.startswith("scanrig/weights/")}
+    assert {p.name for p in (root / "src" / "scanrig" / "weights").iterdir()} <= weights  # every model rigging reads
     assert wheel.stat().st_size < 8e6
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
