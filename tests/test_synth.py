@@ -42,7 +42,7 @@ def without_step_6(monkeypatch):
     spheres, their arm's weights past the reach that the arm's spheres give."""
     from scanrig import skin
 
-    monkeypatch.setattr(skin, "limb_islands", lambda vertices, faces, weights, joints: weights)
+    monkeypatch.setattr(skin, "limb_islands", lambda vertices, faces, weights, joints, options=None: weights)
 
 
 def _skin_inputs(sample):
@@ -223,12 +223,11 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6)
     foot (a misplaced joint, as in a crouch): weights on a joint or any joint below it
     only within its part's reach (+ the margin), on every vertex, after the smoothing
     too. Without the rule 14 of the 20 joints break it here, 2 to 389 vertices each.
-    (Skin nearest the end bone of a hand, a foot or the head may lie PROTRUSION_M
+    (Skin nearest the end bone of a hand, a foot or the head may lie protrusion_m
     farther out; step 6 is left out: it gives fingers, which hold no spheres, their
     arm's weights past the reach that the arm's spheres give.)"""
     from scanrig.skeleton import bone_distances, bone_segments
-    from scanrig.skin import (PROTRUSION_M, REACH_MARGIN_M, SUBTREE, _part_distances, nearest_ends, part_reach,
-                              sphere_deformers)
+    from scanrig.skin import SUBTREE, SkinOptions, _part_distances, nearest_ends, part_reach, sphere_deformers
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     j = JOINT_INDEX
@@ -239,7 +238,8 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6)
     _, first, last = bone_segments(joints)
     gap, t = bone_distances(vertices, joints)
     near = _part_distances(gap, first, last)
-    margin = REACH_MARGIN_M + PROTRUSION_M * (nearest_ends(gap, t, joints) >= 0)  # a protrusion's
+    options = SkinOptions()
+    margin = options.reach_margin_m + options.protrusion_m * (nearest_ends(gap, t, joints) >= 0)  # a protrusion's
     for k in range(1, N_JOINTS):
         beyond = near[:, k] > reach[k] + margin
         assert weights[beyond][:, SUBTREE[k]].sum() == 0, k
@@ -247,10 +247,10 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6)
     assert np.allclose(weights.sum(axis=1), 1.0, atol=1e-5)
 
 
-def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch, without_step_6):
-    """Within REACH_FADE_M of the edge of a part's reach (+ the margin) the vertices
+def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, without_step_6):
+    """Within reach_fade_m of the edge of a part's reach (+ the margin) the vertices
     carry less of the part than with a hard edge, and beyond it none (but skin nearest
-    an end bone up to PROTRUSION_M past it; step 6, for fingers, left out as above)."""
+    an end bone up to protrusion_m past it; step 6, for fingers, left out as above)."""
     from scanrig import skin
     from scanrig.skeleton import bone_distances, bone_segments
 
@@ -260,11 +260,11 @@ def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch,
     reach = skin.part_reach(centers, radii, fixed, skin.sphere_deformers(centers, fixed, joints), joints)
     _, first, last = bone_segments(joints)
     gap, t = bone_distances(vertices, joints)
-    slack = reach + skin.REACH_MARGIN_M - skin._part_distances(gap, first, last)
-    out = slack + skin.PROTRUSION_M * (skin.nearest_ends(gap, t, joints) >= 0)[:, None] < 0  # protrusions: farther
-    faded, fade = skin_weights(*args), skin.REACH_FADE_M
-    monkeypatch.setattr(skin, "REACH_FADE_M", 1e-9)
-    hard = skin_weights(*args)
+    options = skin.SkinOptions()
+    slack = reach + options.reach_margin_m - skin._part_distances(gap, first, last)
+    out = slack + options.protrusion_m * (skin.nearest_ends(gap, t, joints) >= 0)[:, None] < 0  # protrusions: farther
+    faded, fade = skin_weights(*args), options.reach_fade_m
+    hard = skin_weights(*args, options=skin.SkinOptions(reach_fade_m=1e-9))
     edge, beyond = 0, 0
     for k in range(1, N_JOINTS):
         band = (slack[:, k] > 0) & (slack[:, k] < 0.5 * fade)
@@ -273,7 +273,7 @@ def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, monkeypatch,
     assert edge > 1.0 and beyond == 0
 
 
-def test_spheres_out_of_their_part_do_not_stretch_its_reach(sample, monkeypatch):
+def test_spheres_out_of_their_part_do_not_stretch_its_reach(sample):
     """Spheres labelled as the left thigh that lie well out of it (a hand resting on
     it, a web of clothing, which the relabelling leaves when their neighbours share
     the label) would let the thigh drag skin that does not follow it: the thigh's
@@ -282,10 +282,11 @@ def test_spheres_out_of_their_part_do_not_stretch_its_reach(sample, monkeypatch)
 
     _, centers, radii, labels, joints = _skin_inputs(sample)
     thigh = JOINT_INDEX["l_hip"]
-    monkeypatch.setattr(skin, "REACH_SIZE_CAP", np.full(N_JOINTS, np.inf))  # a cap of its own, tested below
+    options = skin.SkinOptions(reach_size_cap=np.full(N_JOINTS, np.inf))  # a cap of its own, tested below
 
     def reach(centers, radii, labels):
-        return skin.part_reach(centers, radii, labels, skin.sphere_deformers(centers, labels, joints), joints)[thigh]
+        deformer = skin.sphere_deformers(centers, labels, joints)
+        return skin.part_reach(centers, radii, labels, deformer, joints, options)[thigh]
 
     truth = reach(centers, radii, labels)
     hip, knee = joints[thigh], joints[JOINT_INDEX["l_knee"]]
@@ -296,40 +297,41 @@ def test_spheres_out_of_their_part_do_not_stretch_its_reach(sample, monkeypatch)
     out = along + (truth + 0.04) * side  # 2 cm spheres, 6 cm beyond the thigh's reach
     more = (np.vstack([centers, out]), np.append(radii, np.full(10, 0.02)), np.append(labels, np.full(10, thigh)))
     assert reach(*more) <= truth + 1e-6
-    monkeypatch.setattr(skin, "REACH_FIT_FACTOR", np.inf)  # without the rule
+    options.reach_fit_factor = np.inf  # without the rule
     assert reach(*more) > truth + 0.05
 
 
 
-def test_a_part_reaches_no_farther_than_on_the_training_bodies(sample, monkeypatch):
+def test_a_part_reaches_no_farther_than_on_the_training_bodies(sample):
     """Spheres labelled as the right hand that lie farther out than any hand on the
     training bodies reaches (the hips under a resting hand, which the size limit may
-    let through) would let the hand drag them: a part reaches at most REACH_CAP mean
+    let through) would let the hand drag them: a part reaches at most reach_cap mean
     bone lengths from its bones."""
     from scanrig import skin
 
     _, centers, radii, labels, joints = _skin_inputs(sample)
     hand = JOINT_INDEX["r_hand"]
-    most = skin.REACH_CAP[hand] * skin._mean_bone_length(joints)
-    monkeypatch.setattr(skin, "REACH_SIZE_CAP", np.full(N_JOINTS, np.inf))  # the other cap, tested below
+    options = skin.SkinOptions(reach_size_cap=np.full(N_JOINTS, np.inf))  # the other cap, tested below
+    most = options.reach_cap[hand] * skin._mean_bone_length(joints)
 
     def reach(centers, radii, labels):
-        return skin.part_reach(centers, radii, labels, skin.sphere_deformers(centers, labels, joints), joints)[hand]
+        deformer = skin.sphere_deformers(centers, labels, joints)
+        return skin.part_reach(centers, radii, labels, deformer, joints, options)[hand]
 
     forearm = joints[hand] - joints[JOINT_INDEX["r_elbow"]]
     side = np.cross(forearm, [0.0, 0.0, 1.0])
     side /= np.linalg.norm(side)
     out = joints[hand] + (most + 0.03) * side  # a 2 cm sphere whose far side lies 5 cm past the cap
     more = (np.vstack([centers, out]), np.append(radii, 0.02), np.append(labels, hand))
-    monkeypatch.setattr(skin, "REACH_FIT_FACTOR", np.inf)  # the size limit lets it through
+    options.reach_fit_factor = np.inf  # the size limit lets it through
     assert reach(*more) <= most + 1e-9
-    monkeypatch.setattr(skin, "REACH_CAP", np.full(N_JOINTS, np.inf))  # without the cap
+    options.reach_cap = np.full(N_JOINTS, np.inf)  # without the cap
     assert reach(*more) >= most + 0.04
 
 
-def test_a_part_reaches_no_farther_than_its_thickness_allows(sample, monkeypatch):
+def test_a_part_reaches_no_farther_than_its_thickness_allows(sample):
     """A thin forearm whose label spread over the hips under it reaches less far than
-    REACH_CAP (a skeleton's size) allows: a part reaches at most REACH_SIZE_CAP times
+    reach_cap (a skeleton's size) allows: a part reaches at most reach_size_cap times
     the median size of its own spheres."""
     from scanrig import skin
 
@@ -339,20 +341,21 @@ def test_a_part_reaches_no_farther_than_its_thickness_allows(sample, monkeypatch
     fixed = skin.plausible_labels(centers, radii, labels, joints)
     sizes, _ = skin.part_sizes(bone_distances(centers, joints)[0], radii, fixed, joints)
     median = skin.part_medians(sizes[np.arange(len(fixed)), fixed], fixed)[j["r_elbow"]]
-    most = skin.REACH_SIZE_CAP[j["r_elbow"]] * median
-    assert most + 0.03 < skin.REACH_CAP[j["r_elbow"]] * skin._mean_bone_length(joints)  # the tighter cap here
+    options = skin.SkinOptions()
+    most = options.reach_size_cap[j["r_elbow"]] * median
+    assert most + 0.03 < options.reach_cap[j["r_elbow"]] * skin._mean_bone_length(joints)  # the tighter cap here
 
     def reach(centers, radii, labels):
         deformer = skin.sphere_deformers(centers, labels, joints)
-        return skin.part_reach(centers, radii, labels, deformer, joints)[j["r_elbow"]]
+        return skin.part_reach(centers, radii, labels, deformer, joints, options)[j["r_elbow"]]
 
     side = np.cross(hand - elbow, [0.0, 0.0, 1.0])
     side /= np.linalg.norm(side)
     out = (elbow + hand) / 2 + (most + 0.01) * side  # a 1 cm sphere whose far side lies 2 cm past the cap
     more = (np.vstack([centers, out]), np.append(radii, 0.01), np.append(fixed, j["r_elbow"]))
-    monkeypatch.setattr(skin, "REACH_FIT_FACTOR", np.inf)  # the size limit lets it through
+    options.reach_fit_factor = np.inf  # the size limit lets it through
     assert reach(*more) <= most + 1e-3  # (the sphere moves the median a little)
-    monkeypatch.setattr(skin, "REACH_SIZE_CAP", np.full(N_JOINTS, np.inf))  # without the cap
+    options.reach_size_cap = np.full(N_JOINTS, np.inf)  # without the cap
     assert reach(*more) >= most + 0.015
 
 
@@ -381,7 +384,7 @@ def test_a_sphere_just_out_of_its_part_keeps_the_label_the_segmentation_is_sure_
         sizes, limit = skin.part_sizes(bone_distances(more_c, joints)[0], more_r, more_l, joints)
         size = sizes[np.arange(len(more_l)), more_l]
         kept = np.flatnonzero(size <= limit[more_l])
-        _, near = cKDTree(more_c[kept]).query(centre, k=skin.RELABEL_NEIGHBOURS)
+        _, near = cKDTree(more_c[kept]).query(centre, k=skin.SkinOptions().relabel_neighbours)
         more_l[kept[near[:3]]] = hips
         return more_c, more_r, more_l
 
@@ -391,12 +394,13 @@ def test_a_sphere_just_out_of_its_part_keeps_the_label_the_segmentation_is_sure_
         more = with_sphere(excess)
         sizes, limit = skin.part_sizes(bone_distances(more[0], joints)[0], more[1], more[2], joints)
         ratio = sizes[-1, thigh] / limit[thigh]
-        assert 1.0 < ratio <= skin.NEAR_FACTOR if expected == thigh else ratio > skin.NEAR_FACTOR
+        near_factor = skin.SkinOptions().near_factor
+        assert 1.0 < ratio <= near_factor if expected == thigh else ratio > near_factor
         assert skin.plausible_labels(*more, joints, probabilities)[-1] == expected
         assert skin.plausible_labels(*more, joints)[-1] == hips  # without the segmentation's view
 
 
-def test_thigh_spheres_labelled_as_the_spine_are_given_back_to_the_thigh(sample, monkeypatch):
+def test_thigh_spheres_labelled_as_the_spine_are_given_back_to_the_thigh(sample):
     """In a deep sit the segmentation gives the thigh pressed into the belly to the
     spine. The spine's labels are held to the size of the spine on the training bodies
     (its cap), so spheres that far out take their neighbours' label, the thigh's (or
@@ -413,12 +417,12 @@ def test_thigh_spheres_labelled_as_the_spine_are_given_back_to_the_thigh(sample,
     wrong[thigh] = j["spine"]
     fixed = skin.plausible_labels(centers, radii, wrong, joints)[thigh]
     assert np.isin(fixed, [j["l_hip"], j["l_knee"]]).all() and np.mean(fixed == j["l_hip"]) > 0.5, fixed
-    monkeypatch.setattr(skin, "UNLIMITED", skin.TRUNK)
-    assert np.mean(skin.plausible_labels(centers, radii, wrong, joints)[thigh] == j["spine"]) == 1.0
+    unlimited = skin.SkinOptions(unlimited=("hips", "spine", "chest"))
+    assert np.mean(skin.plausible_labels(centers, radii, wrong, joints, options=unlimited)[thigh] == j["spine"]) == 1.0
 
 
 
-def test_a_few_spheres_left_of_a_part_cut_away_are_not_the_part(sample, monkeypatch):
+def test_a_few_spheres_left_of_a_part_cut_away_are_not_the_part(sample):
     """Where the damage cut a forearm and hand away, the few spheres left at the stump
     that keep the forearm's label are not a forearm: they take their neighbours'
     labels, so the elbow reaches nothing and the stump follows the upper arm."""
@@ -428,18 +432,20 @@ def test_a_few_spheres_left_of_a_part_cut_away_are_not_the_part(sample, monkeypa
     j = JOINT_INDEX
     arm = np.isin(labels, [j["r_elbow"], j["r_hand"]])
     stump = np.flatnonzero(labels == j["r_elbow"])
-    stump = stump[np.argsort(np.linalg.norm(centers[stump] - joints[j["r_elbow"]], axis=1))[:skin.MIN_PART_SPHERES - 1]]
+    options = skin.SkinOptions()
+    stump = stump[np.argsort(np.linalg.norm(centers[stump] - joints[j["r_elbow"]], axis=1))[:options.min_part_spheres - 1]]
     keep = ~arm
     keep[stump] = True
     centers, radii, labels = centers[keep], radii[keep], labels[keep]
 
     def elbow_reach():
-        fixed = skin.plausible_labels(centers, radii, labels, joints)
-        return fixed, skin.part_reach(centers, radii, fixed, skin.sphere_deformers(centers, fixed, joints), joints)[j["r_elbow"]]
+        fixed = skin.plausible_labels(centers, radii, labels, joints, options=options)
+        deformer = skin.sphere_deformers(centers, fixed, joints)
+        return fixed, skin.part_reach(centers, radii, fixed, deformer, joints, options)[j["r_elbow"]]
 
     fixed, reach = elbow_reach()
     assert not np.isin(fixed, [j["r_elbow"], j["r_hand"]]).any() and reach == 0.0
-    monkeypatch.setattr(skin, "MIN_PART_SPHERES", 1)  # without the rule
+    options.min_part_spheres = 1  # without the rule
     fixed, reach = elbow_reach()
     assert (fixed == j["r_elbow"]).sum() == len(stump) and reach > 0.02
 
@@ -676,7 +682,7 @@ def test_a_vertex_belongs_to_the_sphere_it_lies_on():
     assert own_spheres(distance, index, radii).tolist() == [0, 2]
 
 
-def test_skin_at_the_edge_of_every_reach_is_not_pushed_onto_the_joints_that_barely_reach_it(sample, monkeypatch):
+def test_skin_at_the_edge_of_every_reach_is_not_pushed_onto_the_joints_that_barely_reach_it(sample):
     """A vertex that each joint it may follow reaches only faintly (a clasped hand's
     skin given the other hand's label, at the edge of that arm's reach) keeps its
     weights' fade; the rest goes to a joint above that fully reaches it, where the
@@ -685,19 +691,19 @@ def test_skin_at_the_edge_of_every_reach_is_not_pushed_onto_the_joints_that_bare
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     _, follow, fade, edge_joint = skin.vertex_features(vertices, centers, radii, labels, joints)
-    edge = np.flatnonzero(follow.max(axis=1) < skin.EDGE_FADE)
+    edge_fade = skin.SkinOptions().edge_fade
+    edge = np.flatnonzero(follow.max(axis=1) < edge_fade)
     assert np.array_equal(np.flatnonzero(edge_joint >= 0), edge)  # given where it is used
     assert np.all(fade[edge, edge_joint[edge]] == 1.0)  # it fully reaches the vertex
     clavicle, chest = JOINT_INDEX["r_clavicle"], JOINT_INDEX["chest"]
     weights, reach = np.zeros((2, N_JOINTS)), np.zeros((2, N_JOINTS))
     weights[:, clavicle] = 1.0
     reach[:, clavicle] = [0.09, 0.6]  # at the edge of the arm's reach; well inside it
-    faded = skin._faded(weights, reach, np.array([chest, chest]))
+    faded = skin._faded(weights, reach, np.array([chest, chest]), edge_fade)
     assert np.allclose(faded.sum(axis=1), 1.0)
     assert np.isclose(faded[0, clavicle], 0.09) and np.isclose(faded[0, chest], 0.91)
     assert faded[1, clavicle] == 1.0
-    monkeypatch.setattr(skin, "EDGE_FADE", 0.0)  # without the rule
-    assert skin._faded(weights, reach, np.array([chest, chest]))[0, clavicle] == 1.0
+    assert skin._faded(weights, reach, np.array([chest, chest]), 0.0)[0, clavicle] == 1.0  # without the rule
 
 
 def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(sample, without_step_6):
@@ -712,21 +718,23 @@ def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(s
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     faces = sample["faces"]
     features, fade, _, edge_joint = skin.vertex_features(vertices, centers, radii, labels, joints)
-    masked = skin._faded(skin.masked_softmax(mlp(skin.shipped_model(), features), fade > 0), fade, edge_joint)
+    options = skin.SkinOptions()
+    masked = skin._faded(skin.masked_softmax(mlp(skin.shipped_model(), features), fade > 0), fade, edge_joint,
+                         options.edge_fade)
     average = skin._edge_average(len(vertices), faces)
-    for _ in range(skin.SMOOTHING_ROUNDS):
+    for _ in range(options.smoothing_rounds):
         masked = average @ masked
-    masked = skin._top(masked * (fade > 0), skin.MAX_INFLUENCES)
+    masked = skin._top(masked * (fade > 0), options.max_influences)
     weights = skin_weights(vertices, faces, centers, radii, labels, joints)
     assert np.allclose(weights.sum(axis=1), 1.0, atol=1e-5) and ((weights > 0).sum(axis=1) <= 4).all()
     fixed = skin.plausible_labels(centers, radii, labels, joints)
     reach = skin.part_reach(centers, radii, fixed, skin.sphere_deformers(centers, fixed, joints), joints)
     _, first, last = bone_segments(joints)
-    slack = reach + skin.REACH_MARGIN_M - skin._part_distances(bone_distances(vertices, joints)[0], first, last)
+    slack = reach + options.reach_margin_m - skin._part_distances(bone_distances(vertices, joints)[0], first, last)
     body = ~skin.loose_vertices(vertices, faces, joints)
     less = more = 0.0
     for k in range(1, N_JOINTS):
-        edge = body & (slack[:, k] > 0) & (slack[:, k] < 0.5 * skin.REACH_FADE_M)
+        edge = body & (slack[:, k] > 0) & (slack[:, k] < 0.5 * options.reach_fade_m)
         change = weights[edge][:, skin.SUBTREE[k]].sum() - masked[edge][:, skin.SUBTREE[k]].sum()
         less, more = less + max(-change, 0), more + max(change, 0)
     assert less > 1.0 and more < 0.1 * less, (less, more)
@@ -781,9 +789,9 @@ def test_a_mesh_cut_at_its_uv_seams_has_no_loose_pieces(sample):
     assert loose.tolist() == welded.tolist() + welded[copies].tolist()
 
 
-def test_a_part_whose_label_is_mostly_another_parts_is_held_to_the_size_of_bodies(sample, monkeypatch):
+def test_a_part_whose_label_is_mostly_another_parts_is_held_to_the_size_of_bodies(sample):
     """Where the segmentation gives a hand most of the hips it rests on, the hand's own
-    median would let those spheres keep the label; PART_SIZE_CAP (what parts measure on
+    median would let those spheres keep the label; part_size_cap (what parts measure on
     the training bodies) gives them back and leaves the hand's own spheres alone."""
     from scanrig import skin
 
@@ -797,11 +805,11 @@ def test_a_part_whose_label_is_mostly_another_parts_is_held_to_the_size_of_bodie
     fixed = skin.plausible_labels(centers, radii, wrong, joints)
     assert np.mean(fixed[near] != j["r_hand"]) > 0.8
     assert np.mean(fixed[hand] == j["r_hand"]) > 0.8
-    monkeypatch.setattr(skin, "PART_SIZE_CAP", np.full(N_JOINTS, np.inf))
-    assert np.mean(skin.plausible_labels(centers, radii, wrong, joints)[near] != j["r_hand"]) < 0.5
+    uncapped = skin.SkinOptions(part_size_cap=np.full(N_JOINTS, np.inf))
+    assert np.mean(skin.plausible_labels(centers, radii, wrong, joints, options=uncapped)[near] != j["r_hand"]) < 0.5
 
 
-def test_skin_past_a_hands_or_the_heads_reach_follows_it(sample, monkeypatch):
+def test_skin_past_a_hands_or_the_heads_reach_follows_it(sample):
     """A thumb, fingers or a nose hold no spheres: the body's skin nearest the end bone
     of a hand, a foot or the head (or the upper half of the neck's bone: the jaw)
     follows that end or the joint above it with at least half its weight, up to the
@@ -815,13 +823,12 @@ def test_skin_past_a_hands_or_the_heads_reach_follows_it(sample, monkeypatch):
     end, rows = skin.nearest_ends(*bone_distances(vertices, joints), joints), np.arange(len(vertices))
     at_end = (end >= 0) & sample["is_body"]
 
-    def torn():
-        weights = skin_weights(vertices, sample["faces"], centers, radii, labels, joints)
+    def torn(options=None):
+        weights = skin_weights(vertices, sample["faces"], centers, radii, labels, joints, options=options)
         return int((at_end & (weights[rows, end] + weights[rows, np.asarray(PARENTS)[end]] < 0.5)).sum())
 
     mended = torn()
-    monkeypatch.setattr(skin, "PROTRUSION_M", -1.0)
-    left_alone = torn()
+    left_alone = torn(skin.SkinOptions(protrusion_m=-1.0))
     assert left_alone > 500 and mended < 0.15 * left_alone, (mended, left_alone)
 
 

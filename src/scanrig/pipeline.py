@@ -24,7 +24,7 @@ from .orient import (MAX_SKELETON_TILT_DEG, MAX_SKELETON_TURN_DEG, CanonicalFram
 from .refine import refine_joints
 from .segment import segment
 from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, limb_asymmetry, part_labels
-from .skin import skin_weights
+from .skin import SkinOptions, skin_weights
 
 AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1),
         "-x": (-1, 0, 0), "-y": (0, -1, 0), "-z": (0, 0, -1)}
@@ -92,6 +92,7 @@ class RigOptions:
     skin: bool = True                    # compute skinning weights (eval skips them)
     skeleton: str | Convention = DEFAULT  # where the joints go: a convention's name, its .json or itself
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
+    skinning: SkinOptions = dataclasses.field(default_factory=SkinOptions)
     limits: ScanLimits = ScanLimits()    # sizes checked on loading; batch and serve enforce time and memory
 
 
@@ -116,6 +117,7 @@ class Rig:
     up_from: str = "networks"           # or "given", "floor", "pole", "input axes" (no orientation)
     skeleton: str = DEFAULT             # the convention the joints follow
     evidence: np.ndarray | None = None  # (21, F) what the confidence was read from (confidence.evidence)
+    skinning: SkinOptions = dataclasses.field(default_factory=SkinOptions)  # how its weights were made (and remade)
     names: tuple = JOINT_NAMES
     parents: tuple = PARENTS
 
@@ -144,8 +146,8 @@ class Rig:
                                  f"(its box spans {_rounded(low, 3)} to {_rounded(high, 3)})")
             joints[JOINT_INDEX[name]] = position
             confidence[JOINT_INDEX[name]] = 1.0
-        weights, original_weights = skin_scan(self.scan, self.frame, self.centers, self.radii,
-                                              self.labels, self.frame.to_canonical(joints), self.probabilities)
+        weights, original_weights = skin_scan(self.scan, self.frame, self.centers, self.radii, self.labels,
+                                              self.frame.to_canonical(joints), self.probabilities, self.skinning)
         return dataclasses.replace(self, joints=joints, confidence=confidence, weights=weights,
                                    original_weights=original_weights)
 
@@ -330,27 +332,29 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
     weights = original_weights = None
     if options.skin:
         weights, original_weights = skin_scan(scan, input_frame, centers, cloud.radii, labels, joints,
-                                              probabilities)
+                                              probabilities, options.skinning)
         clock.lap("skin")
     return Rig(joints=input_frame.to_input(joints), confidence=confidence, up=frame.rotation[1],
                facing=frame.rotation[2], units=scan.units, scan=scan, frame=input_frame,
                timings=clock.timings, weights=weights, original_weights=original_weights,
                source=scan.source, centers=centers, radii=cloud.radii, labels=labels,
-               probabilities=probabilities, up_from=up_from, skeleton=convention.name, evidence=joint_evidence)
+               probabilities=probabilities, up_from=up_from, skeleton=convention.name, evidence=joint_evidence,
+               skinning=options.skinning)
 
 
-def skin_scan(scan: Scan, frame: CanonicalFrame, centers, radii, labels, joints, probabilities=None):
+def skin_scan(scan: Scan, frame: CanonicalFrame, centers, radii, labels, joints, probabilities=None,
+              options: SkinOptions | None = None):
     """Skin weights of the cleaned scan's vertices and of the mesh as given (None
     unless kept for its UVs or colours). frame: input units <-> canonical; centers,
     radii, joints: canonical metres; probabilities: the segmentation's for the labels."""
     weights = skin_weights(frame.to_canonical(scan.vertices), scan.faces, centers, radii, labels, joints,
-                           probabilities=probabilities)
+                           probabilities=probabilities, options=options)
     original_weights = None
     if scan.original is not None:
         original = scan.original
         original_weights = skin_weights(frame.to_canonical(np.asarray(original.vertices)),
                                         np.asarray(original.faces), centers, radii, labels, joints,
-                                        probabilities=probabilities)
+                                        probabilities=probabilities, options=options)
     return weights, original_weights
 
 

@@ -596,12 +596,12 @@ def _skin_metrics(net, weights_of, features, allowed, truth) -> dict:
     recall of the influencing joints (weight >= 0.05)."""
     import torch
 
-    from .skin import MAX_INFLUENCES, _top
+    from .skin import SkinOptions, _top
 
     net.eval()
     with torch.no_grad():
         p = weights_of(torch.from_numpy(features), torch.from_numpy(allowed)).numpy()
-    p = _top(p, MAX_INFLUENCES)
+    p = _top(p, SkinOptions().max_influences)
     tp = int(((truth >= 0.05) & (p >= 0.05)).sum())
     return {"l1": float(np.abs(p - truth).sum(1).mean()),
             "precision": tp / max(int((p >= 0.05).sum()), 1), "recall": tp / max(int((truth >= 0.05).sum()), 1)}
