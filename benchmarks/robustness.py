@@ -12,7 +12,8 @@ then it is turned by a seeded uniform SO(3) rotation, put in random units and mo
 and rigged as `scanrig.rig` does (joints only: no skin). Each case is appended to
 OUT/cases.jsonl as it ends, so a stopped run goes on where it stopped. Prints one row
 per kind: PCK@5cm, precision@5cm, CD-J2J, left/right swaps, scans with a joint over 20 cm
-off, refusals (with the commonest reason), mean joint confidence, the least coverage
+off, refusals (with the commonest reason), mean joint confidence and its expected
+calibration error (confidence.calibration_error, over the kind's joints), the least coverage
 (InteriorCloud.coverage) and the median time; OUT/matrix.md keeps it, and --report puts it in that Markdown
 file's robustness section.
 """
@@ -29,6 +30,7 @@ import trimesh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 import scanrig  # noqa: E402
+from scanrig.confidence import NEAR_M, calibration_error  # noqa: E402
 from scanrig.eval import Case, score  # noqa: E402
 from scanrig.geometry import random_rotation  # noqa: E402
 from scanrig.pipeline import RigOptions, check_cloud, rig_cloud  # noqa: E402
@@ -76,14 +78,15 @@ def run_case(name, vertices, faces, joints, kind, rng):
     scores = score(case, rig)
     return {"pck": scores["pck"], "precision": scores["precision"], "cd_j2j": scores["cd_j2j"],
             "lr_swap": scores["lr_swap"], "up_deg": scores["up_deg"], "facing_deg": scores["facing_deg"],
-            "worst_joint_m": max(scores["joint_errors_m"]), "confidence": float(np.mean(rig.confidence)), "coverage": coverage, "seconds": seconds,
-            "inputs": len(points), "faces": 0 if tris is None else len(tris)}
+            "worst_joint_m": max(scores["joint_errors_m"]), "confidence": float(np.mean(rig.confidence)),
+            "joint_errors_m": scores["joint_errors_m"], "joint_confidence": [round(float(c), 4) for c in rig.confidence],
+            "coverage": coverage, "seconds": seconds, "inputs": len(points), "faces": 0 if tris is None else len(tris)}
 
 
 def summarise(records, kinds):
     """Markdown table, one row per kind."""
     lines = ["| input | cases | PCK@5cm | precision@5cm | CD-J2J % | L/R swaps | a joint over 20 cm | refused "
-             "| confidence | coverage min | median s |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| confidence | its ECE | coverage min | median s |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for kind in kinds:
         mine = [r for r in records if r["kind"] == kind]
         if not mine:
@@ -93,11 +96,15 @@ def summarise(records, kinds):
         mean = (lambda key: np.mean([r[key] for r in rigged]) if rigged else float("nan"))
         # the commonest reason, without its figures in brackets
         reason = f" ({collections.Counter(r.split(' (')[0] for r in refused).most_common(1)[0][0]})" if refused else ""
+        # the confidence's calibration error over the kind's joints (records since it was kept)
+        kept = [r for r in rigged if "joint_confidence" in r]
+        ece = (f"{calibration_error(np.array([r['joint_confidence'] for r in kept]), np.array([r['joint_errors_m'] for r in kept]) <= NEAR_M):.3f}"
+               if kept else "")
         lines.append(f"| {kind} | {len(mine)} | {mean('pck'):.3f} | {mean('precision'):.3f} | {mean('cd_j2j'):.2f} "
                      f"| {sum(r['lr_swap'] for r in rigged)} / {len(rigged)} "
                      f"| {sum(r.get('worst_joint_m', np.nan) > 0.2 for r in rigged)} / {len(rigged)} "
                      f"| {len(refused)} / {len(mine)}{reason} "
-                     f"| {mean('confidence'):.2f} | {min(r['coverage'] or 0 for r in mine):.3f} "
+                     f"| {mean('confidence'):.2f} | {ece} | {min(r['coverage'] or 0 for r in mine):.3f} "
                      f"| {np.median([r['seconds'] for r in mine]):.2f} |")
     return "\n".join(lines)
 

@@ -222,7 +222,7 @@ def rig_each(cases, options, *, progress: bool = False, total: int | None = None
     for case in tqdm(cases, total=total, disable=not progress, desc="rig"):
         start = time.perf_counter()
         try:
-            scan = load_scan((case.vertices, case.faces), units=case.units)
+            scan = load_scan((case.vertices, case.faces), units=case.units, cleaning=options.cleaning)
             loaded = time.perf_counter()
             cloud = interior_cloud(scan)
             check_cloud(cloud)

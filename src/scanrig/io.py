@@ -28,23 +28,36 @@ from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 POINT_SUFFIXES = (".ply", ".xyz", ".npy")
-MIN_POINTS = 100
-# a floor gives the up when the body's lowest point is this close to its plane and the
-# body is this tall along its normal (fractions of the body's largest extent)
-FLOOR_GAP = 0.05
-FLOOR_MIN_HEIGHT = 0.5
-FLOOR_THIN = 0.3  # a floor piece: thinner than this share of its width (a 3 cm fragment of 10 cm)
-FLOOR_MIN_AREA = 0.002  # and at least this share of the body's area (not the shreds of a hole)
-FLOOR_PLANE_DEG = 5.0  # the pieces of one floor: normals this close, offsets within FLOOR_GAP
-# a small piece is the body's when this close to the big ones, or when at least this
-# long, this large and this close (shares of the body's size and area; _body_pieces)
-TOUCH_GAP = 0.02
-PART_MIN_LENGTH = 0.06
-PART_MIN_AREA = 0.015
-PART_MAX_GAP = 0.12
-POLE_MIN_LENGTH = 0.15  # a scanner's pole: a dropped rod this long (share of the body's size)
-# the widest crack zipped (io._zip_cracks), a share of the scan's size: 7 mm on a body
-CRACK_WIDTH = 0.004
+
+
+@dataclasses.dataclass
+class CleanOptions:
+    """How the loader cleans a scan. Lengths are shares of the body's largest extent,
+    areas shares of the body's area, unless named otherwise."""
+    min_points: int = 100             # scans with fewer vertices after cleaning are refused
+    crack_width: float = 0.004        # the widest crack zipped (_zip_cracks): 7 mm on a body
+    # a floor: the body's lowest point this close to its plane and the body this tall along it
+    floor_gap: float = 0.05
+    floor_min_height: float = 0.5
+    floor_thin: float = 0.3           # a floor piece: thinner than this share of its width (a 3 cm fragment of 10 cm)
+    floor_min_area: float = 0.002     # and at least this large (not the shreds of a hole)
+    floor_plane_deg: float = 5.0      # the pieces of one floor: normals this close, offsets within floor_gap
+    floor_face_deg: float = 30.0      # the faces whose normals give a floor's (a box's corners bias its spread)
+    flat: float = 0.08                # a piece thinner than this share of its width is a floor, wall or turntable
+    big_share: float = 0.1            # a big piece: at least this share of the largest solid one's area
+    # a small piece is the body's when this close to the big ones, or when at least this
+    # long, this large and this close (_body_pieces)
+    touch_gap: float = 0.02
+    part_min_length: float = 0.06
+    part_min_area: float = 0.015
+    part_max_gap: float = 0.12
+    pole_min_length: float = 0.15     # a scanner's pole: a dropped rod this long
+    rod_slenderness: float = 0.2      # a rod: its width under this share of its length ...
+    rod_roundness: float = 0.15       # ... its points' distance from its axis varying under this share
+    box_deg: float = 8.0              # a box: most of its area facing three square directions within this
+    box_share: float = 0.5            # ... this much of it
+    inner_winding: float = 0.75       # a piece inside the others: their mean winding number at its vertices
+    point_voxels: int = 60            # point clouds: voxels of this share of the extent link one body's points
 
 
 @dataclasses.dataclass
@@ -92,7 +105,7 @@ class Levels(NamedTuple):
 
 
 def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
-              min_points: int = MIN_POINTS) -> Scan:
+              cleaning: CleanOptions | None = None) -> Scan:
     """Load and clean a scan.
 
     Parameters
@@ -104,8 +117,8 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
       'auto' picks the unit in which the body is 0.5 to 2.5 m tall
     limits : ScanLimits
       larger files, meshes and point clouds are refused, as early as their size is known
-    min_points : int
-      scans with fewer vertices after cleaning are refused
+    cleaning : CleanOptions
+      how debris, floors, poles, inner layers and cracks are told and mended
 
     Returns
     -------
@@ -113,6 +126,7 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     """
     if units != "auto" and units not in UNIT_SCALE:
         raise ScanError(f"unknown units {units!r}; use auto, m, cm or mm")
+    cleaning = cleaning or CleanOptions()
     name = str(source) if isinstance(source, (str, os.PathLike)) else "<array>"
     vertices, faces, normals, read = _read(source, limits)
     original = _with_look(read)
@@ -122,13 +136,13 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
         limits.check_faces(len(faces))
     _check_shape(vertices[np.isfinite(vertices).all(axis=1)])
     if faces is None:
-        vertices, normals, levels = _clean_points(vertices, normals)
+        vertices, normals, levels = _clean_points(vertices, normals, cleaning)
     else:
-        vertices, faces, levels = _clean_mesh(vertices, faces)
+        vertices, faces, levels = _clean_mesh(vertices, faces, cleaning)
     if len(vertices) == 0:
         raise ScanError("the scan contains no usable geometry")
-    if len(vertices) < min_points:
-        raise ScanError(f"only {len(vertices)} points; a scan needs at least {min_points}")
+    if len(vertices) < cleaning.min_points:
+        raise ScanError(f"only {len(vertices)} points; a scan needs at least {cleaning.min_points}")
     units = _resolve_units(vertices, units)
     return Scan(vertices=vertices, faces=faces, units=units, normals=normals, source=name, original=original,
                 floor_up=levels.floor_up, pole_axis=levels.pole_axis, floor_area=levels.floor_area)
@@ -279,7 +293,7 @@ def _ply_normals(geometry):
 
 # ---------------------------------------------------------------- cleaning
 
-def _clean_mesh(vertices, faces):
+def _clean_mesh(vertices, faces, options: CleanOptions):
     """Drop bad vertices and faces, then debris and flat pieces (floors, walls).
     Returns vertices, faces and the Levels its dropped pieces give."""
     if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
@@ -288,7 +302,7 @@ def _clean_mesh(vertices, faces):
     faces = faces[finite[faces].all(axis=1)]
     vertices, faces = _weld(vertices, faces)
     finite = np.isfinite(vertices).all(axis=1)
-    vertices, faces = _zip_cracks(vertices, faces, CRACK_WIDTH * np.ptp(vertices[finite], axis=0).max())
+    vertices, faces = _zip_cracks(vertices, faces, options.crack_width * np.ptp(vertices[finite], axis=0).max())
     # degenerate: a repeated index or (numerically) zero area
     faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
                   & (faces[:, 0] != faces[:, 2])]
@@ -306,7 +320,7 @@ def _clean_mesh(vertices, faces):
     faces, area = faces[~repeat], area[~repeat]
     if len(faces) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64), Levels()
-    faces, levels = _keep_body_components(vertices, faces, area)
+    faces, levels = _keep_body_components(vertices, faces, area, options)
     # drop unreferenced vertices, keeping the original order of the others
     used = np.zeros(len(vertices), bool)
     used[faces] = True
@@ -392,7 +406,7 @@ def triangle_areas(e1, e2):
                          + (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) ** 2)
 
 
-def _keep_body_components(vertices, faces, area):
+def _keep_body_components(vertices, faces, area, options: CleanOptions):
     """Keep the connected pieces that make up the body; drop debris and flat slabs.
     Returns the faces kept and the Levels the dropped pieces give."""
     n = len(vertices)
@@ -411,18 +425,18 @@ def _keep_body_components(vertices, faces, area):
         v0 = vertices[f[:, 0]]
         return np.cross(vertices[f[:, 1]] - v0, vertices[f[:, 2]] - v0) / np.maximum(2 * area[mask], 1e-300)[:, None]
 
-    keep, big, levels = _body_pieces(vertices[faces[:, 0]], area, label, int(present.sum()), normals)
+    keep, big, levels = _body_pieces(vertices[faces[:, 0]], area, label, int(present.sum()), options, normals)
     largest = np.argmax(np.bincount(label, area))
-    inner = _inner_pieces(vertices, faces, label, big, keep & ~big)
+    inner = _inner_pieces(vertices, faces, label, big, keep & ~big, options)
     pieces = np.arange(len(big))
     for piece in np.flatnonzero(keep & big & (pieces != largest)):
-        inner |= _inner_pieces(vertices, faces, label, keep & big & (pieces != piece), pieces == piece)
+        inner |= _inner_pieces(vertices, faces, label, keep & big & (pieces != piece), pieces == piece, options)
     return faces[keep[label] & ~inner[label]], levels
 
 
-def _inner_pieces(vertices, faces, label, outer, candidates):
+def _inner_pieces(vertices, faces, label, outer, candidates, options: CleanOptions):
     """(count,) bool: the candidate pieces that lie inside the outer ones (generalized
-    winding number of the outer pieces' faces above 3/4 at their vertices): an
+    winding number of the outer pieces' faces above inner_winding at their vertices): an
     avatar's eyes and teeth, a mouth bag a hole cut loose, or a big piece other than
     the largest inside the others (an inner garment layer, a body under its clothes).
     Kept, they would add skin inside the body."""
@@ -438,10 +452,10 @@ def _inner_pieces(vertices, faces, label, outer, candidates):
         np.ascontiguousarray(vertices[corners]))
     pieces = vertex_piece[corners]
     mean = np.bincount(pieces, winding, len(outer)) / np.maximum(np.bincount(pieces, minlength=len(outer)), 1)
-    return candidates & (mean > 0.75)
+    return candidates & (mean > options.inner_winding)
 
 
-def _body_pieces(points, weight, label, count, normals=None):
+def _body_pieces(points, weight, label, count, options: CleanOptions, normals=None):
     """Which of `count` labelled pieces to keep: the big, non-flat ones and the small
     ones that touch them.
 
@@ -461,19 +475,19 @@ def _body_pieces(points, weight, label, count, normals=None):
     cov /= np.maximum(total, 1e-300)[:, None, None]
     eigenvalues, axes = np.linalg.eigh(cov)  # ascending
     spread = np.sqrt(np.maximum(eigenvalues, 0))
-    # a piece thinner than 8 % of its width is a floor, wall or turntable, never a body
-    # (a 3 cm slab of 80 cm is 4 %; a limb or torso is 30 % and more)
-    flat = spread[:, 0] < 0.08 * np.maximum(spread[:, 1], 1e-300)
+    # a flat piece is a floor, wall or turntable, never a body (a 3 cm slab of 80 cm is
+    # 4 % as thick as wide; a limb or torso is 30 % and more)
+    flat = spread[:, 0] < options.flat * np.maximum(spread[:, 1], 1e-300)
     solid = np.where(flat, 0.0, total)
-    solid[_straight_rods(centred, weight, label, axes, spread, solid)] = 0.0
+    solid[_straight_rods(centred, weight, label, axes, spread, solid, options)] = 0.0
     if solid.max() <= 0:
         largest = total >= total.max()  # all flat: keep the largest, the shape check decides
         return largest, largest, Levels()
-    big = solid >= 0.1 * solid.max()
+    big = solid >= options.big_share * solid.max()
     # a small piece is the body's too when it touches a big one: a hand cut off by a
     # hole, or an avatar's separate face, hair and clothes (Rocketbox has up to 80
-    # pieces); or when it is as long and large as a hand (PART_MIN_LENGTH and _AREA),
-    # not thin and lies near one (PART_MAX_GAP): a head or a forearm that a bite out
+    # pieces); or when it is as long and large as a hand (part_min_length and _area),
+    # not thin and lies near one (part_max_gap): a head or a forearm that a bite out
     # of the neck or the elbow cut loose. Debris is smaller and floats further off, a
     # floor's fragments are thin or boxy, a pole is a straight rod.
     small = np.flatnonzero((solid > 0) & ~big)
@@ -483,32 +497,32 @@ def _body_pieces(points, weight, label, count, normals=None):
     if len(small):
         tree = cKDTree(points[in_big][:: max(1, in_big.sum() // 200_000)])
         in_small = np.isin(label, small)
-        gap, _ = tree.query(points[in_small], distance_upper_bound=PART_MAX_GAP * size)
+        gap, _ = tree.query(points[in_small], distance_upper_bound=options.part_max_gap * size)
         nearest = np.full(count, np.inf)
         np.minimum.at(nearest, label[in_small], gap)
-        touching = nearest <= TOUCH_GAP * size
+        touching = nearest <= options.touch_gap * size
         length = _lengths(spread)
-        thick = spread[:, 0] >= FLOOR_THIN * spread[:, 1]  # not a fragment of a floor
-        sizeable = (length >= PART_MIN_LENGTH * size) & (total >= PART_MIN_AREA * total[big].sum())
+        thick = spread[:, 0] >= options.floor_thin * spread[:, 1]  # not a fragment of a floor
+        sizeable = (length >= options.part_min_length * size) & (total >= options.part_min_area * total[big].sum())
         for piece in np.flatnonzero(~touching & np.isfinite(nearest) & thick & sizeable):
-            touching[piece] = not (_is_rod(piece, centred, weight, label, axes, spread)
-                                   or _is_boxy(piece, weight, label, normals))
+            touching[piece] = not (_is_rod(piece, centred, weight, label, axes, spread, options)
+                                   or _is_boxy(piece, weight, label, normals, options))
     keep = big | touching
-    floor_up, floor = _floor_up(points, weight, label, total, size, keep, big, spread, mean, axes, normals)
+    floor_up, floor = _floor_up(points, weight, label, total, size, keep, big, spread, mean, axes, options, normals)
     keep &= ~floor  # a fragment of the floor touching a foot goes too
     if floor_up is not None:
         levels = Levels(floor_up, floor_area=float(total[floor].sum() / total[big].sum()))
     else:
-        levels = Levels(pole_axis=_pole_axis(label, total, size, keep, big, centred, weight, axes, spread))
+        levels = Levels(pole_axis=_pole_axis(label, total, size, keep, big, centred, weight, axes, spread, options))
     return keep, big, levels
 
 
-def _floor_up(points, weight, label, total, size, keep, big, spread, mean, axes, normals=None):
+def _floor_up(points, weight, label, total, size, keep, big, spread, mean, axes, options: CleanOptions, normals=None):
     """The floor the body stands on: the dropped thin pieces (slabs and fragments of a
     floor, a turntable) and the small ones kept for touching the body that lie in one
     plane with the largest dropped one, when the body's lowest point is within
-    FLOOR_GAP of the body's size from that plane and the body is tall along it (at
-    least FLOOR_MIN_HEIGHT of its size: a body lying on a table is not).
+    floor_gap of the body's size from that plane and the body is tall along it (at
+    least floor_min_height of its size: a body lying on a table is not).
 
     points, weight, label, normals : as _body_pieces; total : (count,) the pieces'
     weights; size : the body's largest extent; keep, big : (count,) bool, the body's
@@ -516,39 +530,39 @@ def _floor_up(points, weight, label, total, size, keep, big, spread, mean, axes,
     centroid, principal axes as columns).
     Returns the floor's normal pointing to the body (or None) and its pieces (count,) bool."""
     none = None, np.zeros(len(keep), bool)
-    thin = ~big & (spread[:, 0] < FLOOR_THIN * spread[:, 1]) & (total >= FLOOR_MIN_AREA * total[big].sum())
+    thin = ~big & (spread[:, 0] < options.floor_thin * spread[:, 1]) & (total >= options.floor_min_area * total[big].sum())
     if not (thin & ~keep).any():
         return none
     largest = np.flatnonzero(thin & ~keep)[np.argmax(total[thin & ~keep])]
     normal = axes[:, :, 0]
     n = normal[largest]
-    plane = thin & (np.abs(normal @ n) > np.cos(np.radians(FLOOR_PLANE_DEG))) \
-        & (np.abs((mean - mean[largest]) @ n) < FLOOR_GAP * size)
+    plane = thin & (np.abs(normal @ n) > np.cos(np.radians(options.floor_plane_deg))) \
+        & (np.abs((mean - mean[largest]) @ n) < options.floor_gap * size)
     if normals is not None:  # a box's corners bias its spread; its top and bottom faces do not
         in_plane = plane[label]
         face_normal, face_weight = normals(in_plane), weight[in_plane]
-        mine = np.abs(face_normal @ n) > np.cos(np.radians(30.0))
+        mine = np.abs(face_normal @ n) > np.cos(np.radians(options.floor_face_deg))
         n = unit((face_weight[mine] * np.sign(face_normal[mine] @ n)) @ face_normal[mine])
     else:
         n = unit((total[plane] * np.sign(normal[plane] @ n)) @ normal[plane])
     height = (points[big[label]] - mean[largest]) @ n
     if np.median(height) < 0:
         n, height = -n, -height
-    if abs(height.min()) > FLOOR_GAP * size or np.ptp(height) < FLOOR_MIN_HEIGHT * size:
+    if abs(height.min()) > options.floor_gap * size or np.ptp(height) < options.floor_min_height * size:
         return none
     return n, plane
 
 
-def _straight_rods(centred, weight, label, axes, spread, solid):
+def _straight_rods(centred, weight, label, axes, spread, solid, options: CleanOptions):
     """(count,) bool: the big pieces (see _body_pieces) other than the largest that
     are straight rods (_is_rod). A scanner's pole beside the body; kept, the
     segmentation takes it for a limb and the skeleton goes wrong (all 4 of the
     synthetic val scans with such a pole). The small rods of an avatar's gear are
     left to the touching rule."""
     rod = np.zeros(len(solid), bool)
-    big = (solid >= 0.1 * solid.max()) & (solid < solid.max())
+    big = (solid >= options.big_share * solid.max()) & (solid < solid.max())
     for piece in np.flatnonzero(big):
-        rod[piece] = _is_rod(piece, centred, weight, label, axes, spread)
+        rod[piece] = _is_rod(piece, centred, weight, label, axes, spread, options)
     return rod
 
 
@@ -557,51 +571,52 @@ def _lengths(spread) -> np.ndarray:
     return np.sqrt(12.0) * spread[:, 2]
 
 
-def _is_boxy(piece, weight, label, normals) -> bool:
+def _is_boxy(piece, weight, label, normals, options: CleanOptions) -> bool:
     """Made of planes square to each other, as a fragment of a floor slab: most of its
-    area faces along three square directions (within 8 deg; the first that of its
-    largest face). Skin curves. False for points (normals None)."""
+    area (box_share) faces along three square directions (within box_deg; the first
+    that of its largest face). Skin curves. False for points (normals None)."""
     if normals is None:
         return False
     mine = label == piece
     n, area = normals(mine), weight[mine]
     first = n[np.argmax(area)]
-    across = np.abs(n @ first) < np.sin(np.radians(8.0))
+    across = np.abs(n @ first) < np.sin(np.radians(options.box_deg))
     if not across.any():
         return False
     second = n[across][np.argmax(area[across])]
     square = np.stack([first, second, np.cross(first, second)])
-    facing = np.abs(n @ square.T).max(axis=1) > np.cos(np.radians(8.0))
-    return bool(area[facing].sum() > 0.5 * area.sum())
+    facing = np.abs(n @ square.T).max(axis=1) > np.cos(np.radians(options.box_deg))
+    return bool(area[facing].sum() > options.box_share * area.sum())
 
 
-def _is_rod(piece, centred, weight, label, axes, spread) -> bool:
-    """A straight rod: five times longer than wide, its points all at one distance
-    from its long axis (spread under 15 % of the mean). A limb tapers and bends."""
-    if spread[piece, 1] >= 0.2 * spread[piece, 2]:
+def _is_rod(piece, centred, weight, label, axes, spread, options: CleanOptions) -> bool:
+    """A straight rod: slender (rod_slenderness: five times longer than wide), its points
+    all at one distance from its long axis (their spread under rod_roundness of the
+    mean). A limb tapers and bends."""
+    if spread[piece, 1] >= options.rod_slenderness * spread[piece, 2]:
         return False
     mine = label == piece
     axis = axes[piece][:, 2]
     points, w = centred[mine], weight[mine]
     radial = np.linalg.norm(points - np.outer(points @ axis, axis), axis=1)
     mean = np.average(radial, weights=w)
-    return bool(np.sqrt(np.average((radial - mean) ** 2, weights=w)) < 0.15 * mean)
+    return bool(np.sqrt(np.average((radial - mean) ** 2, weights=w)) < options.rod_roundness * mean)
 
 
-def _pole_axis(label, total, size, keep, big, centred, weight, axes, spread):
+def _pole_axis(label, total, size, keep, big, centred, weight, axes, spread, options: CleanOptions):
     """(3,) unit axis (no sign) of the longest straight rod (_is_rod) dropped as not
-    the body's, at least POLE_MIN_LENGTH of the body's size long and FLOOR_MIN_AREA of
+    the body's, at least pole_min_length of the body's size long and floor_min_area of
     its area: a scanner's pole, which stands upright; or None. (Arguments as
     _floor_up's.)"""
     length = _lengths(spread)
-    candidates = np.flatnonzero(~keep & (total >= FLOOR_MIN_AREA * total[big].sum())
-                                & (length >= POLE_MIN_LENGTH * size))
+    candidates = np.flatnonzero(~keep & (total >= options.floor_min_area * total[big].sum())
+                                & (length >= options.pole_min_length * size))
     rods = [k for k in candidates[np.argsort(-length[candidates])]
-            if _is_rod(k, centred, weight, label, axes, spread)]
+            if _is_rod(k, centred, weight, label, axes, spread, options)]
     return axes[rods[0]][:, 2] if rods else None
 
 
-def _clean_points(vertices, normals):
+def _clean_points(vertices, normals, options: CleanOptions):
     finite = np.isfinite(vertices).all(axis=1)
     if normals is not None:
         finite &= np.isfinite(normals).all(axis=1)
@@ -618,18 +633,18 @@ def _clean_points(vertices, normals):
         normals = normals / np.where(length > 0, length, 1.0)[:, None]
         if (length == 0).mean() > 0.5:
             normals = None  # mostly missing: estimate them later instead
-    keep, levels = _point_body_mask(vertices)
+    keep, levels = _point_body_mask(vertices, options)
     return vertices[keep], (normals[keep] if normals is not None else None), levels
 
 
-def _point_body_mask(points):
+def _point_body_mask(points, options: CleanOptions):
     """Drop point clusters that are debris or flat (floor) by voxel connectivity.
     Returns the points kept and the Levels the dropped clusters give."""
     extent = np.ptp(points, axis=0).max()
     if extent <= 0 or len(points) < 10:
         return np.ones(len(points), bool), Levels()
-    # voxels of 1/60 of the extent link points of one body, debris stays apart
-    voxel = extent / 60.0
+    # voxels of a share of the extent link points of one body, debris stays apart
+    voxel = extent / options.point_voxels
     keys = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64)
     grid = np.zeros(keys.max(axis=0) + 1, bool)
     grid[tuple(keys.T)] = True
@@ -637,7 +652,7 @@ def _point_body_mask(points):
     if count <= 1:
         return np.ones(len(points), bool), Levels()
     label = labels[tuple(keys.T)] - 1
-    keep, _, levels = _body_pieces(points, np.ones(len(points)), label, count)
+    keep, _, levels = _body_pieces(points, np.ones(len(points)), label, count, options)
     return keep[label], levels
 
 

@@ -13,7 +13,7 @@ import numpy as np
 from .conventions import DEFAULT, Convention, resolve
 from .geometry import unit, volume_centroid
 from .interior import interior_cloud
-from .io import Scan, ScanError, atomic_write, load_scan
+from .io import CleanOptions, Scan, ScanError, atomic_write, load_scan
 from .joints import JointOptions, extract_joints
 from .limbs import limb_ends
 from .limits import ScanLimits
@@ -92,6 +92,7 @@ class RigOptions:
     skin: bool = True                    # compute skinning weights (eval skips them)
     skeleton: str | Convention = DEFAULT  # where the joints go: a convention's name, its .json or itself
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
+    cleaning: CleanOptions = dataclasses.field(default_factory=CleanOptions)
     skinning: SkinOptions = dataclasses.field(default_factory=SkinOptions)
     limits: ScanLimits = ScanLimits()    # sizes checked on loading; batch and serve enforce time and memory
 
@@ -237,7 +238,7 @@ def rig(source, options: RigOptions | None = None, *, progress=None, **overrides
     parse_up(options.up)  # bad options fail before any work
     options = dataclasses.replace(options, skeleton=resolve(options.skeleton))
     clock = _Clock(progress=progress)
-    scan = load_scan(source, units=options.units, limits=options.limits)
+    scan = load_scan(source, units=options.units, limits=options.limits, cleaning=options.cleaning)
     clock.lap("load")
     cloud = interior_cloud(scan)
     check_cloud(cloud)
