@@ -96,3 +96,36 @@ def s3():
 
     with s3_server() as variables, environment(variables):
         yield fsspec.filesystem("s3", skip_instance_cache=True)
+
+
+def segmented_upright(body):
+    """The body's cloud segmented in its own upright frame, facing +Z, as the pipeline
+    does before its refinement: (canonical centres, radii, the Segmentation, the
+    extracted joints, their attention confidence, the refined joints)."""
+    from scanrig.geometry import volume_centroid
+    from scanrig.interior import interior_cloud
+    from scanrig.io import load_scan
+    from scanrig.orient import CanonicalFrame
+    from scanrig.pipeline import RigOptions, _Clock, _segment_and_extract
+    from scanrig.refine import refine_joints
+
+    cloud = interior_cloud(load_scan(body))
+    frame = CanonicalFrame.from_orientation([0, 1, 0], [0, 0, 1], volume_centroid(cloud.centers, cloud.radii))
+    frame, joints, attention, parts = _segment_and_extract(cloud, frame, RigOptions(refine_facing=False), _Clock())
+    centers = frame.to_canonical(cloud.centers)
+    return centers, cloud.radii, parts, joints, attention, refine_joints(centers, cloud.radii, parts, joints)
+
+
+def write_rigged_subjects(folder, body, truth):
+    """A folder shaped like realval: two subjects, the body and a copy 0.9 its size,
+    whose truth is `truth` (21, 3) (scaled with the copy)."""
+    from scanrig.skeleton import JOINT_NAMES
+
+    for name, scale in (("house_a", 1.0), ("house_b", 0.9)):
+        subject = Path(folder) / name
+        subject.mkdir(parents=True)
+        scaled = body.copy()
+        scaled.apply_scale(scale)
+        scaled.export(subject / "rest.ply")
+        joints = {n: list(scale * p) for n, p in zip(JOINT_NAMES, truth)}
+        (subject / "rest_joints.json").write_text(json.dumps({"joints21": joints}))

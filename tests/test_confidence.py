@@ -66,23 +66,14 @@ def test_a_hand_folded_onto_the_belly_reads_as_unsure(body):
     votes and longer than its mirror's, and its confidence falls well below the right
     hand's. (The fitting scans hold few such hands, since limbs.limb_ends now moves
     them back, so the fall is learnt from the other joints: 0.99 to 0.67 as shipped.)"""
-    from scanrig.geometry import volume_centroid
-    from scanrig.interior import interior_cloud
-    from scanrig.io import load_scan
-    from scanrig.orient import CanonicalFrame
-    from scanrig.pipeline import RigOptions, _Clock, _segment_and_extract
-    from scanrig.refine import refine_joints
+    from conftest import segmented_upright
 
-    cloud = interior_cloud(load_scan(body))
-    frame = CanonicalFrame.from_orientation([0, 1, 0], [0, 0, 1], volume_centroid(cloud.centers, cloud.radii))
-    frame, joints, attention, parts = _segment_and_extract(cloud, frame, RigOptions(refine_facing=False), _Clock())
-    centers = frame.to_canonical(cloud.centers)
-    refined = refine_joints(centers, cloud.radii, parts, joints)
+    centers, radii, parts, joints, attention, refined = segmented_upright(body)
     j = JOINT_INDEX
     folded = refined.copy()
     folded[j["l_hand"]] = (refined[j["spine"]] + refined[j["hips"]]) / 2 + [0.0, 0.0, 0.08]
-    right = evidence(centers, cloud.radii, parts, joints, attention, refined)
-    wrong = evidence(centers, cloud.radii, parts, joints, attention, folded)
+    right = evidence(centers, radii, parts, joints, attention, refined)
+    wrong = evidence(centers, radii, parts, joints, attention, folded)
     hand, outside, moved = j["l_hand"], FEATURES.index("bone_outside"), FEATURES.index("refine_move")
     assert wrong[hand, outside] > right[hand, outside] + 0.3 and wrong[hand, moved] > right[hand, moved] + 4
     p_right, p_wrong = shipped_calibration().probability(right), shipped_calibration().probability(wrong)
@@ -109,21 +100,14 @@ def test_train_confidence_fits_on_rigged_meshes(tmp_path, body, capsys):
     """`scanrig train confidence` on a folder shaped like realval: two subjects, two
     turns each, whose truth puts the knees 8 cm from scanrig's: the knees come out the
     least likely, by far (4 scans move the joints' shared prior only so much)."""
+    from conftest import write_rigged_subjects
     from scanrig.cli import main
-    from scanrig.skeleton import JOINT_NAMES
 
     found = scanrig.rig(body, skin=False)
     truth = found.joints.copy()
     knees = [JOINT_INDEX["l_knee"], JOINT_INDEX["r_knee"]]
     truth[knees] += 0.08 * found.facing
-    for name, scale in (("house_a", 1.0), ("house_b", 0.9)):
-        folder = tmp_path / "data" / name
-        folder.mkdir(parents=True)
-        scaled = body.copy()
-        scaled.apply_scale(scale)
-        scaled.export(folder / "rest.ply")
-        (folder / "rest_joints.json").write_text(json.dumps({"joints21": {
-            n: list(scale * p) for n, p in zip(JOINT_NAMES, truth)}}))
+    write_rigged_subjects(tmp_path / "data", body, truth)
     out = tmp_path / "fit" / "confidence.json"
     out.parent.mkdir()
     assert main(["train", "confidence", "--data", str(tmp_path / "data"), "--turns", "2", "--out", str(out),

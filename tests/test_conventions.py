@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import scanrig
+from conftest import write_rigged_subjects
 from scanrig.cli import main
 from scanrig.conventions import DEFAULT, Convention, fit, resolve, shipped
 from scanrig.io import ScanError
@@ -151,15 +152,7 @@ def test_fit_skeleton_learns_a_convention_from_rigged_meshes(tmp_path, body, cap
     moved = canonical.copy()
     moved[JOINT_INDEX["chest"], 1] += 0.03
     moved[[JOINT_INDEX["l_hand"], JOINT_INDEX["r_hand"]], 2] += 0.02
-    truth = found.frame.to_input(moved)
-    for name, scale in (("house_a", 1.0), ("house_b", 0.9)):
-        folder = tmp_path / "data" / name
-        folder.mkdir(parents=True)
-        scaled = body.copy()
-        scaled.apply_scale(scale)
-        scaled.export(folder / "rest.ply")
-        joints = {n: list(scale * p) for n, p in zip(JOINT_NAMES, truth)}
-        (folder / "rest_joints.json").write_text(json.dumps({"joints21": joints}))
+    write_rigged_subjects(tmp_path / "data", body, found.frame.to_input(moved))
     out = tmp_path / "house.json"
     assert main(["fit-skeleton", "--data", str(tmp_path / "data"), "--out", str(out), "--repeats", "1",
                  "--rotate", "none", "--damage", "none", "--quiet"]) == 0

@@ -65,22 +65,14 @@ def test_a_hand_on_a_piece_of_its_own_goes_back_too(rigged):
 
 
 def test_the_refinement_takes_the_moved_hand_to_the_wrist(body):
-    from scanrig.geometry import volume_centroid
-    from scanrig.interior import interior_cloud
-    from scanrig.io import load_scan
-    from scanrig.orient import CanonicalFrame
-    from scanrig.pipeline import RigOptions, _Clock, _segment_and_extract
+    from conftest import segmented_upright
     from scanrig.refine import refine_joints
 
-    cloud = interior_cloud(load_scan(body))
-    frame = CanonicalFrame.from_orientation([0, 1, 0], [0, 0, 1], volume_centroid(cloud.centers, cloud.radii))
-    frame, joints, _, parts = _segment_and_extract(cloud, frame, RigOptions(refine_facing=False), _Clock())
-    centers = frame.to_canonical(cloud.centers)
-    right = refine_joints(centers, cloud.radii, parts, joints)
+    centers, radii, parts, _, _, right = segmented_upright(body)
     j = JOINT_INDEX
     folded = right.copy()
     folded[j["l_hand"]] = (right[j["spine"]] + right[j["hips"]]) / 2 + [0.0, 0.0, 0.08]
-    ended, moved = limb_ends(centers, cloud.radii, folded)
+    ended, moved = limb_ends(centers, radii, folded)
     assert moved[j["l_hand"]]
-    again = refine_joints(centers, cloud.radii, parts, ended)
+    again = refine_joints(centers, radii, parts, ended)
     assert np.linalg.norm(again[j["l_hand"]] - right[j["l_hand"]]) < 0.05
