@@ -315,6 +315,7 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
             joint_evidence = evidence(found[0].to_canonical(cloud.centers), cloud.radii, parts, found[1],
                                       attention, found[4], options.joints.attention_threshold)
             confidence = shipped_calibration().probability(joint_evidence)
+            clock.lap("joints")
             if options.orient and options.skeleton_frame:
                 frame, joints = _skeleton_frame(found[0], found[4], given_up=up is not None)
             else:
