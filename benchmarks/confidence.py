@@ -35,8 +35,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-from scanrig.confidence import (NEAR_M, SYNTHETIC_WEIGHT, Calibration, calibration_error, fit_sets,  # noqa: E402
-                                fitting_set, rigged_evidence, shipped_calibration)
+from scanrig.confidence import (NEAR_M, SYNTHETIC_WEIGHT, Calibration, as_fitting_set,  # noqa: E402
+                                calibration_error, fit_sets, fitting_set, rigged_evidence, shipped_calibration)
 from scanrig.eval import load_cases  # noqa: E402
 from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES  # noqa: E402
 
@@ -82,12 +82,10 @@ def main():
     if args.fit_data:
         synthetic = fitting_set(args.fit_data, Path(args.cache) / version / "fit_data", turns=args.fit_turns,
                                 seed=args.seed, progress=True)
-        subjects = np.array([r["name"].split("/")[0] for r in rigged])
-        real = {"evidence": evidence, "near": errors <= NEAR_M, "subjects": subjects,
-                "weights": np.ones(len(subjects))}
+        real = as_fitting_set(got, synthetic=False)
         confidence = np.zeros(errors.shape)
-        for subject in sorted(set(subjects)):
-            held = subjects == subject
+        for subject in sorted(set(real["subjects"])):
+            held = real["subjects"] == subject
             confidence[held] = fit_sets([synthetic, real], leave_out=subject).probability(evidence[held])
         title = (f"the confidence, fitted without the scan's subject ({args.fit_data} val x {args.fit_turns} "
                  f"at weight {SYNTHETIC_WEIGHT}, and the other subjects)")

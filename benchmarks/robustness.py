@@ -98,8 +98,9 @@ def summarise(records, kinds):
         reason = f" ({collections.Counter(r.split(' (')[0] for r in refused).most_common(1)[0][0]})" if refused else ""
         # the confidence's calibration error over the kind's joints (records since it was kept)
         kept = [r for r in rigged if "joint_confidence" in r]
-        ece = (f"{calibration_error(np.array([r['joint_confidence'] for r in kept]), np.array([r['joint_errors_m'] for r in kept]) <= NEAR_M):.3f}"
-               if kept else "")
+        confidence = np.array([r["joint_confidence"] for r in kept])
+        near = np.array([r["joint_errors_m"] for r in kept]) <= NEAR_M
+        ece = f"{calibration_error(confidence, near):.3f}" if kept else ""
         lines.append(f"| {kind} | {len(mine)} | {mean('pck'):.3f} | {mean('precision'):.3f} | {mean('cd_j2j'):.2f} "
                      f"| {sum(r['lr_swap'] for r in rigged)} / {len(rigged)} "
                      f"| {sum(r.get('worst_joint_m', np.nan) > 0.2 for r in rigged)} / {len(rigged)} "

@@ -31,6 +31,7 @@ FEATURES = ("attention", "points", "certainty", "vote_spread", "refine_move", "b
 # through the air or votes far apart never make a joint more likely right, even where
 # the fitting scans hold too few such joints to say so
 SIGNS = (1, 0, 1, -1, -1, -1, -1, -1, -1, 1, 1, 0)
+LENGTH = FEATURES.index("bone_length")  # standardised per joint (a bone too long or too short is suspect)
 NEAR_M = 0.05              # the confidence is the probability of being this near
 # in the fit, a synthetic scan weighs this much against a real one: real scans miss in
 # ways synthetic ones rarely do (another skeleton's convention, layered clothes), while
@@ -53,36 +54,47 @@ def evidence(centers, radii, parts, extracted, attention_confidence, refined, at
     parts: the segmentation (labels, probabilities, attention, votes); extracted: the
     joints before the refinement, refined: after it (and after the limb ends);
     attention_confidence: joints.extract_joints's confidence from the attention."""
-    out = np.zeros((N_JOINTS, len(FEATURES)))
     labels = parts.labels
-    counts = np.bincount(labels, minlength=N_JOINTS)
     tree = cKDTree(centers)
+    spread, near, certainty, outside = np.full(N_JOINTS, 2.0), np.zeros(N_JOINTS), np.zeros(N_JOINTS), np.zeros(N_JOINTS)
     for k in range(N_JOINTS):
         mine = labels == k
         sure = mine & (parts.attention >= attention_threshold)
         if sure.any():
-            spread = np.linalg.norm(parts.votes[sure] - extracted[k], axis=1)
-            out[k, 3] = np.sqrt(np.average(spread ** 2, weights=parts.attention[sure] + 1e-9)) / NEAR_M
+            weight = parts.attention[sure] + 1e-9
+            gap = np.linalg.norm(parts.votes[sure] - extracted[k], axis=1)
+            spread[k] = np.sqrt(np.average(gap ** 2, weights=weight)) / NEAR_M
             # the share of the points' own guesses that land near the joint given
-            out[k, 10] = np.average(np.linalg.norm(parts.votes[sure] - refined[k], axis=1) <= NEAR_M,
-                                    weights=parts.attention[sure] + 1e-9)
-        else:
-            out[k, 3] = 2.0
-        out[k, 2] = float(parts.probabilities[mine, k].mean()) if mine.any() else 0.0
+            near[k] = np.average(np.linalg.norm(parts.votes[sure] - refined[k], axis=1) <= NEAR_M, weights=weight)
+        if mine.any():
+            certainty[k] = parts.probabilities[mine, k].mean()
         parent = PARENTS[k] if PARENTS[k] >= 0 else CHILDREN[k][0]
-        out[k, 5] = outside_share(tree, radii, refined[parent], refined[k])
-    out[:, 0] = attention_confidence
-    out[:, 1] = np.log1p(counts * N_JOINTS / max(len(labels), 1))
-    out[:, 4] = np.linalg.norm(refined - extracted, axis=1) / NEAR_M
+        outside[k] = outside_share(tree, radii, refined[parent], refined[k])
     length = np.maximum(_bone_lengths(refined), 1e-6)
-    out[:, 6] = np.abs(np.log(length / length[list(MIRROR)]))
-    out[:, 7] = np.log(length / length.sum())
     distance, index = tree.query(refined, k=min(16, len(radii)))
-    out[:, 8] = np.clip((distance - radii[index]).min(axis=1) / NEAR_M, -2.0, 4.0)
-    out[:, 9] = float(np.mean(attention_confidence))
-    # the body's thickness there, against its size (clothing and hair make it thicker)
-    out[:, 11] = radii[index[:, :8]].mean(axis=1) / length.sum()
-    return out
+    columns = {
+        "attention": attention_confidence,
+        "points": np.log1p(np.bincount(labels, minlength=N_JOINTS) * N_JOINTS / max(len(labels), 1)),
+        "certainty": certainty,
+        "vote_spread": spread,
+        "refine_move": np.linalg.norm(refined - extracted, axis=1) / NEAR_M,
+        "bone_outside": outside,
+        "bone_asymmetry": np.abs(np.log(length / length[list(MIRROR)])),
+        "bone_length": np.log(length / length.sum()),
+        "joint_outside": np.clip((distance - radii[index]).min(axis=1) / NEAR_M, -2.0, 4.0),
+        "scan_attention": np.full(N_JOINTS, np.mean(attention_confidence)),
+        "votes_near": near,
+        # the body's thickness there, against its size (clothing and hair make it thicker)
+        "thickness": radii[index[:, :8]].mean(axis=1) / length.sum(),
+    }
+    return np.stack([columns[name] for name in FEATURES], axis=1).astype(float)
+
+
+def _lengths_scored(features, length_mean, length_scale) -> np.ndarray:
+    """The evidence with bone_length made the absolute z-score of its joint's log-length."""
+    x = np.array(features, float)
+    x[..., LENGTH] = np.abs(x[..., LENGTH] - length_mean) / length_scale
+    return x
 
 
 @dataclasses.dataclass
@@ -102,9 +114,7 @@ class Calibration:
 
     def design(self, features) -> np.ndarray:
         """(..., 21, F) evidence -> the standardised design the slopes multiply."""
-        x = np.array(features, float)
-        x[..., 7] = np.abs(x[..., 7] - self.length_mean) / self.length_scale
-        return (x - self.mean) / self.scale
+        return (_lengths_scored(features, self.length_mean, self.length_scale) - self.mean) / self.scale
 
     def probability(self, features) -> np.ndarray:
         """(..., 21) the probability that each joint lies within NEAR_M."""
@@ -141,11 +151,9 @@ def fit_calibration(features, near, *, weights=None, l2: float = 1.0, l2_joint: 
     features = np.asarray(features, float)
     near = np.asarray(near, float)
     weights = np.ones(len(near)) if weights is None else np.asarray(weights, float)
-    lengths = features[..., 7]
-    length_mean = lengths.mean(axis=0)
-    length_scale = np.maximum(lengths.std(axis=0), MIN_SCALE)
-    staged = features.copy()
-    staged[..., 7] = np.abs(lengths - length_mean) / length_scale
+    length_mean = features[..., LENGTH].mean(axis=0)
+    length_scale = np.maximum(features[..., LENGTH].std(axis=0), MIN_SCALE)
+    staged = _lengths_scored(features, length_mean, length_scale)
     n_features = features.shape[-1]
     mean = staged.reshape(-1, n_features).mean(axis=0)
     scale = np.maximum(staged.reshape(-1, n_features).std(axis=0), MIN_SCALE)
@@ -190,6 +198,7 @@ def rigged_evidence(cases, cache: Path, *, progress: bool = False) -> dict:
     {"records": eval.score's dicts, "evidence": (N, 21, F), "errors": (N, 21) metres},
     refused cases left out. One small file per case in `cache`, so a stopped run goes on."""
     from .eval import rig_each, score
+    from .io import atomic_write
     from .pipeline import RigOptions
 
     cache = Path(cache)
@@ -201,10 +210,10 @@ def rigged_evidence(cases, cache: Path, *, progress: bool = False) -> dict:
 
     todo = [c for c in cases if not path_of(c).exists()]
     for case, found in rig_each(todo, RigOptions(skin=False), progress=progress, total=len(todo)):
-        if isinstance(found, str):
-            np.savez(path_of(case), refused=found)
-        else:
-            np.savez(path_of(case), evidence=found.evidence, record=json.dumps(score(case, found)))
+        stored = ({"refused": found} if isinstance(found, str)
+                  else {"evidence": found.evidence, "record": json.dumps(score(case, found))})
+        with atomic_write(path_of(case)) as f:  # a stopped run leaves no half-written case
+            np.savez(f, **stored)
     records, features = [], []
     for case in cases:
         with np.load(path_of(case)) as stored:
@@ -221,11 +230,14 @@ def fitting_set(folder, cache, *, turns: int, seed: int = 0, progress: bool = Fa
     {"evidence" (N, 21, F), "near" (N, 21) bool, "subjects" (N,), "weights" (N,)}."""
     from .eval import is_synthetic, load_cases
 
-    synthetic = is_synthetic(folder)
     cases = load_cases(folder, rotate_mode="so3", damage="scan", repeats=turns, seed=seed, split="val")
-    got = rigged_evidence(cases, cache, progress=progress)
-    subjects = np.array([r["name"].split("/")[0] for r in got["records"]])
-    return {"evidence": got["evidence"], "near": got["errors"] <= NEAR_M, "subjects": subjects,
+    return as_fitting_set(rigged_evidence(cases, cache, progress=progress), synthetic=is_synthetic(folder))
+
+
+def as_fitting_set(rigged: dict, *, synthetic: bool) -> dict:
+    """rigged_evidence's answer as a set to fit on (see fitting_set)."""
+    subjects = np.array([r["name"].split("/")[0] for r in rigged["records"]])
+    return {"evidence": rigged["evidence"], "near": rigged["errors"] <= NEAR_M, "subjects": subjects,
             "weights": np.full(len(subjects), SYNTHETIC_WEIGHT if synthetic else 1.0)}
 
 

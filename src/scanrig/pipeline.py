@@ -311,15 +311,15 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
             # label): the skeleton frame was trained on such skeletons too (stop 16)
             if options.orient and options.skeleton_frame:
                 found = _skeleton_check(cloud, options, clock, found, given_up=up is not None)
+                frame, joints = _skeleton_frame(found[0], found[4], given_up=up is not None)
+            else:
+                frame, joints = found[0], found[4]
+            # the evidence in the frame the joints were found in (the skeleton frame only turns them)
             attention, parts = found[2], found[3]
             joint_evidence = evidence(found[0].to_canonical(cloud.centers), cloud.radii, parts, found[1],
                                       attention, found[4], options.joints.attention_threshold)
             confidence = shipped_calibration().probability(joint_evidence)
             clock.lap("joints")
-            if options.orient and options.skeleton_frame:
-                frame, joints = _skeleton_frame(found[0], found[4], given_up=up is not None)
-            else:
-                frame, joints = found[0], found[4]
         else:
             frame, joints, attention, parts = _segment_and_extract(cloud, frame, options, clock)
             confidence = attention
