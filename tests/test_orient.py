@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from scanrig.orient import (CanonicalFrame, OrientConfig, align_up, build_models, slice_images, up_input, yaw_of)
+from scanrig.orient import CanonicalFrame, OrientConfig, align_up, slice_images, up_input, yaw_of
 
 from conftest import random_rotation
 
@@ -56,8 +56,12 @@ def test_slices_turn_with_yaw(body):
 
 def test_network_shapes():
     torch = pytest.importorskip("torch")
+    import dataclasses
+
+    from scanrig.nets import FacingViT, UpNet
+
     config = OrientConfig()
-    up_net, facing_net, refine_net, flip_net = build_models(config)
+    up_net, facing_net, flip_net = UpNet(), FacingViT(**dataclasses.asdict(config)), UpNet(4)
     assert up_net(torch.zeros(2, config.up_points, 4)).shape == (2, 3)
     assert flip_net(torch.zeros(2, config.flip_points, 4)).shape == (2, 4)
     merged, per_slice = facing_net(torch.zeros(2, config.slices, config.image, config.image))

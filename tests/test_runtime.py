@@ -1,4 +1,6 @@
-"""The numpy runtime of the shipped networks against torch, and rigging without torch."""
+"""The shipped ONNX networks against their torch checkpoints, and rigging without torch."""
+import dataclasses
+import hashlib
 import subprocess
 import sys
 
@@ -6,95 +8,85 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from scanrig.orient import WEIGHTS as ORIENT_WEIGHTS, OrientConfig, turn_slices
-from scanrig.refine import WEIGHTS as REFINE_WEIGHTS
-from scanrig.runtime import FacingViT, JointRefiner, PointMLP, PointNet, read_checkpoint
-from scanrig.segment import WEIGHTS as SEGMENT_WEIGHTS, SegmentConfig, build_graph, normalise
+from scanrig.orient import WEIGHTS as ORIENT_WEIGHTS, OrientationModel, OrientConfig, turn_slices
+from scanrig.refine import CONTEXT_FEATURES, POINT_FEATURES, WEIGHTS as REFINE_WEIGHTS, RefineModel
+from scanrig.runtime import Network, exported
+from scanrig.segment import WEIGHTS as SEGMENT_WEIGHTS, SegmentConfig, SegmentModel, build_graph, normalise
 
 torch = pytest.importorskip("torch")
+nets = pytest.importorskip("scanrig.nets")
 
 
-def _same_checkpoint(ours, theirs):
-    if isinstance(theirs, torch.Tensor):
-        assert isinstance(ours, np.ndarray) and ours.dtype == theirs.numpy().dtype
-        assert np.array_equal(ours, theirs.numpy())
-    elif isinstance(theirs, dict):
-        assert list(ours) == list(theirs)
-        for key in theirs:
-            _same_checkpoint(ours[key], theirs[key])
-    else:
-        assert ours == theirs
+def _checkpoint(path):
+    return torch.load(path, map_location="cpu", weights_only=False)
 
 
-@pytest.mark.parametrize("path", [ORIENT_WEIGHTS, SEGMENT_WEIGHTS, REFINE_WEIGHTS])
-def test_read_checkpoint_reads_what_torch_load_reads(path):
-    _same_checkpoint(read_checkpoint(path), torch.load(path, map_location="cpu", weights_only=False))
-
-
-def test_read_checkpoint_refuses_code(tmp_path):
-    path = tmp_path / "evil.pt"
-    torch.save({"net": {"w": torch.zeros(2)}, "call": print}, path)
-    with pytest.raises(Exception, match="may not hold .*print"):
-        read_checkpoint(path)
+@pytest.mark.parametrize("checkpoint", [ORIENT_WEIGHTS, SEGMENT_WEIGHTS, REFINE_WEIGHTS])
+def test_shipped_onnx_files_are_exports_of_the_shipped_checkpoints(checkpoint):
+    digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+    names = ("up", "facing", "refine", "flip") if checkpoint == ORIENT_WEIGHTS else (None,)
+    for name in names:
+        assert Network(exported(checkpoint, name)).meta["checkpoint_sha256"] == digest, \
+            f"{exported(checkpoint, name).name} is stale: python -m scanrig.nets {checkpoint.name}"
 
 
 def test_orientation_networks_match_torch():
-    from scanrig.orient import build_models
-
-    state = torch.load(ORIENT_WEIGHTS, map_location="cpu", weights_only=False)
-    ours = read_checkpoint(ORIENT_WEIGHTS)
+    state = _checkpoint(ORIENT_WEIGHTS)
     config = OrientConfig(**state["config"])
-    nets = dict(zip(("up", "facing", "refine", "flip"), build_models(config)))
-    for key, net in nets.items():
+    model = OrientationModel.load()
+    assert model.config == config
+    torch_nets = {"up": nets.UpNet(), "refine": nets.UpNet(), "flip": nets.UpNet(4),
+                  "facing": nets.FacingViT(**dataclasses.asdict(config))}
+    for key, net in torch_nets.items():
         net.load_state_dict(state[key])
-        net.eval()
     rng = np.random.default_rng(0)
-    points = rng.normal(size=(3, 700, 4)).astype(np.float32)
-    images = (rng.random((3, config.slices, config.image, config.image)) > 0.8).astype(np.float32)
+    points = rng.normal(size=(3, 700, 4)).astype(np.float32)   # not the export's example shape
+    images = (rng.random((5, config.slices, config.image, config.image)) > 0.8).astype(np.float32)
+    for key, ours in (("up", model.up_net), ("refine", model.refine_net), ("flip", model.flip_net)):
+        assert np.allclose(ours(points), nets.as_function(torch_nets[key])(points), atol=1e-4)
+    for ours, theirs in zip(model.facing_net(images), nets.as_function(torch_nets["facing"])(images)):
+        assert np.allclose(ours, theirs, atol=1e-4)
+
+
+def test_facing_encoder_is_torchs_transformer_encoder():
+    """nets.Encoder keeps nn.TransformerEncoder's parameters and answers (the class
+    token), though its last layer updates that token alone."""
+    config = OrientConfig()
+    layer = torch.nn.TransformerEncoderLayer(config.dim, config.heads, config.mlp_dim, dropout=0.0,
+                                             batch_first=True, norm_first=True)
+    reference = torch.nn.TransformerEncoder(layer, config.depth, enable_nested_tensor=False).eval()
+    ours = nets.Encoder(dim=config.dim, depth=config.depth, heads=config.heads, mlp_dim=config.mlp_dim)
+    ours.load_state_dict(reference.state_dict())
+    x = torch.randn(6, 65, config.dim)
     with torch.no_grad():
-        for key in ("up", "refine", "flip"):
-            expected = nets[key](torch.from_numpy(points)).numpy()
-            assert np.allclose(PointNet(ours[key])(points), expected, atol=1e-4)
-        merged, per_slice = nets["facing"](torch.from_numpy(images))
-    our_merged, our_per_slice = FacingViT(ours["facing"], config)(images)
-    assert np.allclose(our_merged, merged.numpy(), atol=1e-4)
-    assert np.allclose(our_per_slice, per_slice.numpy(), atol=1e-4)
+        assert torch.allclose(ours.eval()(x), reference(x)[:, 0], atol=1e-5)
 
 
 def test_segmentation_network_matches_torch():
-    from scanrig.segment import build_model, graph_tensors
-
-    state = torch.load(SEGMENT_WEIGHTS, map_location="cpu", weights_only=False)
+    state = _checkpoint(SEGMENT_WEIGHTS)
     config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["config"].items()})
-    net = build_model(config)
+    net = nets.PointMLPSegmenter(**dataclasses.asdict(config))
     net.load_state_dict(state["net"])
-    net.eval()
+    model = SegmentModel.load()
+    assert model.config == config and np.allclose(model.template, state["template"])
     rng = np.random.default_rng(1)
     points = rng.normal(size=(1500, 3)) * [0.2, 0.8, 0.1]
     radii = rng.uniform(0.01, 0.05, len(points))
     graphs = [build_graph(points, radii, config), build_graph(points * [-1, 1, 1], radii, config)]
     x = np.stack([normalise(points, radii), normalise(points * [-1, 1, 1], radii)])
-    with torch.no_grad():
-        logits, attention, offset = net(torch.from_numpy(x), graph_tensors(graphs))
     arrays = {key: np.stack([g.arrays()[key] for g in graphs]) for key in graphs[0].arrays()}
-    our_logits, our_attention, our_offset = PointMLP(read_checkpoint(SEGMENT_WEIGHTS)["net"], config)(x, arrays)
-    assert np.allclose(our_logits, logits.numpy().transpose(0, 2, 1), atol=1e-3)
-    assert np.allclose(our_attention, attention.numpy(), atol=1e-5)
-    assert np.allclose(our_offset, offset.numpy().transpose(0, 2, 1), atol=1e-4)
+    ours, theirs = model.net(x, arrays), nets.as_function(net)(x, arrays)
+    for a, b, atol in zip(ours, theirs, (1e-3, 1e-4, 1e-4)):
+        assert a.shape == b.shape and np.allclose(a, b, atol=atol)
 
 
 def test_refinement_network_matches_torch():
-    from scanrig.refine import CONTEXT_FEATURES, NEIGHBOURS, POINT_FEATURES, build_net
-
-    net = build_net()
-    net.load_state_dict(torch.load(REFINE_WEIGHTS, map_location="cpu", weights_only=False)["net"])
-    net.eval()
+    net = nets.RefineNet(point_features=POINT_FEATURES, context_features=CONTEXT_FEATURES)
+    net.load_state_dict(_checkpoint(REFINE_WEIGHTS)["net"])
     rng = np.random.default_rng(3)
-    points = rng.normal(size=(42, NEIGHBOURS, POINT_FEATURES)).astype(np.float32)
-    context = rng.normal(size=(42, CONTEXT_FEATURES)).astype(np.float32)
-    with torch.no_grad():
-        expected = net(torch.from_numpy(points), torch.from_numpy(context)).numpy()
-    assert np.allclose(JointRefiner(read_checkpoint(REFINE_WEIGHTS)["net"])(points, context), expected, atol=1e-4)
+    points = rng.normal(size=(10, 30, POINT_FEATURES)).astype(np.float32)
+    context = rng.normal(size=(10, CONTEXT_FEATURES)).astype(np.float32)
+    assert np.allclose(RefineModel.load().net(points, context), nets.as_function(net)(points, context), atol=1e-4)
 
 
 def test_turn_slices_samples_as_torch_grid_sample():

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from scanrig.segment import (OVERLAP, SegmentConfig, build_graph, build_model, farthest_points,
+from scanrig.segment import (OVERLAP, SegmentConfig, build_graph, farthest_points,
                              graph_tensors, normalise, overlap_neighbours, segment_loss)
 
 torch = pytest.importorskip("torch")
@@ -55,7 +55,11 @@ def test_network_shapes_and_loss():
     assert graph.sample[0].shape == (128,) and graph.neighbours[0].shape == (128, 12)
     assert graph.sample[1].max() < 128 and graph.neighbours[1].max() < 128
     assert np.allclose(graph.up_weight[0].sum(1), 1)
-    net = build_model(config)
+    import dataclasses
+
+    from scanrig.nets import PointMLPSegmenter
+
+    net = PointMLPSegmenter(**dataclasses.asdict(config))
     x = torch.from_numpy(np.stack([normalise(points, radii)] * 2))
     logits, attention, offset = net(x, graph_tensors([graph, graph]))
     assert logits.shape == (2, 21, 700) and attention.shape == (2, 700) and offset.shape == (2, 3, 700)

@@ -598,24 +598,28 @@ def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
 
 def test_train_refine_is_seeded_resumable_and_usable(tmp_path, tiny_data):
     from scanrig.cli import main
+    import torch
+
     from scanrig.refine import RefineModel
-    from scanrig.runtime import read_checkpoint
     from scanrig.train import evaluate_refine, load_refine_samples
+
+    def read_checkpoint(path):
+        return torch.load(path, map_location="cpu", weights_only=False)
 
     for name in ("a.pt", "b.pt"):
         assert main(["train", "refine", "--data", str(tiny_data), "--out", str(tmp_path / name),
                      "--epochs", "1", "--quiet"]) == 0
     a, b = (read_checkpoint(tmp_path / name) for name in ("a.pt", "b.pt"))
-    assert all(np.array_equal(a["net"][k], b["net"][k]) for k in a["net"])
+    assert all(torch.equal(a["net"][k], b["net"][k]) for k in a["net"])
     # a second run to 2 epochs picks up the first's checkpoint
     assert main(["train", "refine", "--data", str(tiny_data), "--out", str(tmp_path / "a.pt"),
                  "--epochs", "2", "--quiet"]) == 0
     resumed = read_checkpoint(tmp_path / "a.pt")
     assert resumed["meta"]["epochs"] == 2 and len(resumed["meta"]["history"]) == 2
-    assert not np.array_equal(resumed["net"]["head.6.weight"], a["net"]["head.6.weight"])
+    assert not torch.equal(resumed["net"]["head.6.weight"], a["net"]["head.6.weight"])
     samples = load_refine_samples(tiny_data, "val")
     assert len(samples) == 1 and samples[0]["probabilities"].shape[1] == 21
-    metrics = evaluate_refine(RefineModel(resumed), samples)
+    metrics = evaluate_refine(RefineModel.load(tmp_path / "a.pt"), samples)  # its ONNX export
     assert 0 <= metrics["pck5"] <= 1 and np.isfinite(metrics["joint_error_cm"])
 
 

@@ -26,8 +26,7 @@ outline; the pipeline turns its frame to that answer last.
 Canonical frame: up = +Y, facing = +Z, the character's left = +X, hips at the origin,
 metres. `CanonicalFrame` maps the input frame there and back exactly.
 
-The networks are written in torch, for training; at inference `runtime` runs the same
-forward passes in numpy, from the same weights.
+The networks are defined in torch (`nets`); rigging runs their ONNX exports.
 """
 from __future__ import annotations
 
@@ -282,88 +281,28 @@ class OrientConfig:
     flip_points: int = 1024
 
 
-def build_models(config: OrientConfig):
-    """(UpNet, FacingViT, UpNet for the refinement, UpNet for the half-turn check), in
-    torch, for training (`runtime` runs them at inference)."""
-    import torch
-    from torch import nn
-
-    class UpNet(nn.Module):
-        """PointNet: a shared MLP per point, max pooling, an MLP to the up vector (or,
-        as the flip network, to the scores of the four half turns)."""
-
-        def __init__(self, outputs=3):
-            super().__init__()
-            widths = [4, 64, 128, 256]
-            layers = []
-            for a, b in zip(widths[:-1], widths[1:]):
-                layers += [nn.Conv1d(a, b, 1), nn.BatchNorm1d(b), nn.ReLU()]
-            self.points = nn.Sequential(*layers)
-            self.head = nn.Sequential(nn.Linear(widths[-1], 128), nn.BatchNorm1d(128), nn.ReLU(),
-                                      nn.Linear(128, outputs))
-
-        def forward(self, x):                       # x: (b, n, 4)
-            features = self.points(x.transpose(1, 2))  # (b, width, n)
-            return self.head(features.max(dim=2).values)
-
-    class FacingViT(nn.Module):
-        """Per slice: patches -> tokens -> Transformer -> a facing vector (x, z);
-        an MLP merges the slice vectors into one."""
-
-        def __init__(self):
-            super().__init__()
-            c = config
-            tokens = (c.image // c.patch) ** 2
-            self.embed = nn.Linear(c.patch * c.patch, c.dim)
-            self.cls = nn.Parameter(torch.zeros(1, 1, c.dim))
-            self.position = nn.Parameter(torch.randn(1, tokens + 1, c.dim) * 0.02)
-            self.slice_position = nn.Parameter(torch.randn(1, c.slices, c.dim) * 0.02)
-            layer = nn.TransformerEncoderLayer(c.dim, c.heads, c.mlp_dim, dropout=0.0,
-                                               batch_first=True, norm_first=True)
-            self.encoder = nn.TransformerEncoder(layer, c.depth, enable_nested_tensor=False)
-            self.norm = nn.LayerNorm(c.dim)
-            self.slice_head = nn.Linear(c.dim, 2)
-            self.merge = nn.Sequential(nn.Linear(c.slices * (2 + c.dim), 128), nn.ReLU(), nn.Linear(128, 2))
-
-        def forward(self, images):                  # images: (b, k, h, w)
-            c = config
-            b, k, h, w = images.shape
-            p = c.patch
-            # (b k) (h/p w/p) (p p): non-overlapping patches as tokens
-            patches = images.reshape(b * k, h // p, p, w // p, p).permute(0, 1, 3, 2, 4)
-            tokens = self.embed(patches.reshape(b * k, -1, p * p))
-            tokens = torch.cat([self.cls.expand(b * k, -1, -1), tokens], dim=1) + self.position
-            encoded = self.norm(self.encoder(tokens)[:, 0]).reshape(b, k, c.dim)
-            encoded = encoded + self.slice_position
-            per_slice = self.slice_head(encoded)    # (b, k, 2)
-            merged = self.merge(torch.cat([per_slice, encoded], dim=2).reshape(b, -1))
-            return merged, per_slice
-
-    return UpNet(), FacingViT(), UpNet(), UpNet(len(HALF_TURNS))
-
-
 # ---------------------------------------------------------------- inference
 
 class OrientationModel:
-    """The trained networks, loaded once, run in numpy (`runtime`).
+    """The trained networks, loaded once: each a function of numpy arrays
+    (`runtime.Network` for the shipped ONNX files, `nets.as_function` while training).
 
-    state: a checkpoint's dict, `config` and the state dicts `up`, `facing` and
-    optionally `refine` and `flip`, as numpy arrays (`runtime.read_checkpoint`)."""
+    config: the hyper-parameters; up_net, facing_net: as nets.UpNet and nets.FacingViT;
+    refine_net, flip_net: the up refinement and the half-turn check, or None."""
 
-    def __init__(self, state: dict):
-        from .runtime import FacingViT, PointNet
-
-        self.config = OrientConfig(**state["config"])
-        self.up_net = PointNet(state["up"])
-        self.facing_net = FacingViT(state["facing"], self.config)
-        self.refine_net = PointNet(state["refine"]) if "refine" in state else None
-        self.flip_net = PointNet(state["flip"]) if "flip" in state else None
+    def __init__(self, config: OrientConfig, up_net, facing_net, refine_net=None, flip_net=None):
+        self.config, self.up_net, self.facing_net = config, up_net, facing_net
+        self.refine_net, self.flip_net = refine_net, flip_net
 
     @classmethod
-    def load(cls, path=WEIGHTS) -> "OrientationModel":
-        from .runtime import read_checkpoint
+    def load(cls, checkpoint=WEIGHTS) -> "OrientationModel":
+        """The networks exported from `checkpoint` (nets.export_checkpoint)."""
+        from .runtime import Network, exported
 
-        return cls(read_checkpoint(path))
+        nets = {name: Network(exported(checkpoint, name)) if exported(checkpoint, name).exists() else None
+                for name in ("up", "facing", "refine", "flip")}
+        return cls(OrientConfig(**nets["facing"].meta["config"]), nets["up"], nets["facing"], nets["refine"],
+                   nets["flip"])
 
     def predict_up(self, centers, radii) -> np.ndarray:
         x, axes = up_input(centers, radii, self.config.up_points)

@@ -82,44 +82,19 @@ def mirrored(canonical, probabilities, votes, joints):
     return canonical * flip, probabilities[:, list(MIRROR)], votes * flip, mirror_joints(joints)
 
 
-def build_net():
-    """The refinement network in torch, for training (`runtime.JointRefiner` runs it)."""
-    from torch import nn
-
-    class RefineNet(nn.Module):
-        def __init__(self):
-            super().__init__()
-            widths = [POINT_FEATURES, 64, 128, 256]
-            layers = []
-            for a, b in zip(widths[:-1], widths[1:]):
-                layers += [nn.Conv1d(a, b, 1), nn.BatchNorm1d(b), nn.ReLU()]
-            self.points = nn.Sequential(*layers)
-            self.head = nn.Sequential(nn.Linear(widths[-1] + CONTEXT_FEATURES, 256), nn.BatchNorm1d(256), nn.ReLU(),
-                                      nn.Linear(256, 128), nn.BatchNorm1d(128), nn.ReLU(),
-                                      nn.Linear(128, 3))
-
-        def forward(self, points, context):     # (b, m, f), (b, c) -> (b, 3) offsets in UNIT_M
-            import torch
-
-            pooled = self.points(points.transpose(1, 2)).max(dim=2).values
-            return self.head(torch.cat([pooled, context], dim=1))
-
-    return RefineNet()
-
-
 class RefineModel:
-    """The trained refinement network, run in numpy (`runtime`)."""
+    """The trained refinement network, a function of numpy arrays (`runtime.Network`
+    for the shipped ONNX file, `nets.as_function` while training), as nets.RefineNet."""
 
-    def __init__(self, state: dict):
-        from .runtime import JointRefiner
-
-        self.net = JointRefiner(state["net"])
+    def __init__(self, net):
+        self.net = net
 
     @classmethod
-    def load(cls, path=WEIGHTS) -> "RefineModel":
-        from .runtime import read_checkpoint
+    def load(cls, checkpoint=WEIGHTS) -> "RefineModel":
+        """The network exported from `checkpoint` (nets.export_checkpoint)."""
+        from .runtime import Network, exported
 
-        return cls(read_checkpoint(path))
+        return cls(Network(exported(checkpoint)))
 
     def refine(self, canonical, radii, parts, joints) -> np.ndarray:
         """(21, 3): the joints after PASSES moves of the network."""

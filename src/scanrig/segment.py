@@ -9,8 +9,8 @@ The sampling and grouping indices (`Graph`) depend only on distances and radii, 
 are computed once per cloud, in numpy, before the network runs: training precomputes
 them for every sample, and rotating or mirroring a cloud leaves them valid.
 
-The network is written in torch, for training; at inference `runtime.PointMLP` runs
-the same forward pass in numpy, from the same weights.
+The network is defined in torch (`nets.PointMLPSegmenter`); rigging runs its ONNX
+export.
 """
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.special import softmax
 
 from .geometry import volume_centroid
 from .skeleton import MIRROR, N_JOINTS
@@ -141,106 +142,6 @@ def normalise(canonical, radii, return_height: bool = False):
 
 # ---------------------------------------------------------------- the network (torch, for training)
 
-def build_model(config: SegmentConfig):
-    import torch
-    from torch import nn
-
-    def conv(a, b, act=True):
-        layers = [nn.Conv1d(a, b, 1, bias=False), nn.BatchNorm1d(b)]
-        return nn.Sequential(*layers, nn.ReLU()) if act else nn.Sequential(*layers)
-
-    class Residual(nn.Module):
-        """PointMLP's residual point block: two 1x1 convolutions and a skip."""
-
-        def __init__(self, width):
-            super().__init__()
-            self.body = nn.Sequential(conv(width, width), conv(width, width, act=False))
-
-        def forward(self, x):
-            return torch.relu(x + self.body(x))
-
-    def gather(features, index):
-        """features (b, c, n), index (b, s, ...) -> (b, c, s, ...)."""
-        b, c, _ = features.shape
-        flat = index.reshape(b, 1, -1).expand(-1, c, -1)
-        return features.gather(2, flat).reshape(b, c, *index.shape[1:])
-
-    class Stage(nn.Module):
-        """Group (overlap-restricted kNN), geometric affine, residual blocks, max pool,
-        residual blocks."""
-
-        def __init__(self, width_in, width):
-            super().__init__()
-            self.alpha = nn.Parameter(torch.ones(1, width_in, 1, 1))
-            self.beta = nn.Parameter(torch.zeros(1, width_in, 1, 1))
-            self.transfer = conv(2 * width_in, width)
-            self.pre = nn.Sequential(*[Residual(width) for _ in range(config.blocks)])
-            self.post = nn.Sequential(*[Residual(width) for _ in range(config.blocks)])
-
-        def forward(self, features, sample, neighbours):
-            b, c, _ = features.shape
-            centre = gather(features, sample)                       # (b, c, s)
-            grouped = gather(features, neighbours)                  # (b, c, s, k)
-            offset = grouped - centre[..., None]
-            # geometric affine module: offsets normalised by their spread per cloud
-            std = offset.reshape(b, -1).std(dim=1).reshape(b, 1, 1, 1)
-            offset = self.alpha * offset / (std + 1e-5) + self.beta
-            x = torch.cat([offset, centre[..., None].expand_as(offset)], dim=1)
-            s, k = neighbours.shape[1:]
-            x = self.pre(self.transfer(x.reshape(b, 2 * c, s * k)))
-            x = x.reshape(b, -1, s, k).max(dim=3).values
-            return self.post(x)
-
-    class Propagate(nn.Module):
-        """Feature propagation: inverse-distance interpolation from the coarse points,
-        concatenation with the fine level's features, FC + BN + ReLU, a residual block."""
-
-        def __init__(self, coarse, fine, width):
-            super().__init__()
-            self.fuse = conv(coarse + fine, width)
-            self.refine = Residual(width)
-
-        def forward(self, coarse, fine, index, weight):
-            interpolated = (gather(coarse, index) * weight[:, None]).sum(dim=3)
-            return self.refine(self.fuse(torch.cat([interpolated, fine], dim=1)))
-
-    class PointMLPSegmenter(nn.Module):
-        def __init__(self):
-            super().__init__()
-            c = config
-            self.embed = conv(4, c.embed)
-            widths = (c.embed, *c.widths)
-            self.stages = nn.ModuleList(Stage(a, b) for a, b in zip(widths[:-1], widths[1:]))
-            # propagate from the coarsest stage back to the input points
-            self.propagate = nn.ModuleList()
-            coarse = widths[-1]
-            for s in reversed(range(len(c.widths))):
-                out = c.head if s == 0 else widths[s]
-                self.propagate.append(Propagate(coarse, widths[s], out))
-                coarse = out
-            self.head = nn.Sequential(conv(c.head, c.head), nn.Dropout(c.dropout),
-                                      conv(c.head, c.head), nn.Dropout(c.dropout))
-            self.labels = nn.Conv1d(c.head, N_JOINTS, 1)
-            self.attention = nn.Conv1d(c.head, 1, 1)
-            self.offset = nn.Conv1d(c.head, 3, 1)
-
-        def forward(self, x, graph):
-            """x (b, n, 4); graph: dict of index tensors -> logits (b, 21, n), attention
-            (b, n), offset (b, 3, n): from each point to its part's joint, input units."""
-            levels = [self.embed(x.transpose(1, 2))]
-            for s, stage in enumerate(self.stages):
-                levels.append(stage(levels[-1], graph[f"sample{s}"], graph[f"neighbours{s}"]))
-            features = levels[-1]
-            for step, s in enumerate(reversed(range(len(self.stages)))):
-                features = self.propagate[step](features, levels[s], graph[f"up_index{s}"],
-                                                graph[f"up_weight{s}"])
-            features = self.head(features)
-            return (self.labels(features), torch.sigmoid(self.attention(features))[:, 0],
-                    self.offset(features))
-
-    return PointMLPSegmenter()
-
-
 def segment_loss(logits, attention, offset, labels, attention_target, offset_target,
                  attention_weight: float = 1.0, offset_weight: float = 1.0):
     """The paper's loss, multi-margin on the labels + w x MSE on the attention, plus
@@ -284,24 +185,24 @@ class Segmentation:
 
 
 class SegmentModel:
-    """The trained network, loaded once, run in numpy (`runtime`).
+    """The trained network, loaded once, as a function of numpy arrays
+    (`runtime.Network` for the shipped ONNX file, `nets.as_function` while training).
 
-    state: a checkpoint's dict (`config`, `net`, optionally `template`), its tensors
-    as numpy arrays (`runtime.read_checkpoint`)."""
+    config: its hyper-parameters; net: as nets.PointMLPSegmenter; template: (21, 3) the
+    mean training skeleton (`template`), or None."""
 
-    def __init__(self, state: dict):
-        from .runtime import PointMLP
-
-        config = state["config"]
-        self.config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
-        self.net = PointMLP(state["net"], self.config)
-        self.template = np.array(state["template"]) if "template" in state else None
+    def __init__(self, config: SegmentConfig, net, template=None):
+        self.config, self.net = config, net
+        self.template = None if template is None else np.array(template)
 
     @classmethod
-    def load(cls, path=WEIGHTS) -> "SegmentModel":
-        from .runtime import read_checkpoint
+    def load(cls, checkpoint=WEIGHTS) -> "SegmentModel":
+        """The network exported from `checkpoint` (nets.export_checkpoint)."""
+        from .runtime import Network, exported
 
-        return cls(read_checkpoint(path))
+        net = Network(exported(checkpoint))
+        config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in net.meta["config"].items()})
+        return cls(config, net, net.meta.get("template"))
 
     def predict(self, canonical, radii, mirror: bool = True) -> Segmentation:
         """Labels and attention for a canonical cloud (n, 3) metres, radii (n,).
@@ -309,16 +210,14 @@ class SegmentModel:
         With `mirror`, the cloud's mirror image (x -> -x) goes through the network in
         the same batch, and its answers, mirrored back (left and right labels
         swapped), are averaged in: the mirror is a body too, and has the same graph."""
-        from .runtime import softmax
-
         graph = build_graph(canonical, radii, self.config)
         x, height = normalise(canonical, radii, return_height=True)
         flip = np.array([-1.0, 1.0, 1.0, 1.0], np.float32)
         batch = np.stack([x, x * flip]) if mirror else x[None]
         graphs = {key: np.stack([value] * len(batch)) for key, value in graph.arrays().items()}
-        logits, attention, offset = self.net(batch, graphs)
-        probabilities = softmax(logits.astype(np.float64), axis=2)            # (b, n, 21)
-        offset = offset.astype(np.float64)                                    # (b, n, 3)
+        logits, attention, offset = self.net(batch, graphs)   # (b, 21, n), (b, n), (b, 3, n)
+        probabilities = softmax(logits.astype(np.float64), axis=1).transpose(0, 2, 1)  # (b, n, 21)
+        offset = offset.astype(np.float64).transpose(0, 2, 1)                          # (b, n, 3)
         if mirror:
             probabilities = 0.5 * (probabilities[0] + probabilities[1][:, list(MIRROR)])
             offset = 0.5 * (offset[0] + offset[1] * flip[:3])

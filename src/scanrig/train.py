@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import random_rotation, rotate, volume_centroid
-from .orient import (HALF_TURNS, CanonicalFrame, OrientConfig, build_models, flip_input, refine_input,
+from .orient import (HALF_TURNS, CanonicalFrame, OrientConfig, flip_input, refine_input,
                      slice_images, turn_slices, up_input, yaw_of)
 from .skeleton import N_JOINTS
 from .synth.dataset import load_sample, split_of
@@ -65,10 +65,13 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
     import torch
     from tqdm import tqdm
 
+    from .nets import FacingViT, UpNet, export_checkpoint
+
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     config = OrientConfig()
-    up_net, facing_net, refine_net, flip_net = build_models(config)
+    up_net, facing_net, refine_net, flip_net = (UpNet(), FacingViT(**dataclasses.asdict(config)), UpNet(),
+                                                UpNet(len(HALF_TURNS)))
     train, val, sources = _train_and_val(data, load_clouds)
     if init is not None:
         start = torch.load(init, map_location="cpu", weights_only=False)
@@ -226,6 +229,7 @@ def train_orient(data, out, *, epochs_up: int = 150, epochs_facing: int = 180, e
                          "epochs_flip": epochs_flip,
                          "init": None if init is None else str(init), "lr_facing": lr_facing,
                          "wall_s": round(state["wall_s"], 1), "val_metrics": metrics}}, out)
+    export_checkpoint(out)
     return metrics
 
 
@@ -234,12 +238,11 @@ def evaluate_orient(up_net, facing_net, config, clouds, *, seed: int = 0, rotati
     """Up and facing angle errors (degrees) on clouds, each under random SO(3) rotations."""
     from .interior import InteriorCloud
     from .metrics import angle_deg
+    from .nets import as_function
     from .orient import OrientationModel, estimate_orientation
-    from .runtime import as_numpy
 
-    nets = {"up": up_net, "facing": facing_net, "refine": refine_net, "flip": flip_net}
-    model = OrientationModel({"config": dataclasses.asdict(config),
-                              **{key: as_numpy(net.state_dict()) for key, net in nets.items() if net is not None}})
+    model = OrientationModel(config, *(None if net is None else as_function(net)
+                                       for net in (up_net, facing_net, refine_net, flip_net)))
     rng = np.random.default_rng(seed + 1)
     up_errors, facing_errors = [], []
     for centers, radii, up, facing in clouds:
@@ -316,17 +319,18 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
     import torch
     from tqdm import tqdm
 
-    from .segment import SegmentConfig, build_model, graph_tensors, normalise, segment_loss
+    from .nets import PointMLPSegmenter, export_checkpoint
+    from .segment import SegmentConfig, graph_tensors, normalise, segment_loss
     from .skeleton import MIRROR
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     config = SegmentConfig()
-    net = build_model(config)
+    net = PointMLPSegmenter(**dataclasses.asdict(config))
     if init is not None:
         start_from = torch.load(init, map_location="cpu", weights_only=False)
         config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in start_from["config"].items()})
-        net = build_model(config)
+        net = PointMLPSegmenter(**dataclasses.asdict(config))
         net.load_state_dict(start_from["net"])
     train, val, sources = _train_and_val(data, lambda folder, split: load_segment_samples(folder, split, config, rng))
     out = Path(out)
@@ -382,6 +386,7 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
     bar.close()
     # (again: a finished run re-run writes the weights with what later versions add)
     _save_segment(out, net, config, sources, train, seed, state, state["history"][-1])
+    export_checkpoint(out)
     return state["history"][-1]
 
 
@@ -693,8 +698,8 @@ def train_refine(data, out, *, epochs: int = 40, seed: int = 0, batch: int = 16,
     import torch
     from tqdm import tqdm
 
-    from .refine import RefineModel, build_net
-    from .runtime import as_numpy
+    from .nets import RefineNet, as_function, export_checkpoint
+    from .refine import CONTEXT_FEATURES, POINT_FEATURES, RefineModel
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -702,7 +707,7 @@ def train_refine(data, out, *, epochs: int = 40, seed: int = 0, batch: int = 16,
     val = load_refine_samples(data, "val", max_scans=max_scans, progress=progress)
     if not train or not val:
         raise ValueError(f"{data} has no train or val samples")
-    net = build_net()
+    net = RefineNet(point_features=POINT_FEATURES, context_features=CONTEXT_FEATURES)
     if init is not None:
         net.load_state_dict(torch.load(init, map_location="cpu", weights_only=False)["net"])
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
@@ -728,7 +733,7 @@ def train_refine(data, out, *, epochs: int = 40, seed: int = 0, batch: int = 16,
         state["epoch"] += 1
         state["wall_s"] += time.perf_counter() - start
         net.eval()
-        metrics = evaluate_refine(RefineModel({"net": as_numpy(net.state_dict())}), val)
+        metrics = evaluate_refine(RefineModel(as_function(net)), val)
         state["history"].append({"epoch": state["epoch"], "loss": float(np.mean(losses)), **metrics})
         torch.save({"net": net.state_dict(), "optimizer": optimizer.state_dict(), "state": state}, checkpoint)
         torch.save({"net": net.state_dict(),
@@ -739,6 +744,7 @@ def train_refine(data, out, *, epochs: int = 40, seed: int = 0, batch: int = 16,
         bar.set_postfix(loss=f"{np.mean(losses):.3f}", pck=f"{metrics['pck5']:.3f}",
                         before=f"{metrics['pck5_before']:.3f}")
     bar.close()
+    export_checkpoint(out)
     return metrics
 
 
