@@ -128,7 +128,7 @@ def main():
         if args.s3:
             rows["batch, 2 workers, s3:// to s3://"], difference = s3_run(folder, args.scans)
 
-    print(f"\n| way | wall s | s per scan | steady scans/s |\n|---|---:|---:|---:|")
+    print("\n| way | wall s | s per scan | steady scans/s |\n|---|---:|---:|---:|")
     for name, (seconds, rate) in rows.items():
         print(f"| {name} | {seconds:.1f} | {seconds / args.scans:.3f} | {rate:.3f} |")
     one, two = rows["batch, 1 worker"], rows["batch, 2 workers"]

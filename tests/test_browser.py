@@ -4,7 +4,6 @@
 joints, drags a joint, plays a motion (three.js poses the joints as the glTF spec's
 evaluation does), and downloads a GLB that the glTF Validator accepts."""
 import os
-import shutil
 import socket
 import subprocess
 import sys

@@ -9,7 +9,7 @@ import pytest
 import scanrig
 from conftest import write_rigged_subjects
 from scanrig.cli import main
-from scanrig.conventions import DEFAULT, Convention, fit, resolve, shipped
+from scanrig.conventions import DEFAULT, fit, resolve, shipped
 from scanrig.io import ScanError
 from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, mirror_joints
 

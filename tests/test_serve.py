@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import trimesh
 
 from scanrig.animate import accessor_array, load_rig_glb
 from scanrig.limits import ScanLimits
@@ -249,7 +248,8 @@ def test_the_wheel_ships_a_working_viewer(tmp_path, viewer_assets):
     shipped = {n.split("node_modules/three/", 1)[1] for n in names if "node_modules/three/" in n}
     assert {"build/three.module.js", "build/three.core.js", "examples/jsm/loaders/GLTFLoader.js"} <= shipped
     weights = {n.rsplit("/", 1)[1] for n in names if n.startswith("scanrig/weights/")}
-    assert {p.name for p in (root / "src" / "scanrig" / "weights").iterdir()} <= weights  # every model rigging reads
+    # every model rigging reads; not the training checkpoints (.pt), which rigging never opens
+    assert {p.name for p in (root / "src" / "scanrig" / "weights").iterdir() if p.suffix != ".pt"} == weights
     assert wheel.stat().st_size < 8e6
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],

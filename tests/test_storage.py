@@ -3,7 +3,6 @@ tests/s3_server.py): `scanrig rig` and `scanrig batch` from s3:// to s3://, the 
 rigs as from local files, resuming, failures, a killed worker; and the per-scan
 limits of a batch."""
 import json
-import os
 import signal
 import subprocess
 import sys

@@ -507,17 +507,21 @@ def tiny_data(tmp_path_factory):
 
 
 def _two_seeded_runs(model, tmp_path, data, epochs) -> list:
-    """`scanrig train MODEL` run twice with the same seed: both .npz outputs' arrays,
-    which must be the same but for their meta."""
-    from scanrig.cli import main
+    """`scanrig train MODEL` run twice with the same seed: both .onnx outputs, loaded
+    (runtime.Network), which must hold the same weights."""
+    import onnx
+    from onnx import numpy_helper
 
-    runs = []
-    for name in ("a.npz", "b.npz"):
+    from scanrig.cli import main
+    from scanrig.runtime import Network
+
+    runs, weights = [], []
+    for name in ("a.onnx", "b.onnx"):
         assert main(["train", model, "--data", str(data), "--out", str(tmp_path / name),
                      "--epochs", str(epochs), "--quiet"]) == 0
-        with np.load(tmp_path / name) as saved:
-            runs.append({k: saved[k] for k in saved.files})
-    assert all(np.array_equal(runs[0][k], runs[1][k]) for k in runs[0] if k != "meta")
+        runs.append(Network(tmp_path / name))
+        weights.append({i.name: numpy_helper.to_array(i) for i in onnx.load(tmp_path / name).graph.initializer})
+    assert weights[0] and all(np.array_equal(w, weights[1][k]) for k, w in weights[0].items())
     return runs
 
 
@@ -538,7 +542,7 @@ def test_train_segment_on_two_folders_writes_a_usable_model(tmp_path, tiny_data)
     parts = segment(s["interior_centers_m"].astype(np.float64), s["interior_radii_m"].astype(np.float64),
                     model=SegmentModel.load(out))
     assert len(parts.labels) == len(s["interior_radii_m"])
-    assert main(["train", "skin", "--data", str(tiny_data), str(other), "--out", str(tmp_path / "k.npz")]) == 2
+    assert main(["train", "skin", "--data", str(tiny_data), str(other), "--out", str(tmp_path / "k.onnx")]) == 2
 
 
 def test_train_orient_on_two_folders_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
@@ -568,11 +572,11 @@ def test_train_orient_on_two_folders_is_seeded_and_writes_a_usable_model(tmp_pat
 
 def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
     from scanrig.cli import main
-    from scanrig.runtime import mlp
+    from scanrig.runtime import Network
 
     data = tiny_data
     runs = _two_seeded_runs("skin", tmp_path, data, 2)
-    meta = json.loads(str(runs[0]["meta"]))
+    meta = runs[0].meta
     assert meta["epochs"] == 2 and 0 < meta["history"][-1]["l1"] < 2
     sample = load_sample(sample_path(data, 0))
     scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[sample["units"]]
@@ -581,12 +585,11 @@ def test_train_skin_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
                            sample["labels"].astype(int),
                            sample["joints"].astype(float) * scale, model=runs[0])
     assert np.allclose(weights.sum(1), 1, atol=1e-5) and ((weights > 0).sum(1) <= 4).all()
-    assert mlp(runs[0], np.zeros((1, len(runs[0]["mean"])), np.float32)).shape == (1, 21)
+    assert runs[0](np.zeros((1, 71), np.float32)).shape == (1, 21)
     # --predicted: rows from the pipeline's own labels and joints, in its canonical frame
-    assert main(["train", "skin", "--data", str(data), "--out", str(tmp_path / "p.npz"),
+    assert main(["train", "skin", "--data", str(data), "--out", str(tmp_path / "p.onnx"),
                  "--epochs", "1", "--quiet", "--predicted"]) == 0
-    with np.load(tmp_path / "p.npz") as model:
-        meta = json.loads(str(model["meta"]))
+    meta = Network(tmp_path / "p.onnx").meta
     assert meta["predicted"] and meta["train_rows"] == 600
     from scanrig.train import load_skin_rows
 
@@ -628,13 +631,12 @@ def test_train_frame_is_seeded_and_writes_a_usable_model(tmp_path, tiny_data):
     from scanrig.train import load_frame_samples
 
     runs = _two_seeded_runs("frame", tmp_path, tiny_data, 3)
-    assert json.loads(str(runs[0]["meta"]))["train"] == 1
+    assert runs[0].meta["train"] == 1
     samples = load_frame_samples(tiny_data, "train", turns=2)
     assert len(samples) == 2 and not np.allclose(samples[0]["joints"], samples[1]["joints"])
     for s in samples:  # the true up and facing, in the pipeline's frame, are near its axes
         assert s["up"] @ [0, 1, 0] > 0.5 and abs(s["up"] @ s["facing"]) < 1e-6
-    model = {k: v for k, v in runs[0].items() if k != "meta"}
-    up, facing = skeleton_frame(samples[0]["joints"], model)
+    up, facing = skeleton_frame(samples[0]["joints"], runs[0])
     assert np.isclose(np.linalg.norm(up), 1) and abs(up @ facing) < 1e-6
 
 
@@ -643,11 +645,12 @@ def test_train_frame_on_two_folders_turns_the_train_scans(tmp_path, tiny_data):
 
     other = tmp_path / "other"
     synthesize(other, 3, seed=8, workers=0, progress=False)
-    out = tmp_path / "f.npz"
+    from scanrig.runtime import Network
+
+    out = tmp_path / "f.onnx"
     assert main(["train", "frame", "--data", str(tiny_data), str(other), "--out", str(out), "--turns", "2",
                  "--epochs", "2", "--quiet"]) == 0
-    with np.load(out) as saved:
-        meta = json.loads(str(saved["meta"]))
+    meta = Network(out).meta
     assert meta["train"] == 4 and meta["val"] == 1 and meta["data"] == f"{tiny_data} {other}"
     assert len(list(tmp_path.glob("f.*.samples.npz"))) == 3  # train of each folder, val of the first
 
@@ -716,14 +719,13 @@ def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(s
     mask alone (which let the averaging bring a hand's weight back onto the hips).
     (Step 6, which mends fingers, is left out here.)"""
     from scanrig import skin
-    from scanrig.runtime import mlp
     from scanrig.skeleton import bone_distances, bone_segments
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     faces = sample["faces"]
     features, fade, _, edge_joint = skin.vertex_features(vertices, centers, radii, labels, joints)
     options = skin.SkinOptions()
-    masked = skin._faded(skin.masked_softmax(mlp(skin.shipped_model(), features), fade > 0), fade, edge_joint,
+    masked = skin._faded(skin.masked_softmax(skin.shipped_model()(features), fade > 0), fade, edge_joint,
                          options.edge_fade)
     average = skin._edge_average(len(vertices), faces)
     for _ in range(options.smoothing_rounds):

@@ -17,7 +17,7 @@ import struct
 import sys
 
 import bpy
-from mathutils import Matrix, Vector
+from mathutils import Matrix
 
 TO_GLTF = Matrix(((1, 0, 0), (0, 0, 1), (0, -1, 0)))  # Blender's Z-up axes -> glTF's Y-up
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import random_rotation, rotate
+from .geometry import random_rotation
 from .io import ScanError
 from .metrics import angle_deg, cd_j2j, hungarian_iou, joint_errors, precision_recall
 from .skeleton import JOINT_NAMES, MIRROR

@@ -225,6 +225,24 @@ class RefineNet(nn.Module):
         return self.head(torch.cat([pooled, context], dim=1))
 
 
+# ---------------------------------------------------------------- small models
+
+class Standardised(nn.Module):
+    """`net` (the skin model, the skeleton-frame model: a small MLP) over features
+    standardised by its training set's mean and std, kept as buffers, so that its
+    export takes the raw features."""
+
+    def __init__(self, net: nn.Module, mean, std):
+        super().__init__()
+        self.net = net
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+
+    def forward(self, features):
+        """features (b, f) -> (b, outputs)."""
+        return self.net((features - self.mean) / self.std)
+
+
 # ---------------------------------------------------------------- export
 
 def as_function(net: nn.Module):
@@ -255,10 +273,15 @@ def export(net: nn.Module, path, inputs: dict, outputs: list, *, dynamic: dict, 
     given the same name are the same size. An input may be a dict of arrays (a
     keyword argument); its entries become inputs by their keys, their `dynamic` axes
     left to the exporter to relate."""
+    import logging
+    import warnings
+
     import onnx
 
     from .io import atomic_write
 
+    # the exporter's own notes (ops it skips, deprecations inside torch) are not ours
+    logging.getLogger("torch.onnx").setLevel(logging.ERROR)
     net.eval()
     args, kwargs, names, shapes, dims = (), {}, [], {}, {}
     for name, value in inputs.items():
@@ -270,7 +293,8 @@ def export(net: nn.Module, path, inputs: dict, outputs: list, *, dynamic: dict, 
             args += (torch.as_tensor(value),)
             names.append(name)
             shapes[name] = {a: dims.setdefault(label, torch.export.Dim(label)) for a, label in dynamic.get(name, {}).items()}
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
         program = torch.onnx.export(net, args, kwargs=kwargs or None, input_names=names, output_names=outputs,
                                     dynamic_shapes=shapes, dynamo=True, optimize=True, verbose=False)
     model = program.model_proto

@@ -40,7 +40,7 @@ from .geometry import Y, rotation_between, volume_centroid
 from .geometry import unit as _unit
 
 WEIGHTS = Path(__file__).parent / "weights" / "orient.pt"
-SKELETON_WEIGHTS = Path(__file__).parent / "weights" / "skeleton_frame.npz"
+SKELETON_WEIGHTS = Path(__file__).parent / "weights" / "skeleton_frame.onnx"
 # the skeleton's frame overrules the networks' up by at most this tilt (degrees), and
 # their facing by at most this turn: a body twisted at the waist (a running stride)
 # leaves the networks' facing 21 to 25 deg off, and the skeleton frame, trained on
@@ -387,26 +387,27 @@ def skeleton_features(joints) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=1)
-def skeleton_model() -> dict:
-    """The shipped skeleton-frame model's arrays, loaded on first use."""
-    with np.load(SKELETON_WEIGHTS) as data:
-        return {k: data[k] for k in data.files if k != "meta"}
+def skeleton_model():
+    """The shipped skeleton-frame model (a runtime.Network), loaded on first use."""
+    from .runtime import Network
+
+    return Network(SKELETON_WEIGHTS)
 
 
-def skeleton_frame(joints, model: dict | None = None):
+def skeleton_frame(joints, model=None):
     """The body's up and facing (each (3,) unit, orthogonal) read from its refined
     joints (21, 3), in the frame the joints are given in, which must be near the
     canonical one (up within some 20 deg): a small MLP gives the true up and facing in
-    that frame, averaged with its answer for the mirror image.
+    that frame, averaged with its answer for the mirror image. model: that MLP (a
+    function of skeleton_features, batched: a runtime.Network), the shipped one if None.
 
     See docs/MODEL_CARD.md (skeleton frame) for what it gains."""
-    from .runtime import mlp
     from .skeleton import mirror_joints
 
     model = model or skeleton_model()
     flip = np.array([-1.0, 1.0, 1.0])
     x = np.stack([skeleton_features(joints), skeleton_features(mirror_joints(joints))])
-    out = mlp(model, x).reshape(2, 2, 3)
+    out = model(x).reshape(2, 2, 3)
     out[1] *= flip
     up = _unit(_unit(out[0, 0]) + _unit(out[1, 0]))
     facing = _unit(out[0, 1]) + _unit(out[1, 1])

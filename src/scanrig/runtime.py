@@ -61,15 +61,3 @@ class Network:
         outputs = self.session.run(None, {name: np.ascontiguousarray(value, dtype=self.inputs[name])
                                           for name, value in feeds.items()})
         return outputs[0] if len(outputs) == 1 else tuple(outputs)
-
-
-def mlp(arrays: dict, features: np.ndarray) -> np.ndarray:
-    """A ReLU MLP over standardised features, as saved by train._save_mlp: arrays
-    `mean`, `std` and per layer `w<i>` (in, out) and `b<i>`."""
-    h = (features - arrays["mean"]) / arrays["std"]
-    layers = sorted((k[1:] for k in arrays if k.startswith("w")), key=int)
-    for i, name in enumerate(layers):
-        h = h @ arrays["w" + name] + arrays["b" + name]
-        if i < len(layers) - 1:
-            np.maximum(h, 0.0, out=h)
-    return h

@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 from scipy.special import softmax
 
 from .geometry import volume_centroid
-from .skeleton import MIRROR, N_JOINTS
+from .skeleton import MIRROR
 
 WEIGHTS = Path(__file__).parent / "weights" / "segment.pt"
 # Our packing keeps sphere centres at least 0.85 x (r_i + r_j) apart, so strict overlap

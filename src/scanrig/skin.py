@@ -40,7 +40,7 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    above (the shoulder, the chest), whose reach is the upper arm's or the trunk's,
    took it, so that it tore away when the elbow or the neck bent.
    (Step 6 lets fingers, which hold no spheres, follow their arm past that reach.)
-3. Within those, a small learned model (`scanrig train skin`, weights/skin.npz) gives
+3. Within those, a small learned model (`scanrig train skin`, weights/skin.onnx) gives
    the weights from where the vertex lies along and away from each bone and from the
    labels of its nearest spheres: it learns how wide each joint's blend is on real
    bodies (anny's artist-made weights), which no fixed falloff gets right.
@@ -70,10 +70,9 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from .geometry import same_position
-from .runtime import mlp
 from .skeleton import JOINT_INDEX, N_JOINTS, PARENTS, bone_distances, bone_segments
 
-WEIGHTS = Path(__file__).parent / "weights" / "skin.npz"
+WEIGHTS = Path(__file__).parent / "weights" / "skin.onnx"
 CAPS = Path(__file__).parent / "weights" / "skin_caps.json"
 TRUNK = [JOINT_INDEX[name] for name in ("hips", "spine", "chest")]
 SPINE = JOINT_INDEX["spine"]  # step 0: its limit is its cap alone, not its median
@@ -374,10 +373,11 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
 
 
 @functools.lru_cache(maxsize=1)
-def shipped_model() -> dict:
-    """The shipped skin model's arrays (weights/skin.npz), loaded on first use."""
-    with np.load(WEIGHTS) as data:
-        return {k: data[k] for k in data.files}
+def shipped_model():
+    """The shipped skin model (weights/skin.onnx, a runtime.Network), loaded on first use."""
+    from .runtime import Network
+
+    return Network(WEIGHTS)
 
 
 def masked_softmax(logits, allowed) -> np.ndarray:
@@ -387,7 +387,7 @@ def masked_softmax(logits, allowed) -> np.ndarray:
     return weights / weights.sum(axis=1, keepdims=True)
 
 
-def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | None = None,
+def skin_weights(vertices, faces, centers, radii, labels, joints, model=None,
                  probabilities=None, options: SkinOptions | None = None) -> np.ndarray:
     """(v, 21) float32 weights: non-negative, rows summing to 1, at most 4 non-zero.
 
@@ -401,7 +401,8 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model: dict | 
     allowed = reach > 0
     logits = np.zeros(allowed.shape, dtype=np.float32)
     several = allowed.sum(axis=1) > 1  # about half the skin may follow one joint only: no model needed
-    logits[several] = mlp(model or shipped_model(), features[several])
+    if several.any():
+        logits[several] = (model or shipped_model())(features[several])
     weights = _faded(masked_softmax(logits, allowed), reach, edge_joint, options.edge_fade)
     if faces is None or not len(faces):
         return _top(weights, options.max_influences)

@@ -520,7 +520,7 @@ def load_skin_rows(folder, split: str, rng, *, per_scan: int, max_scans: int | N
 def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 600, max_scans: int | None = None,
                hidden: int = 128, batch: int = 4096, predicted: bool = False, progress: bool = True) -> dict:
     """Train the skin model (skin.py, step 3) on a synthetic dataset's true weights;
-    write `out` (.npz, numpy arrays, run by runtime.mlp). The loss is the L1
+    write `out` (.onnx, as runtime.Network runs it). The loss is the L1
     between weight vectors (the benchmark's metric) plus the cross-entropy to the true
     weights within the allowed joints: alone, the L1 lets a joint's score sink where
     the softmax gives it no gradient (one run never chose r_ankle). Returns the
@@ -579,21 +579,16 @@ def train_skin(data, out, *, epochs: int = 40, seed: int = 0, per_scan: int = 60
     return history[-1]
 
 
-def _save_mlp(out, net, mean, std, meta: dict) -> dict:
-    """Write a torch Sequential of Linear and ReLU layers as the .npz that runtime.mlp
-    runs: the feature standardisation, the layers and the run's `meta` (JSON).
-    Returns the arrays written, but for meta."""
-    import torch
+def _save_mlp(out, net, mean, std, meta: dict):
+    """Write a torch MLP over standardised features as an ONNX file at `out` that takes
+    the raw features (nets.Standardised), the run's `meta` in its metadata. Returns it
+    loaded (runtime.Network)."""
+    from .nets import Standardised, export
+    from .runtime import Network
 
-    from .io import atomic_write
-
-    arrays = {"mean": np.asarray(mean, np.float32), "std": np.asarray(std, np.float32)}
-    for i, layer in enumerate(m for m in net if isinstance(m, torch.nn.Linear)):
-        arrays[f"w{i}"] = layer.weight.detach().numpy().T.astype(np.float32)
-        arrays[f"b{i}"] = layer.bias.detach().numpy().astype(np.float32)
-    with atomic_write(Path(out)) as file:
-        np.savez(file, meta=np.array(json.dumps(meta)), **arrays)
-    return arrays
+    example = {"features": np.zeros((2, len(mean)), np.float32)}
+    return Network(export(Standardised(net, mean, std), out, example, ["y"], dynamic={"features": {0: "rows"}},
+                          meta=meta))
 
 
 def _skin_metrics(net, weights_of, features, allowed, truth) -> dict:
@@ -861,7 +856,7 @@ def train_skeleton_frame(data, out, *, epochs: int = 600, seed: int = 0, hidden:
     or several (`data`: train on all their train splits, `turns` times each, validate
     on the first's val split once): the shipped pipeline's refined joints, the true up
     and facing as targets (loss: squared distance of the unit vectors); write `out`
-    (.npz). Fresh tilts and mirrors every epoch. Most of the time goes to the
+    (.onnx). Fresh tilts and mirrors every epoch. Most of the time goes to the
     pipeline's joints (an hour for the seed-1 train split twice), which are kept beside
     `out` as they come and resume a stopped run; the fit itself (minutes) has no
     checkpoint. Returns the validation metrics."""
