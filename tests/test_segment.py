@@ -95,3 +95,18 @@ def test_mirror_averaging_makes_the_prediction_mirror_equivariant():
     assert np.allclose(b.votes, a.votes * flip, atol=1e-5)
     plain = model.predict(points, radii, mirror=False)
     assert not np.allclose(plain.probabilities, a.probabilities, atol=1e-3)
+
+
+def test_a_rig_builds_its_clouds_graph_once(body, monkeypatch):
+    """Every frame the pipeline segments in (the first, the turned-round one, ...) shares
+    the cloud's one graph: it depends on distances and radii only."""
+    import scanrig
+    from scanrig import segment
+
+    built, segmented = [], []
+    real_build, real_predict = segment.build_graph, segment.SegmentModel.predict
+    monkeypatch.setattr(segment, "build_graph", lambda *a, **k: built.append(1) or real_build(*a, **k))
+    monkeypatch.setattr(segment.SegmentModel, "predict",
+                        lambda self, *a, **k: segmented.append(1) or real_predict(self, *a, **k))
+    scanrig.rig(body, skin=False)
+    assert len(segmented) >= 2 and len(built) == 1

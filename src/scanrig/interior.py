@@ -76,6 +76,14 @@ class InteriorCloud:
 
         return sphere_graph(self.centers, self.radii)
 
+    @functools.cached_property
+    def segment_graph(self):
+        """segment.Graph of the spheres for the shipped segmentation network (once per
+        cloud: it depends on distances and radii only, so every frame shares it)."""
+        from .segment import build_graph, shipped_model
+
+        return build_graph(self.centers, self.radii, shipped_model().config)
+
     def __len__(self) -> int:
         return len(self.radii)
 
@@ -215,8 +223,9 @@ def _layers(winding, points, normals):
     Returns (n,) bool twice: where both steps stay inside, the element lies under
     another layer (a body under its clothes, an inner garment, eyes in the head); where
     they swap, its normal points in."""
-    out = winding(points + LAYER_GAP * normals) > 0.5
-    inward = winding(points - LAYER_GAP * normals) > 0.5
+    # one call for both steps: each call first builds the whole surface's hierarchy
+    out, inward = (winding(np.vstack([points + LAYER_GAP * normals, points - LAYER_GAP * normals])) > 0.5
+                   ).reshape(2, -1)
     return out & inward, out & ~inward
 
 

@@ -376,7 +376,7 @@ def _segment_and_extract(cloud, frame, options, clock):
     front when that differs."""
     frame = frame.snapped(FRAME_STEP, keep_up=parse_up(options.up) is not None)
     canonical = frame.to_canonical(cloud.centers)
-    parts = segment(canonical, cloud.radii)
+    parts = segment(canonical, cloud.radii, graph=cloud.segment_graph)
     clock.lap("segment")
     joints, confidence = extract_joints(canonical, cloud.radii, parts.labels, parts.attention, parts.votes,
                                         options.joints)

@@ -204,13 +204,15 @@ class SegmentModel:
         config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in net.meta["config"].items()})
         return cls(config, net, net.meta.get("template"))
 
-    def predict(self, canonical, radii, mirror: bool = True) -> Segmentation:
-        """Labels and attention for a canonical cloud (n, 3) metres, radii (n,).
+    def predict(self, canonical, radii, mirror: bool = True, graph: Graph | None = None) -> Segmentation:
+        """Labels and attention for a canonical cloud (n, 3) metres, radii (n,); graph:
+        its build_graph (the same in any frame), built here if not given.
 
         With `mirror`, the cloud's mirror image (x -> -x) goes through the network in
         the same batch, and its answers, mirrored back (left and right labels
         swapped), are averaged in: the mirror is a body too, and has the same graph."""
-        graph = build_graph(canonical, radii, self.config)
+        if graph is None:
+            graph = build_graph(canonical, radii, self.config)
         x, height = normalise(canonical, radii, return_height=True)
         flip = np.array([-1.0, 1.0, 1.0, 1.0], np.float32)
         batch = np.stack([x, x * flip]) if mirror else x[None]
@@ -241,9 +243,10 @@ def shipped_model() -> SegmentModel:
     return _MODEL
 
 
-def segment(canonical, radii, model: SegmentModel | None = None) -> Segmentation:
-    """Labels and attention of a canonical cloud with the shipped weights (loaded once)."""
-    return (model or shipped_model()).predict(canonical, radii)
+def segment(canonical, radii, model: SegmentModel | None = None, graph: Graph | None = None) -> Segmentation:
+    """Labels and attention of a canonical cloud with the shipped weights (loaded once);
+    graph: as SegmentModel.predict's."""
+    return (model or shipped_model()).predict(canonical, radii, graph=graph)
 
 
 def template() -> np.ndarray:
