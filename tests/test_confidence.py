@@ -97,9 +97,11 @@ def test_a_joint_placed_from_its_neighbours_reads_as_a_guess(rigged):
 
 
 def test_train_confidence_fits_on_rigged_meshes(tmp_path, body, capsys):
-    """`scanrig train confidence` on a folder shaped like realval: two subjects, two
+    """`scanrig train confidence` on a folder shaped like realval: two subjects, four
     turns each, whose truth puts the knees 8 cm from scanrig's: the knees come out the
-    least likely, by far (4 scans move the joints' shared prior only so much)."""
+    least likely, by far (8 scans move the joints' shared prior only so much; with 4,
+    the knees' and hips' probabilities moved by up to 0.08 between two versions of the
+    pipeline whose joints differ by millimetres)."""
     from conftest import write_rigged_subjects
     from scanrig.cli import main
 
@@ -110,11 +112,11 @@ def test_train_confidence_fits_on_rigged_meshes(tmp_path, body, capsys):
     write_rigged_subjects(tmp_path / "data", body, truth)
     out = tmp_path / "fit" / "confidence.json"
     out.parent.mkdir()
-    assert main(["train", "confidence", "--data", str(tmp_path / "data"), "--turns", "2", "--out", str(out),
+    assert main(["train", "confidence", "--data", str(tmp_path / "data"), "--turns", "4", "--out", str(out),
                  "--quiet"]) == 0
-    assert "4 scans" in capsys.readouterr().out
+    assert "8 scans" in capsys.readouterr().out
     calibration = Calibration.from_json(json.loads(out.read_text()))
-    assert calibration.meta["scans"] == [4]
+    assert calibration.meta["scans"] == [8]
     p = calibration.probability(found.evidence)
     assert p[knees].max() < 0.6 and np.delete(p, knees).min() > p[knees].max() + 0.3
 

@@ -173,12 +173,12 @@ def test_skeleton_check_segments_again_where_the_skeleton_turns_far(monkeypatch)
         return Rotation.from_rotvec(np.radians(degrees) * np.array([0.0, 1.0, 0.0])).as_matrix()
 
     confident = np.full(21, 0.8)
-    found = (CanonicalFrame(np.eye(3), np.zeros(3)), None, confident, None, np.zeros((21, 3)))
+    found = pipeline.Reading(CanonicalFrame(np.eye(3), np.zeros(3)), None, confident, None, np.zeros((21, 3)))
     calls = []
 
     def segment_again(cloud, frame, options, clock):
         calls.append(frame)
-        return (frame, None, confident, None, np.ones((21, 3)))
+        return pipeline.Reading(frame, None, confident, None, np.ones((21, 3)))
 
     monkeypatch.setattr(pipeline, "_segment_and_refine", segment_again)
     for first, second, taken in ((40.0, 5.0, True), (40.0, 30.0, False), (10.0, 0.0, False), (120.0, 0.0, False)):
@@ -190,12 +190,14 @@ def test_skeleton_check_segments_again_where_the_skeleton_turns_far(monkeypatch)
         assert len(calls) == (1 if 20 < first <= 90 else 0)
         assert (out is not found) == taken
         if taken:
-            assert np.allclose(out[0].rotation[2], yaw(first)[:, 2])
+            assert np.allclose(out.frame.rotation[2], yaw(first)[:, 2])
 
 
 def test_skeleton_frame_reads_a_skeleton_with_a_joint_missing(body, monkeypatch):
     """A joint placed from its neighbours (no sphere had its label) does not keep the
     skeleton frame from turning the rig's frame."""
+    import dataclasses
+
     import scanrig
     from scanrig import pipeline
     from scanrig.confidence import FEATURES
@@ -205,10 +207,10 @@ def test_skeleton_frame_reads_a_skeleton_with_a_joint_missing(body, monkeypatch)
     segment_and_refine = pipeline._segment_and_refine
 
     def hand_missing(*args):
-        frame, joints, confidence, parts, refined = segment_and_refine(*args)
-        confidence = confidence.copy()
+        reading = segment_and_refine(*args)
+        confidence = reading.confidence.copy()
         confidence[JOINT_INDEX["l_hand"]] = MISSING_CONFIDENCE
-        return frame, joints, confidence, parts, refined
+        return dataclasses.replace(reading, confidence=confidence)
 
     read = []
     skeleton_frame = pipeline._skeleton_frame

@@ -137,13 +137,13 @@ def test_the_legs_check_turns_round_only_where_the_legs_agree(rigged_joints, mon
     for side in "lr":
         joints[JOINT_INDEX[f"{side}_ankle"], 2] -= 0.10
         joints[JOINT_INDEX[f"{side}_toe"], 2] -= 0.10
-    behind = ("frame", None, None, None, joints * [-1, 1, -1])
-    ahead = ("turned", None, None, None, joints)
-    straight = ("straight", None, None, None, straight)
+    behind = pipeline.Reading("frame", None, None, None, joints * [-1, 1, -1])
+    ahead = pipeline.Reading("turned", None, None, None, joints)
+    straight = pipeline.Reading("straight", None, None, None, straight)
     for turned, expected in ((ahead, "turned"), (straight, "frame")):
         monkeypatch.setattr(pipeline, "_segment_turned_round", lambda *args, turned=turned: turned)
-        assert pipeline._legs_check(None, None, None, behind)[0] == expected
-    assert pipeline._legs_check(None, None, None, ahead)[0] == "turned"  # nothing to check
+        assert pipeline._legs_check(None, None, None, behind).frame == expected
+    assert pipeline._legs_check(None, None, None, ahead).frame == "turned"  # nothing to check
 
 
 @pytest.mark.parametrize("facing", [1.0, -1.0])

@@ -22,7 +22,7 @@ from .metrics import angle_deg
 from .orient import (MAX_SKELETON_TILT_DEG, MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation, level_up,
                      estimate_orientation, skeleton_frame, upside_down)
 from .refine import refine_joints
-from .segment import segment
+from .segment import Segmentation, segment
 from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, limb_asymmetry, part_labels
 from .skin import SkinOptions, skin_weights
 
@@ -311,13 +311,13 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
             # label): the skeleton frame was trained on such skeletons too (stop 16)
             if options.orient and options.skeleton_frame:
                 found = _skeleton_check(cloud, options, clock, found, given_up=up is not None)
-                frame, joints = _skeleton_frame(found[0], found[4], given_up=up is not None)
+                frame, joints = _skeleton_frame(found.frame, found.refined, given_up=up is not None)
             else:
-                frame, joints = found[0], found[4]
+                frame, joints = found.frame, found.refined
             # the evidence in the frame the joints were found in (the skeleton frame only turns them)
-            attention, parts = found[2], found[3]
-            joint_evidence = evidence(found[0].to_canonical(cloud.centers), cloud.radii, parts, found[1],
-                                      attention, found[4], options.joints.attention_threshold)
+            attention, parts = found.confidence, found.parts
+            joint_evidence = evidence(found.frame.to_canonical(cloud.centers), cloud.radii, parts, found.joints,
+                                      attention, found.refined, options.joints.attention_threshold)
             confidence = shipped_calibration().probability(joint_evidence)
             clock.lap("joints")
         else:
@@ -371,6 +371,19 @@ def load_models() -> None:
     refine.shipped_model()
 
 
+@dataclasses.dataclass
+class Reading:
+    """What the cloud says in one frame: the frame it was segmented in (snapped, its
+    facing corrected from the joints), the joints extracted there (21, 3, canonical)
+    with their attention confidence (21,), the segmentation, and the joints refined
+    (21, 3, canonical)."""
+    frame: CanonicalFrame
+    joints: np.ndarray
+    confidence: np.ndarray
+    parts: Segmentation
+    refined: np.ndarray
+
+
 def _segment_and_extract(cloud, frame, options, clock):
     """Segment in the frame, extract the joints, and once more facing the joints' own
     front when that differs."""
@@ -389,8 +402,8 @@ def _segment_and_extract(cloud, frame, options, clock):
     return frame, joints, confidence, parts
 
 
-def _segment_and_refine(cloud, frame, options, clock):
-    """_segment_and_extract, then the refinement: (frame, joints, confidence, parts, refined)."""
+def _segment_and_refine(cloud, frame, options, clock) -> Reading:
+    """_segment_and_extract, then the refinement."""
     frame, joints, confidence, parts = _segment_and_extract(cloud, frame, options, clock)
     canonical = frame.to_canonical(cloud.centers)
     refined = refine_joints(canonical, cloud.radii, parts, joints)
@@ -399,7 +412,7 @@ def _segment_and_refine(cloud, frame, options, clock):
         if moved.any():
             refined = np.where(moved[:, None], refine_joints(canonical, cloud.radii, parts, ended), refined)
     clock.lap("joints")
-    return frame, joints, confidence, parts, refined
+    return Reading(frame, joints, confidence, parts, refined)
 
 
 def _segment_turned_round(cloud, options, clock, frame):
@@ -420,9 +433,9 @@ def _turn_round_check(cloud, options, clock, found):
     scans round and none of the others). With the floor's exact up (stop 11) the val
     rigs it turns gain 0.024 to 0.051 and a realval case standing right gained 0.011
     turned round, so the margin went from 0.01 to 0.02 (val: the same 5 turns)."""
-    other = _segment_turned_round(cloud, options, clock, found[0])
-    gain = float(np.mean(other[2]) - np.mean(found[2]))
-    moves = [np.linalg.norm(f[4] - f[1], axis=1).mean() for f in (found, other)]
+    other = _segment_turned_round(cloud, options, clock, found.frame)
+    gain = float(np.mean(other.confidence) - np.mean(found.confidence))
+    moves = [np.linalg.norm(r.refined - r.joints, axis=1).mean() for r in (found, other)]
     return other if gain > TURN_MIN_GAIN and moves[1] < moves[0] else found
 
 
@@ -434,10 +447,10 @@ def _legs_check(cloud, options, clock, found):
     backwards."""
     other = None
     for test, behind, ahead in ((toes_point, "back", "front"), (knees_bend, "front", "back")):
-        if test(found[4]) == behind:
+        if test(found.refined) == behind:
             if other is None:
-                other = _segment_turned_round(cloud, options, clock, found[0])
-            if test(other[4]) == ahead:
+                other = _segment_turned_round(cloud, options, clock, found.frame)
+            if test(other.refined) == ahead:
                 return other
     return found
 
@@ -505,17 +518,17 @@ def _upside_down_check(cloud, options, clock, found):
     that its extractor trusts less. Chosen on the synthetic val split (150 scans x 4
     rotations): 26 of 600 skeletons looked again at, all 4 found upside down among
     them; the right frame gained 0.16 to 0.25 in confidence, the wrong ones lost."""
-    frame, _, confidence, _, refined = found
-    if limb_asymmetry(refined) <= UPSIDE_DOWN_ASYMMETRY and float(np.mean(confidence)) >= UPSIDE_DOWN_CONFIDENCE:
+    frame, confidence = found.frame, found.confidence
+    if limb_asymmetry(found.refined) <= UPSIDE_DOWN_ASYMMETRY and float(np.mean(confidence)) >= UPSIDE_DOWN_CONFIDENCE:
         return found
     up = upside_down(cloud, frame.rotation[1])
     best = found
     for facing in (-frame.rotation[2], frame.rotation[2]):  # about left, about facing
         turned = CanonicalFrame.from_orientation(up, facing, frame.origin)  # facing made orthogonal there
         other = _segment_and_refine(cloud, turned, options, clock)
-        if np.mean(other[2]) > np.mean(best[2]):
+        if np.mean(other.confidence) > np.mean(best.confidence):
             best = other
-    return best if np.mean(best[2]) > np.mean(confidence) + UPSIDE_DOWN_MIN_GAIN else found
+    return best if np.mean(best.confidence) > np.mean(confidence) + UPSIDE_DOWN_MIN_GAIN else found
 
 
 def _lopsided_check(cloud, options, clock, found, given_up: bool):
@@ -532,8 +545,8 @@ def _lopsided_check(cloud, options, clock, found, given_up: bool):
     600 skeletons looked at; 4 found a frame under SYMMETRIC, all of them right (up
     and facing errors from 7-16 and 16-61 degrees to 1-3 and 1-3), and none of the
     wrong frames was under it."""
-    frame, _, confidence, _, refined = found
-    if limb_asymmetry(refined) <= LOPSIDED_ASYMMETRY:
+    frame, confidence = found.frame, found.confidence
+    if limb_asymmetry(found.refined) <= LOPSIDED_ASYMMETRY:
         return found
     left, up, facing = frame.rotation
     frames = []
@@ -549,8 +562,8 @@ def _lopsided_check(cloud, options, clock, found, given_up: bool):
     for other_up, other_facing in frames:
         other = _segment_and_refine(cloud, CanonicalFrame.from_orientation(other_up, other_facing, frame.origin),
                                     options, clock)
-        asymmetry = limb_asymmetry(other[4])
-        if asymmetry < best_asymmetry and np.mean(other[2]) >= np.mean(confidence):
+        asymmetry = limb_asymmetry(other.refined)
+        if asymmetry < best_asymmetry and np.mean(other.confidence) >= np.mean(confidence):
             best, best_asymmetry = other, asymmetry
     return best
 
@@ -587,11 +600,11 @@ def _skeleton_check(cloud, options, clock, found, given_up: bool):
     val split (150 scans x 4 rotations, skeleton frame run 2): it set 000821/3 right
     (44.1 -> 3.1 degrees; the first reading, 60.1 degrees, was over the turn limit) and
     moved no other rig by 5 degrees; 4 % of the val skeletons are segmented again."""
-    turned, tilt, turn = _skeleton_reading(found[0], found[4], given_up)
+    turned, tilt, turn = _skeleton_reading(found.frame, found.refined, given_up)
     if tilt > MAX_SKELETON_TILT_DEG or not SKELETON_RECHECK_DEG < turn <= SKELETON_RECHECK_MAX_DEG:
         return found
     other = _segment_and_refine(cloud, turned, dataclasses.replace(options, refine_facing=False), clock)
-    _, tilt, turn = _skeleton_reading(other[0], other[4], given_up)
+    _, tilt, turn = _skeleton_reading(other.frame, other.refined, given_up)
     agrees = tilt <= MAX_SKELETON_TILT_DEG and turn < SKELETON_RECHECK_DEG
     return other if agrees else found
 
