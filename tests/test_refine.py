@@ -146,6 +146,33 @@ def test_the_legs_check_turns_round_only_where_the_legs_agree(rigged_joints, mon
     assert pipeline._legs_check(None, None, None, ahead).frame == "turned"  # nothing to check
 
 
+def test_the_legs_check_turns_round_a_skeleton_whose_legs_say_nothing(rigged_joints, monkeypatch):
+    """Legs that say nothing (straight, toes level: legs_facing 0) send the skeleton to
+    be segmented turned half round; that frame is taken when both its toes point
+    forwards and its knees bend backwards there (+2), not on one test alone (+1)."""
+    from scanrig import pipeline
+
+    level = rigged_joints()
+    for side in "lr":
+        hip, knee, ankle, toe = (JOINT_INDEX[f"{side}_{name}"] for name in ("hip", "knee", "ankle", "toe"))
+        level[ankle] = level[knee] + (level[knee] - level[hip])
+        level[toe] = level[ankle] + [0.0, -0.05, 0.0]
+    both = rigged_joints()  # toes forwards
+    for side in "lr":
+        both[JOINT_INDEX[f"{side}_ankle"], 2] -= 0.10  # knees bent backwards
+    toes_only = rigged_joints()
+    for side in "lr":  # straight legs, toes forwards
+        hip, knee, ankle = (JOINT_INDEX[f"{side}_{name}"] for name in ("hip", "knee", "ankle"))
+        toes_only[ankle] = toes_only[knee] + (toes_only[knee] - toes_only[hip])
+        toes_only[JOINT_INDEX[f"{side}_toe"]] = toes_only[ankle] + [0.0, -0.05, 0.10]
+    assert [pipeline.legs_facing(j) for j in (level, both, toes_only)] == [0, 2, 1]
+    found = pipeline.Reading("frame", None, None, None, level)
+    for turned, expected in ((pipeline.Reading("turned", None, None, None, both), "turned"),
+                             (pipeline.Reading("turned", None, None, None, toes_only), "frame")):
+        monkeypatch.setattr(pipeline, "_segment_turned_round", lambda *args, turned=turned: turned)
+        assert pipeline._legs_check(None, None, None, found).frame == expected
+
+
 @pytest.mark.parametrize("facing", [1.0, -1.0])
 def test_the_upside_down_check_turns_the_body_back_up(body, monkeypatch, facing):
     """The orientation stage answers 'up -Y' for a body standing up +Y and facing +Z,

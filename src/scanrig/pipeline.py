@@ -440,19 +440,27 @@ def _turn_round_check(cloud, options, clock, found):
 
 
 def _legs_check(cloud, options, clock, found):
-    """The body still seen from behind, by its legs: when both toes point backwards
-    (toes_point) or both knees bend forwards (knees_bend), segment the cloud in the
-    frame turned half round about up and take it if the same test reverses there. It
-    comes after the other checks, since turning a body back up can leave it facing
+    """The body still seen from behind, by its legs: unless the skeleton's legs say it
+    faces forwards (legs_facing above 0), segment the cloud in the frame turned half
+    round about up and take that when its legs say so by 2 more (both toes and knees
+    turning from "behind" to nothing or from nothing to "ahead", or one test reversing).
+    It comes after the other checks, since turning a body back up can leave it facing
     backwards."""
-    other = None
-    for test, behind, ahead in ((toes_point, "back", "front"), (knees_bend, "front", "back")):
-        if test(found.refined) == behind:
-            if other is None:
-                other = _segment_turned_round(cloud, options, clock, found.frame)
-            if test(other.refined) == ahead:
-                return other
-    return found
+    facing = legs_facing(found.refined)
+    if facing > 0:
+        return found
+    other = _segment_turned_round(cloud, options, clock, found.frame)
+    return other if legs_facing(other.refined) >= facing + 2 else found
+
+
+def legs_facing(joints) -> int:
+    """How surely a skeleton's legs (canonical joints) face +Z: +1 for toes pointing
+    forwards (toes_point "front"), -1 for backwards, and as much for knees bending
+    backwards or forwards (knees_bend), each as a body seen from the front or from
+    behind has them; 0 where a test says nothing."""
+    toes = {"front": 1, "back": -1, None: 0}[toes_point(joints)]
+    knees = {"back": 1, "front": -1, None: 0}[knees_bend(joints)]
+    return toes + knees
 
 
 def toes_point(joints) -> str | None:
