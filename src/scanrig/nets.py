@@ -75,7 +75,8 @@ class Encoder(nn.Module):
 
 class FacingViT(nn.Module):
     """The paper's facing network: per slice, patches -> tokens -> a Transformer -> a
-    facing vector (x, z); an MLP merges the slices' vectors into one."""
+    facing vector (x, z); an MLP merges the slices' vectors into one. Takes the
+    fields of an orient.OrientConfig; those that only inference reads are ignored."""
 
     def __init__(self, *, slices: int, image: int, patch: int, dim: int, depth: int, heads: int, mlp_dim: int,
                  **_other):
@@ -173,7 +174,8 @@ class Propagate(nn.Module):
 
 class PointMLPSegmenter(nn.Module):
     """The paper's PointMLP: embedding, stages, feature propagation back to the points,
-    the head, and three outputs (labels, attention, ours: the offset to the joint)."""
+    the head, and three outputs (labels, attention, ours: the offset to the joint).
+    Takes the fields of a segment.SegmentConfig; those of the graph are ignored."""
 
     def __init__(self, *, embed: int, widths, blocks: int, head: int, dropout: float, **_other):
         super().__init__()
@@ -281,7 +283,8 @@ def export(net: nn.Module, path, inputs: dict, outputs: list, *, dynamic: dict, 
     from .io import atomic_write
 
     # the exporter's own notes (ops it skips, deprecations inside torch) are not ours
-    logging.getLogger("torch.onnx").setLevel(logging.ERROR)
+    for logger in ("torch.onnx", "onnxscript", "onnx_ir"):
+        logging.getLogger(logger).setLevel(logging.ERROR)
     net.eval()
     args, kwargs, names, shapes, dims = (), {}, [], {}, {}
     for name, value in inputs.items():
@@ -307,9 +310,6 @@ def export(net: nn.Module, path, inputs: dict, outputs: list, *, dynamic: dict, 
     return path
 
 
-ORIENT_NETWORKS = {"up": 3, "refine": 3, "flip": 4}   # the orientation's PointNets and their outputs
-
-
 def export_checkpoint(checkpoint) -> list:
     """Write the ONNX files of a `scanrig train` checkpoint (orient, segment or refine)
     beside it; each file's metadata holds the hyper-parameters and the checkpoint's
@@ -320,7 +320,7 @@ def export_checkpoint(checkpoint) -> list:
 
     import numpy as np
 
-    from .orient import OrientConfig
+    from .orient import HALF_TURNS, OrientConfig
     from .refine import CONTEXT_FEATURES, NEIGHBOURS, POINT_FEATURES
     from .segment import SegmentConfig, build_graph, normalise
 
@@ -341,7 +341,7 @@ def export_checkpoint(checkpoint) -> list:
                 images = np.zeros((config.facing_turns, config.slices, config.image, config.image), np.float32)
                 example, dynamic, outputs = {"images": images}, {"images": {0: "batch"}}, ["merged", "per_slice"]
             else:
-                net = UpNet(ORIENT_NETWORKS[name])
+                net = UpNet(len(HALF_TURNS) if name == "flip" else 3)  # the half turns' scores, or a vector
                 example = {"x": rng.normal(size=(2, config.up_points, 4)).astype(np.float32)}
                 dynamic, outputs = {"x": {0: "batch", 1: "points"}}, ["y"]
             net.load_state_dict(state[name])
