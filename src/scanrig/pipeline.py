@@ -362,13 +362,14 @@ def skin_scan(scan: Scan, frame: CanonicalFrame, centers, radii, labels, joints,
 
 def load_models() -> None:
     """Load the shipped networks now rather than on the first scan (a batch worker or
-    a server process does it once, at start; it takes some 20 ms)."""
-    from . import orient, refine, segment as segment_module
+    a server process does it once, at start: onnxruntime and eight sessions, about 0.2 s)."""
+    from . import orient, refine, segment as segment_module, skin
 
     orient.shipped_model()
     orient.skeleton_model()
     segment_module.shipped_model()
     refine.shipped_model()
+    skin.shipped_model()
 
 
 @dataclasses.dataclass
