@@ -64,7 +64,7 @@ def test_facing_encoder_is_torchs_transformer_encoder():
 
 def test_segmentation_network_matches_torch():
     state = _checkpoint(SEGMENT_WEIGHTS)
-    config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["config"].items()})
+    config = SegmentConfig.from_dict(state["config"])
     net = nets.PointMLPSegmenter(**dataclasses.asdict(config))
     net.load_state_dict(state["net"])
     model = SegmentModel.load()

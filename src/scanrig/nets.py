@@ -347,7 +347,7 @@ def export_checkpoint(checkpoint) -> list:
             net.load_state_dict(state[name])
             written.append(export(net, path, example, outputs, dynamic=dynamic, meta=meta))
     elif "config" in state:
-        config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["config"].items()})
+        config = SegmentConfig.from_dict(state["config"])
         net = PointMLPSegmenter(**dataclasses.asdict(config))
         net.load_state_dict(state["net"])
         points = rng.normal(size=(3000, 3)) * [0.2, 0.8, 0.1]

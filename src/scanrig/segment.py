@@ -44,6 +44,11 @@ class SegmentConfig:
     head: int = 64
     dropout: float = 0.3
 
+    @classmethod
+    def from_dict(cls, saved: dict) -> "SegmentConfig":
+        """The config as saved with the weights (JSON: its tuples came back as lists)."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})
+
 
 # ---------------------------------------------------------------- the graph (numpy)
 
@@ -201,7 +206,7 @@ class SegmentModel:
         from .runtime import Network, exported
 
         net = Network(exported(checkpoint))
-        config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in net.meta["config"].items()})
+        config = SegmentConfig.from_dict(net.meta["config"])
         return cls(config, net, net.meta.get("template"))
 
     def predict(self, canonical, radii, mirror: bool = True, graph: Graph | None = None) -> Segmentation:

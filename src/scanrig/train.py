@@ -329,7 +329,7 @@ def train_segment(data, out, *, epochs: int = 20, seed: int = 0, batch: int = 8,
     net = PointMLPSegmenter(**dataclasses.asdict(config))
     if init is not None:
         start_from = torch.load(init, map_location="cpu", weights_only=False)
-        config = SegmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in start_from["config"].items()})
+        config = SegmentConfig.from_dict(start_from["config"])
         net = PointMLPSegmenter(**dataclasses.asdict(config))
         net.load_state_dict(start_from["net"])
     train, val, sources = _train_and_val(data, lambda folder, split: load_segment_samples(folder, split, config, rng))
