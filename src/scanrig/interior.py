@@ -139,9 +139,19 @@ def _coverage(tree, centers, reach=0.6, samples=150):
                            if (x, y, z) != (0, 0, 0)], float)
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     starts = centers[:: max(1, len(centers) // samples)]
-    rays = starts[:, None, None] + directions[None, :, None] * steps[None, None, :, None]
-    gap, _ = tree.query(rays.reshape(-1, 3), distance_upper_bound=step, workers=-1)
-    return float(np.isfinite(gap).reshape(len(starts), len(directions), len(steps)).any(axis=2).mean())
+    origins = np.repeat(starts, len(directions), axis=0)
+    ways = np.tile(directions, (len(starts), 1))
+    hit = np.zeros(len(origins), bool)
+    open_rays = np.arange(len(origins))
+    for chunk in np.array_split(steps, max(1, len(steps) // 8)):  # most rays meet the skin in the first chunks
+        points = origins[open_rays, None] + ways[open_rays, None] * chunk[None, :, None]
+        gap, _ = tree.query(points.reshape(-1, 3), distance_upper_bound=step, workers=-1)
+        met = np.isfinite(gap).reshape(len(open_rays), len(chunk)).any(axis=1)
+        hit[open_rays[met]] = True
+        open_rays = open_rays[~met]
+        if len(open_rays) == 0:
+            break
+    return float(hit.mean())
 
 
 # ---------------------------------------------------------------- surfaces
@@ -223,9 +233,12 @@ def _layers(winding, points, normals):
     Returns (n,) bool twice: where both steps stay inside, the element lies under
     another layer (a body under its clothes, an inner garment, eyes in the head); where
     they swap, its normal points in."""
-    # one call for both steps: each call first builds the whole surface's hierarchy
-    out, inward = (winding(np.vstack([points + LAYER_GAP * normals, points - LAYER_GAP * normals])) > 0.5
-                   ).reshape(2, -1)
+    # the step in only where the step out stays inside: near-surface queries are the
+    # winding number's dearest, and on most surfaces the step out leaves the body
+    out = winding(points + LAYER_GAP * normals) > 0.5
+    inward = np.zeros(len(points), bool)
+    if out.any():
+        inward[out] = winding(points[out] - LAYER_GAP * normals[out]) > 0.5
     return out & inward, out & ~inward
 
 
