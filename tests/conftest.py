@@ -106,14 +106,16 @@ def segmented_upright(body):
     from scanrig.interior import interior_cloud
     from scanrig.io import load_scan
     from scanrig.orient import CanonicalFrame
-    from scanrig.pipeline import RigOptions, _Clock, _segment_and_extract
+    from scanrig.frames import read
+    from scanrig.pipeline import RigOptions, _Clock
     from scanrig.refine import refine_joints
 
     cloud = interior_cloud(load_scan(body))
     frame = CanonicalFrame.from_orientation([0, 1, 0], [0, 0, 1], volume_centroid(cloud.centers, cloud.radii))
-    frame, joints, attention, parts = _segment_and_extract(cloud, frame, RigOptions(refine_facing=False), _Clock())
-    centers = frame.to_canonical(cloud.centers)
-    return centers, cloud.radii, parts, joints, attention, refine_joints(centers, cloud.radii, parts, joints)
+    found = read(cloud, frame, RigOptions(refine_joints=False), _Clock(), refine_facing=False)
+    centers = found.frame.to_canonical(cloud.centers)
+    return (centers, cloud.radii, found.parts, found.joints, found.confidence,
+            refine_joints(centers, cloud.radii, found.parts, found.joints))
 
 
 def write_rigged_subjects(folder, body, truth):

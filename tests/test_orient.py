@@ -160,39 +160,6 @@ def test_skeleton_frame_turns_a_twisted_facing_but_not_a_large_tilt(fixed_scans,
     assert angle_deg(pipeline._skeleton_frame(start, joints, given_up=False)[0].rotation[2], yaw[:, 2]) < 1e-6
 
 
-def test_skeleton_check_segments_again_where_the_skeleton_turns_far(monkeypatch):
-    """A skeleton read 40 degrees off its frame's facing is segmented again in the
-    turned frame, and that frame is taken when the skeleton found there agrees; a
-    small turn segments nothing again, and a disagreeing second reading keeps the first."""
-    from scipy.spatial.transform import Rotation
-
-    from scanrig import pipeline
-    from scanrig.orient import CanonicalFrame
-
-    def yaw(degrees):
-        return Rotation.from_rotvec(np.radians(degrees) * np.array([0.0, 1.0, 0.0])).as_matrix()
-
-    confident = np.full(21, 0.8)
-    found = pipeline.Reading(CanonicalFrame(np.eye(3), np.zeros(3)), None, confident, None, np.zeros((21, 3)))
-    calls = []
-
-    def segment_again(cloud, frame, options, clock):
-        calls.append(frame)
-        return pipeline.Reading(frame, None, confident, None, np.ones((21, 3)))
-
-    monkeypatch.setattr(pipeline, "_segment_and_refine", segment_again)
-    for first, second, taken in ((40.0, 5.0, True), (40.0, 30.0, False), (10.0, 0.0, False), (120.0, 0.0, False)):
-        calls.clear()
-        readings = iter([first, second])
-        monkeypatch.setattr(pipeline, "skeleton_frame", lambda joints: (np.array([0.0, 1.0, 0.0]),
-                                                                        yaw(next(readings))[:, 2]))
-        out = pipeline._skeleton_check(None, pipeline.RigOptions(), pipeline._Clock(), found, given_up=False)
-        assert len(calls) == (1 if 20 < first <= 90 else 0)
-        assert (out is not found) == taken
-        if taken:
-            assert np.allclose(out.frame.rotation[2], yaw(first)[:, 2])
-
-
 def test_skeleton_frame_reads_a_skeleton_with_a_joint_missing(body, monkeypatch):
     """A joint placed from its neighbours (no sphere had its label) does not keep the
     skeleton frame from turning the rig's frame."""
@@ -204,17 +171,17 @@ def test_skeleton_frame_reads_a_skeleton_with_a_joint_missing(body, monkeypatch)
     from scanrig.joints import MISSING_CONFIDENCE
     from scanrig.skeleton import JOINT_INDEX
 
-    segment_and_refine = pipeline._segment_and_refine
+    read_frame = pipeline.read
 
-    def hand_missing(*args):
-        reading = segment_and_refine(*args)
+    def hand_missing(*args, **kwargs):
+        reading = read_frame(*args, **kwargs)
         confidence = reading.confidence.copy()
         confidence[JOINT_INDEX["l_hand"]] = MISSING_CONFIDENCE
         return dataclasses.replace(reading, confidence=confidence)
 
     read = []
     skeleton_frame = pipeline._skeleton_frame
-    monkeypatch.setattr(pipeline, "_segment_and_refine", hand_missing)
+    monkeypatch.setattr(pipeline, "read", hand_missing)
     monkeypatch.setattr(pipeline, "_skeleton_frame", lambda *a, **k: read.append(1) or skeleton_frame(*a, **k))
-    rig = scanrig.rig(body, skin=False)
+    rig = scanrig.rig(body, skin=False, frame_search=False)  # the first reading, the one patched
     assert read and rig.evidence[JOINT_INDEX["l_hand"], FEATURES.index("attention")] == MISSING_CONFIDENCE

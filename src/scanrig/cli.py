@@ -301,6 +301,8 @@ def _synth(args) -> int:
 def _train(args) -> int:
     if args.model == "confidence":
         return _train_confidence(args)
+    if args.model == "search":
+        return _train_search(args)
     if _lacks_extra("train", ("torch",)):
         return EXIT_USAGE
     from .train import train_orient, train_refine, train_segment, train_skeleton_frame, train_skin
@@ -365,6 +367,34 @@ def _train_confidence(args) -> int:
     for folder, found in zip(args.data, sets):
         error = calibration_error(calibration.probability(found["evidence"]), found["near"])
         print(f"{args.out}: {folder}: {len(found['near'])} scans, expected calibration error on them {error:.3f}")
+    return EXIT_OK
+
+
+def _train_search(args) -> int:
+    """Fit the frame search's plausibility on the readings around the first frame of
+    each --data folder's val scans, --turns SO(3) turns each; the readings are cached
+    beside --out."""
+    import json
+
+    from .eval import load_cases
+    from .frames import collect, fit_plausibility
+    from .io import atomic_write
+
+    if len(args.data) != 1 or not (Path(args.data[0]) / "manifest.json").exists():
+        print("scanrig: error: train search takes one --data folder from scanrig synth", file=sys.stderr)
+        return EXIT_USAGE
+    folder = args.data[0]
+    cases = load_cases(folder, rotate_mode="so3", damage="scan", repeats=args.turns[0], seed=args.seed, split="val")
+    records = collect(cases, Path(args.out + ".cases") / Path(folder).resolve().name, progress=not args.quiet)
+    if not records:
+        print(f"scanrig: error: {folder}: no val scan to fit on", file=sys.stderr)
+        return EXIT_USAGE
+    model = fit_plausibility(records, meta={"data": Path(folder).name, "turns": args.turns[0], "seed": args.seed})
+    with atomic_write(Path(args.out), "w") as f:
+        json.dump(model.to_json(), f, indent=1)
+    print(f"{args.out}: {model.meta['scans']} scans, PCK@5cm {model.meta['pck_first']:.4f} in the first frame, "
+          f"{model.meta['pck_searched']:.4f} searched ({model.meta['readings_per_scan']:.2f} readings a scan), "
+          f"sure at {model.sure}")
     return EXIT_OK
 
 
@@ -507,7 +537,7 @@ def build_parser() -> argparse.ArgumentParser:
     synth.set_defaults(run=_synth)
 
     train = sub.add_parser("train", help="train the models on a synthetic dataset")
-    train.add_argument("model", choices=["orient", "segment", "refine", "frame", "skin", "confidence"])
+    train.add_argument("model", choices=["orient", "segment", "refine", "frame", "skin", "confidence", "search"])
     train.add_argument("--data", required=True, nargs="+",
                        help="a dataset folder from scanrig synth (segment, orient, frame: several, trained on all, validated on the first; "
                             "confidence: several, its val split, or folders shaped like realval)")
@@ -520,7 +550,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="segment (default 20), refine and skin (default 40), frame (default 600): epochs")
     train.add_argument("--turns", type=int, nargs="+", default=[1],
                        help="frame: each train scan through the pipeline this many times, randomly turned after the first; "
-                            "confidence: SO(3) turns per scan, one for all --data folders or one for each")
+                            "confidence: SO(3) turns per scan, one for all --data folders or one for each; "
+                            "search: SO(3) turns per val scan")
     train.add_argument("--predicted", action="store_true",
                        help="skin: train on the pipeline's own sphere labels and joints, not the true ones")
     train.add_argument("--lr", type=float, help="peak learning rate, cosine decay (segment, refine: default 1e-3; "

@@ -341,7 +341,14 @@ class OrientationModel:
 
     def half_turn(self, centers, radii, up, facing, hypotheses: int = 4) -> tuple[int, float]:
         """Which half turn (an index into HALF_TURNS, among the first `hypotheses`) puts
-        the frame (up, facing) right, and its posterior probability.
+        the frame (up, facing) right, and its posterior probability."""
+        posterior = self.half_turn_posterior(centers, radii, up, facing, hypotheses)
+        best = int(np.argmax(posterior))
+        return best, float(posterior[best])
+
+    def half_turn_posterior(self, centers, radii, up, facing, hypotheses: int = 4) -> np.ndarray:
+        """(hypotheses,) the posterior probability of each of the first `hypotheses`
+        half turns (HALF_TURNS) being the one that puts the frame (up, facing) right.
 
         The cloud goes through the flip network in all four half-turned frames, in one
         batch; were the truth the frame turned by h, the frame turned by j would be the
@@ -358,9 +365,7 @@ class OrientationModel:
         j = np.arange(len(HALF_TURNS))
         score = np.array([log_p[j, j ^ h].sum() for h in range(hypotheses)])
         posterior = np.exp(score - score.max())
-        posterior /= posterior.sum()
-        best = int(np.argmax(posterior))
-        return best, float(posterior[best])
+        return posterior / posterior.sum()
 
 
 def upside_down(cloud, up, model: OrientationModel | None = None) -> np.ndarray:
