@@ -53,7 +53,7 @@ def test_the_search_reads_each_frame_once_and_stops_when_sure(monkeypatch):
         calls.append(degrees)
         signs = np.zeros(len(SIGNS))
         signs[SIGNS.index("confidence")] = confidence[degrees]
-        return Reading(at, None, None, None, None, signs)
+        return Reading(at, None, None, None, None, signs=signs)
 
     # around 0: 180 (first in order), then 180 again (already read), then 90; around 90: 45
     around = {0: {"turned round": frame(180), "turned left": frame(180), "turned right": frame(90)},
@@ -75,7 +75,7 @@ def test_the_search_reads_each_frame_once_and_stops_when_sure(monkeypatch):
     short = RigOptions(search=frames.FrameSearchOptions(budget=3))
     best = frames.settle_frame(None, first, short, None, given_up=False, plausibility=model)
     assert calls == [180, 90] and np.allclose(best.frame.rotation, frame(90).rotation)
-    sure_first = Reading(frame(0), None, None, None, None, np.eye(len(SIGNS))[SIGNS.index("confidence")])
+    sure_first = Reading(frame(0), None, None, None, None, signs=np.eye(len(SIGNS))[SIGNS.index("confidence")])
     calls.clear()
     assert frames.settle_frame(None, sure_first, RigOptions(), None, given_up=False, plausibility=model) is sure_first
     assert calls == []

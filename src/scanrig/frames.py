@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .confidence import evidence, shipped_calibration
 from .joints import extract_joints
 from .limbs import limb_ends
 from .metrics import angle_deg
@@ -37,7 +38,7 @@ FORMAT = "scanrig.frame_search/1"
 # BLAS's thread count changes (one thread or two swapped a realval scan's facing)
 FRAME_STEP = 1e-4
 SIGNS = ("confidence", "refine_move", "asymmetry", "toes_ahead", "knees_back", "skeleton_tilt", "skeleton_turn",
-         "half_turn")
+         "half_turn", "expected_pck", "weakest_joint")
 KINDS = ("turned round", "upside down about left", "upside down about facing", "skeleton frame",
          "turned left", "turned right", "tilted forwards", "tilted backwards", "tilted left", "tilted right")
 
@@ -56,12 +57,14 @@ class Reading:
     """What the cloud says in one frame: the frame it was segmented in (snapped, its
     facing corrected from the joints), the joints extracted there (21, 3, canonical)
     with their attention confidence (21,), the segmentation, the joints refined
-    (21, 3, canonical), and the signs of its plausibility (len(SIGNS),)."""
+    (21, 3, canonical), their evidence (confidence.evidence, (21, F)) and the signs of
+    its plausibility (len(SIGNS),); the last two only when the joints are refined."""
     frame: CanonicalFrame
     joints: np.ndarray
     confidence: np.ndarray
     parts: Segmentation
     refined: np.ndarray
+    evidence: np.ndarray | None = None
     signs: np.ndarray | None = None
 
 
@@ -89,9 +92,11 @@ def read(cloud, frame, options, clock, *, refine_facing: bool, given_up: bool = 
         ended, moved = limb_ends(canonical, cloud.radii, refined, cloud.graph)
         if moved.any():
             refined = np.where(moved[:, None], refine_joints(canonical, cloud.radii, parts, ended), refined)
+    joint_evidence = evidence(canonical, cloud.radii, parts, joints, confidence, refined,
+                              options.joints.attention_threshold)
     clock.lap("joints")
-    return Reading(frame, joints, confidence, parts, refined, reading_signs(cloud, frame, joints, confidence, refined,
-                                                                            given_up))
+    return Reading(frame, joints, confidence, parts, refined, joint_evidence,
+                   reading_signs(cloud, frame, joints, confidence, refined, joint_evidence, given_up))
 
 
 def _user_up(options) -> bool:
@@ -131,13 +136,15 @@ def skeleton_reading(frame, joints, given_up: bool):
 
 # ---------------------------------------------------------------- plausibility
 
-def reading_signs(cloud, frame, joints, confidence, refined, given_up: bool) -> np.ndarray:
+def reading_signs(cloud, frame, joints, confidence, refined, joint_evidence, given_up: bool) -> np.ndarray:
     """(len(SIGNS),) what tells a reading in the right frame from one in a wrong one:
-    the joints' mean confidence, how far the refinement moved them (in 5 cm), the
-    limbs' asymmetry, how far the toes point forwards and the knees bend backwards
+    the joints' mean attention confidence, how far the refinement moved them (in 5 cm),
+    the limbs' asymmetry, how far the toes point forwards and the knees bend backwards
     (sines, both feet and knees averaged), how far the skeleton's own frame tilts and
-    turns it (in quarter turns), and the half-turn network's log-probability that no
-    half turn puts the frame right."""
+    turns it (in quarter turns), the half-turn network's log-probability that no half
+    turn puts the frame right, and from the calibrated confidence (the probability of
+    each joint being within 5 cm, from its evidence) its mean, the PCK@5cm it
+    expects, and its least (a hand folded onto the belly)."""
     toes, knees = legs_signs(refined)
     _, tilt, turn = skeleton_reading(frame, refined, given_up)
     model = orientation_model()
@@ -145,8 +152,10 @@ def reading_signs(cloud, frame, joints, confidence, refined, given_up: bool) -> 
     if model.flip_net is not None:
         posterior = model.half_turn_posterior(cloud.centers, cloud.radii, frame.rotation[1], frame.rotation[2])
         half_turn = float(np.log(max(posterior[0], 1e-6)))
+    calibrated = shipped_calibration().probability(joint_evidence)
     return np.array([np.mean(confidence), np.linalg.norm(refined - joints, axis=1).mean() / 0.05,
-                     limb_asymmetry(refined), toes, knees, tilt / 90.0, turn / 90.0, half_turn])
+                     limb_asymmetry(refined), toes, knees, tilt / 90.0, turn / 90.0, half_turn,
+                     np.mean(calibrated), np.min(calibrated)])
 
 
 def legs_signs(joints) -> tuple[float, float]:

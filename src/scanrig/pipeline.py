@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .confidence import evidence, shipped_calibration
+from .confidence import shipped_calibration
 from .conventions import DEFAULT, Convention, resolve
 from .frames import FrameSearchOptions, read, settle_frame, skeleton_reading
 from .geometry import unit, volume_centroid
@@ -262,9 +262,7 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
             else:
                 frame, joints = found.frame, found.refined
             # the evidence in the frame the joints were found in (the skeleton frame only turns them)
-            attention, parts = found.confidence, found.parts
-            joint_evidence = evidence(found.frame.to_canonical(cloud.centers), cloud.radii, parts, found.joints,
-                                      attention, found.refined, options.joints.attention_threshold)
+            attention, parts, joint_evidence = found.confidence, found.parts, found.evidence
             confidence = shipped_calibration().probability(joint_evidence)
             clock.lap("joints")
         else:
