@@ -83,10 +83,11 @@ def test_the_search_reads_each_frame_once_and_stops_when_sure(monkeypatch):
 
 def test_the_model_file_round_trips(tmp_path):
     model = Plausibility(np.arange(len(SIGNS), dtype=float), np.ones(len(SIGNS)), np.linspace(-1, 1, len(SIGNS)),
-                         0.5, sure=0.97, order=tuple(reversed(frames.KINDS)), meta={"seed": 0})
+                         0.5, sure=0.97, switch=0.8, order=tuple(reversed(frames.KINDS)), meta={"seed": 0})
     again = Plausibility.from_json(model.to_json())
     signs = np.random.default_rng(0).normal(size=(5, len(SIGNS)))
-    assert np.allclose(again(signs), model(signs)) and again.order == model.order and again.sure == 0.97
+    assert np.allclose(again(signs), model(signs)) and again.order == model.order
+    assert (again.sure, again.switch) == (0.97, 0.8)
     with pytest.raises(ValueError, match="not a scanrig.frame_search"):
         Plausibility.from_json({**model.to_json(), "signs": ["confidence"]})
 

@@ -140,7 +140,7 @@ def test_skeleton_frame_turns_a_twisted_facing_but_not_a_large_tilt(fixed_scans,
     but not tilt up by as much."""
     from scipy.spatial.transform import Rotation
 
-    from scanrig import pipeline
+    from scanrig import frames, pipeline
     from scanrig.metrics import angle_deg
     from scanrig.orient import CanonicalFrame
     from scanrig.units import UNIT_SCALE
@@ -154,34 +154,32 @@ def test_skeleton_frame_turns_a_twisted_facing_but_not_a_large_tilt(fixed_scans,
         assert angle_deg(turned.rotation[2], yaw[:, 2]) < 15
     # the limits alone, with the model's answer given
     tilt = Rotation.from_rotvec(np.radians(30.0) * np.array([1.0, 0.0, 0.0])).as_matrix()
-    monkeypatch.setattr(pipeline, "skeleton_frame", lambda joints: (tilt[:, 1], tilt[:, 2]))
+    monkeypatch.setattr(frames, "skeleton_frame", lambda joints: (tilt[:, 1], tilt[:, 2]))
     assert pipeline._skeleton_frame(start, joints, given_up=False)[0] is start
-    monkeypatch.setattr(pipeline, "skeleton_frame", lambda joints: (yaw[:, 1], yaw[:, 2]))
+    monkeypatch.setattr(frames, "skeleton_frame", lambda joints: (yaw[:, 1], yaw[:, 2]))
     assert angle_deg(pipeline._skeleton_frame(start, joints, given_up=False)[0].rotation[2], yaw[:, 2]) < 1e-6
 
 
 def test_skeleton_frame_reads_a_skeleton_with_a_joint_missing(body, monkeypatch):
     """A joint placed from its neighbours (no sphere had its label) does not keep the
     skeleton frame from turning the rig's frame."""
-    import dataclasses
-
     import scanrig
-    from scanrig import pipeline
+    from scanrig import frames, pipeline
     from scanrig.confidence import FEATURES
     from scanrig.joints import MISSING_CONFIDENCE
     from scanrig.skeleton import JOINT_INDEX
 
-    read_frame = pipeline.read
+    extract = frames.extract_joints
 
     def hand_missing(*args, **kwargs):
-        reading = read_frame(*args, **kwargs)
-        confidence = reading.confidence.copy()
+        joints, confidence = extract(*args, **kwargs)
+        confidence = confidence.copy()
         confidence[JOINT_INDEX["l_hand"]] = MISSING_CONFIDENCE
-        return dataclasses.replace(reading, confidence=confidence)
+        return joints, confidence
 
     read = []
     skeleton_frame = pipeline._skeleton_frame
-    monkeypatch.setattr(pipeline, "read", hand_missing)
+    monkeypatch.setattr(frames, "extract_joints", hand_missing)
     monkeypatch.setattr(pipeline, "_skeleton_frame", lambda *a, **k: read.append(1) or skeleton_frame(*a, **k))
-    rig = scanrig.rig(body, skin=False, frame_search=False)  # the first reading, the one patched
+    rig = scanrig.rig(body, skin=False)
     assert read and rig.evidence[JOINT_INDEX["l_hand"], FEATURES.index("attention")] == MISSING_CONFIDENCE

@@ -178,25 +178,30 @@ def legs_signs(joints) -> tuple[float, float]:
 @dataclasses.dataclass
 class Plausibility:
     """A logistic model of P(a reading is as good as any frame's | its signs), with
-    `sure`: the plausibility at which the search stops, and `order`: the candidate
-    kinds in the order they are read."""
+    `sure`: the plausibility at which the search stops; `switch`: how much higher a
+    reading's log-odds must be than the best's to replace it (two readings of a scan
+    that are as good differ by chance); and `order`: the candidate kinds in the order
+    they are read."""
     mean: np.ndarray
     scale: np.ndarray
     weights: np.ndarray
     intercept: float
     sure: float
+    switch: float = 0.0
     order: tuple = KINDS
     meta: dict = dataclasses.field(default_factory=dict)
 
+    def log_odds(self, signs) -> np.ndarray:
+        return self.intercept + ((np.asarray(signs, float) - self.mean) / self.scale) @ self.weights
+
     def __call__(self, signs) -> np.ndarray:
-        z = self.intercept + ((np.asarray(signs, float) - self.mean) / self.scale) @ self.weights
-        return 1.0 / (1.0 + np.exp(-z))
+        return 1.0 / (1.0 + np.exp(-self.log_odds(signs)))
 
     def to_json(self) -> dict:
         return {"format": FORMAT, "signs": list(SIGNS), "mean": np.round(self.mean, 6).tolist(),
                 "scale": np.round(self.scale, 6).tolist(), "weights": np.round(self.weights, 6).tolist(),
-                "intercept": round(float(self.intercept), 6), "sure": self.sure, "order": list(self.order),
-                "meta": self.meta}
+                "intercept": round(float(self.intercept), 6), "sure": self.sure, "switch": self.switch,
+                "order": list(self.order), "meta": self.meta}
 
     @classmethod
     def from_json(cls, data: dict) -> Plausibility:
@@ -204,7 +209,7 @@ class Plausibility:
             raise ValueError(f"not a {FORMAT} file for the signs {SIGNS}")
         return cls(np.asarray(data["mean"], float), np.asarray(data["scale"], float),
                    np.asarray(data["weights"], float), float(data["intercept"]), float(data["sure"]),
-                   tuple(data["order"]), data.get("meta", {}))
+                   float(data["switch"]), tuple(data["order"]), data.get("meta", {}))
 
 
 @functools.lru_cache(maxsize=1)
@@ -250,18 +255,20 @@ def _key(frame) -> bytes:
 def settle_frame(cloud, first: Reading, options, clock, *, given_up: bool,
                  plausibility: Plausibility | None = None) -> Reading:
     """The most plausible reading of the cloud. Around `first`, the candidates are read
-    in the plausibility model's order, then around the best of them if that is a
-    better one, and so on, each frame once, until the best is sure or
-    options.search.budget readings are spent. options: a RigOptions (its
+    in the plausibility model's order (a reading replaces the best when its log-odds
+    beat the best's by the model's `switch`), then around the new best if there is
+    one, and so on, each frame once, until the best is sure or options.search.budget
+    readings are spent. options: a RigOptions (its
     refine_facing decides only for the upside-down frames)."""
     plausibility = plausibility or shipped_plausibility()
+    sure = np.log(plausibility.sure / (1.0 - plausibility.sure)) if plausibility.sure < 1 else np.inf
     seen = {_key(first.frame)}
-    best, best_score, spent = first, float(plausibility(first.signs)), 1
+    best, best_score, spent = first, float(plausibility.log_odds(first.signs)), 1
     centre = first
-    while spent < options.search.budget and best_score < plausibility.sure:
+    while spent < options.search.budget and best_score < sure:
         around = candidates(cloud, centre, options.search, given_up)
         for kind in plausibility.order:
-            if spent >= options.search.budget or best_score >= plausibility.sure:
+            if spent >= options.search.budget or best_score >= sure:
                 break
             if kind not in around or _key(around[kind][0]) in seen:
                 continue
@@ -271,8 +278,8 @@ def settle_frame(cloud, first: Reading, options, clock, *, given_up: bool,
                          given_up=given_up)
             spent += 1
             seen.add(_key(other.frame))
-            score = float(plausibility(other.signs))
-            if score > best_score:
+            score = float(plausibility.log_odds(other.signs))
+            if score >= best_score + plausibility.switch:
                 best, best_score = other, score
         if best is centre:
             break  # nothing around it is more plausible
@@ -298,10 +305,11 @@ def fit_plausibility(records, *, margin: float = 0.05, l2: float = 1.0, max_loss
     its PCK@5cm is within `margin` of the best frame around its scan's first reading;
     an L2-penalised logistic regression of good on the signs. The kinds are read in the
     order of how often each beats the first by more than `margin` (KINDS' order among
-    equals); `sure` is the lowest plausibility (in steps of 0.05 from 0.5) at which
-    stopping early loses at most `max_loss` of PCK@5cm on these scans against never
-    stopping early (on the synthetic val rigs, 0.75: 1.1 readings a scan instead of 8,
-    for 0.001)."""
+    equals); `switch` is the 95th percentile of the chance difference in log-odds
+    between two readings of a scan that are as good (the first frame and the skeleton
+    frame's, a few degrees apart, where their PCK is the same); `sure` is the lowest
+    plausibility (in steps of 0.05 from 0.5) at which stopping early loses at most
+    `max_loss` of PCK@5cm on these scans against never stopping early."""
     from scipy.optimize import minimize
 
     budget = budget or FrameSearchOptions().budget
@@ -326,7 +334,13 @@ def fit_plausibility(records, *, margin: float = 0.05, l2: float = 1.0, max_loss
     beats = {kind: sum(r["readings"][kind]["pck"] > r["readings"]["first"]["pck"] + margin
                        for r in records if kind in r["readings"]) for kind in KINDS}
     order = tuple(sorted(KINDS, key=lambda kind: -beats[kind]))  # sorted() is stable
-    model = Plausibility(mean, scale, theta[1:], float(theta[0]), 1.0, order)
+    model = Plausibility(mean, scale, theta[1:], float(theta[0]), 1.0, 0.0, order)
+    # the chance difference between two readings of a scan that are as good: the first
+    # and the skeleton frame's (a few degrees apart) where their PCK is the same
+    jitter = [abs(model.log_odds(r["readings"]["skeleton frame"]["signs"]) - model.log_odds(r["readings"]["first"]["signs"]))
+              for r in records if "skeleton frame" in r["readings"]
+              and abs(r["readings"]["skeleton frame"]["pck"] - r["readings"]["first"]["pck"]) < 1e-9]
+    model.switch = round(float(np.percentile(jitter, 95)), 2) if jitter else 0.0
     never, _ = simulate(records, model, budget)
     for sure in np.arange(0.5, 1.0, 0.05):
         model.sure = round(float(sure), 2)
@@ -344,20 +358,22 @@ def fit_plausibility(records, *, margin: float = 0.05, l2: float = 1.0, max_loss
 def simulate(records, model: Plausibility, budget: int) -> tuple[float, float]:
     """settle_frame on collected readings: (mean PCK@5cm, mean readings per scan). Where
     the search moves on to a reading that is not the one collected around, it stops."""
+    sure = np.log(model.sure / (1.0 - model.sure)) if model.sure < 1 else np.inf
     pcks, spent_all = [], []
     for record in records:
         pool, centre = record["readings"], "first"
-        best, score, spent = pool["first"], float(model(pool["first"]["signs"])), 1
-        while spent < budget and score < model.sure:
+        best, score, spent = pool["first"], float(model.log_odds(pool["first"]["signs"])), 1
+        while spent < budget and score < sure:
             moved_to = None
             for kind in model.order:
-                if spent >= budget or score >= model.sure:
+                if spent >= budget or score >= sure:
                     break
                 if kind not in pool or kind == "first":
                     continue
                 spent += 1
-                if float(model(pool[kind]["signs"])) > score:
-                    best, score, moved_to = pool[kind], float(model(pool[kind]["signs"])), kind
+                other = float(model.log_odds(pool[kind]["signs"]))
+                if other >= score + model.switch:
+                    best, score, moved_to = pool[kind], other, kind
             if moved_to is None or centre != "first" or record.get("beyond") != moved_to:
                 break
             pool, centre = record["around"], moved_to
