@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
+from scanrig.frames import read
 from scanrig.geometry import volume_centroid
 from scanrig.interior import interior_cloud
 from scanrig.io import load_scan
 from scanrig.orient import CanonicalFrame
-from scanrig.frames import read
 from scanrig.pipeline import RigOptions, _Clock
 from scanrig.refine import NEIGHBOURS, POINT_FEATURES, mirrored, refine_inputs, shipped_model
 from scanrig.skeleton import JOINT_INDEX, MIRROR, N_JOINTS
@@ -20,16 +20,6 @@ def segmented(body):
     frame = CanonicalFrame.from_orientation([0, 1, 0], [0, 0, 1], volume_centroid(cloud.centers, cloud.radii))
     found = read(cloud, frame, RigOptions(refine_joints=False), _Clock(), refine_facing=False)
     return found.frame.to_canonical(cloud.centers), cloud.radii, found.parts, found.joints
-
-
-@pytest.fixture(scope="module")
-def rigged_joints(body):
-    """The test body's rigged joints in the rig's canonical frame (a fresh copy each time)."""
-    import scanrig
-
-    rig = scanrig.rig(body, skin=False)
-    joints = rig.frame.to_canonical(rig.joints)
-    return lambda: joints.copy()
 
 
 def test_inputs_name_the_joint_the_points_look_at(segmented):
