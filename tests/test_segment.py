@@ -99,9 +99,14 @@ def test_mirror_averaging_makes_the_prediction_mirror_equivariant():
 
 def test_a_rig_builds_its_clouds_graph_once(body, monkeypatch):
     """Every frame the pipeline segments in (the first, the turned-round one, ...) shares
-    the cloud's one graph: it depends on distances and radii only."""
+    the cloud's one graph: it depends on distances and radii only. (The orientation
+    stage answers 'seen from behind', so that the frame search reads other frames.)"""
     import scanrig
-    from scanrig import segment
+    from scanrig import pipeline, segment
+    from scanrig.orient import Orientation
+
+    behind = Orientation(np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, -1.0]))
+    monkeypatch.setattr(pipeline, "estimate_orientation", lambda cloud, up=None: behind)
 
     built, segmented = [], []
     real_build, real_predict = segment.build_graph, segment.SegmentModel.predict
