@@ -261,30 +261,48 @@ def settle_frame(cloud, first: Reading, options, clock, *, given_up: bool,
     readings are spent. options: a RigOptions (its
     refine_facing decides only for the upside-down frames)."""
     plausibility = plausibility or shipped_plausibility()
-    sure = np.log(plausibility.sure / (1.0 - plausibility.sure)) if plausibility.sure < 1 else np.inf
     seen = {_key(first.frame)}
-    best, best_score, spent = first, float(plausibility.log_odds(first.signs)), 1
-    centre = first
-    while spent < options.search.budget and best_score < sure:
-        around = candidates(cloud, centre, options.search, given_up)
+
+    def around(centre):
+        ring = candidates(cloud, centre, options.search, given_up)
+        return {kind: functools.partial(read_once, frame, refine_facing) for kind, (frame, refine_facing) in ring.items()}
+
+    def read_once(frame, refine_facing):
+        if _key(frame) in seen:
+            return None
+        seen.add(_key(frame))
+        other = read(cloud, frame, options, clock, refine_facing=refine_facing and options.refine_facing,
+                     given_up=given_up)
+        seen.add(_key(other.frame))
+        return other
+
+    best, _ = _search(first, lambda r: float(plausibility.log_odds(r.signs)), around, plausibility,
+                      options.search.budget)
+    return best
+
+
+def _search(first, score, around, plausibility: Plausibility, budget: int):
+    """The search itself, on any kind of reading: score(reading) -> its log-odds;
+    around(reading) -> {kind: a function giving that candidate's reading, or None where
+    it was read already}. Returns (the best reading, the readings spent)."""
+    sure = np.log(plausibility.sure / (1.0 - plausibility.sure)) if plausibility.sure < 1 else np.inf
+    best, best_score, spent, centre = first, score(first), 1, first
+    while spent < budget and best_score < sure:
+        ring = around(centre)
         for kind in plausibility.order:
-            if spent >= options.search.budget or best_score >= sure:
+            if spent >= budget or best_score >= sure:
                 break
-            if kind not in around or _key(around[kind][0]) in seen:
+            other = ring[kind]() if kind in ring else None
+            if other is None:
                 continue
-            frame, refine_facing = around[kind]
-            seen.add(_key(frame))
-            other = read(cloud, frame, options, clock, refine_facing=refine_facing and options.refine_facing,
-                         given_up=given_up)
             spent += 1
-            seen.add(_key(other.frame))
-            score = float(plausibility.log_odds(other.signs))
-            if score >= best_score + plausibility.switch:
-                best, best_score = other, score
+            other_score = score(other)
+            if other_score >= best_score + plausibility.switch:
+                best, best_score = other, other_score
         if best is centre:
             break  # nothing around it is more plausible
         centre = best
-    return best
+    return best, spent
 
 
 # ---------------------------------------------------------------- fitting
@@ -358,25 +376,17 @@ def fit_plausibility(records, *, margin: float = 0.05, l2: float = 1.0, max_loss
 def simulate(records, model: Plausibility, budget: int) -> tuple[float, float]:
     """settle_frame on collected readings: (mean PCK@5cm, mean readings per scan). Where
     the search moves on to a reading that is not the one collected around, it stops."""
-    sure = np.log(model.sure / (1.0 - model.sure)) if model.sure < 1 else np.inf
     pcks, spent_all = [], []
     for record in records:
-        pool, centre = record["readings"], "first"
-        best, score, spent = pool["first"], float(model.log_odds(pool["first"]["signs"])), 1
-        while spent < budget and score < sure:
-            moved_to = None
-            for kind in model.order:
-                if spent >= budget or score >= sure:
-                    break
-                if kind not in pool or kind == "first":
-                    continue
-                spent += 1
-                other = float(model.log_odds(pool[kind]["signs"]))
-                if other >= score + model.switch:
-                    best, score, moved_to = pool[kind], other, kind
-            if moved_to is None or centre != "first" or record.get("beyond") != moved_to:
-                break
-            pool, centre = record["around"], moved_to
+        beyond = record["readings"].get(record.get("beyond"))
+
+        def around(centre, record=record, beyond=beyond):
+            pool = (record["readings"] if centre is record["readings"]["first"]
+                    else record["around"] if centre is beyond else {})
+            return {kind: (lambda reading=reading: reading) for kind, reading in pool.items() if kind != "first"}
+
+        best, spent = _search(record["readings"]["first"], lambda r: float(model.log_odds(r["signs"])), around,
+                              model, budget)
         pcks.append(best["pck"])
         spent_all.append(spent)
     return float(np.mean(pcks)), float(np.mean(spent_all))
