@@ -7,7 +7,7 @@ leave one subject out.
 Each realval mesh, `repeats` times under a seeded SO(3) turn with scan damage (as
 `scanrig eval`), is rigged once with the default skeleton. For each subject, its
 subset's convention (Rocketbox: 3ds Max Biped; MakeHuman) is fitted on the subset's
-other subjects, and on 5 of them, and its scans are scored in it
+other subjects, and on 5 of them (5 draws), and its scans are scored in it
 (`eval.own_conventions`, the same as `scanrig eval --skeleton own`). Prints per
 subset: PCK@5cm, precision@5cm, CD-J2J, left/right swaps, refusals, and the joints'
 PCK@5cm; --report puts the table in that Markdown file's conventions section. --rigs
@@ -33,8 +33,11 @@ def table(records: dict) -> str:
     for name, found in records.items():
         for subset, part in by_subset(found).items():
             s = summarise(part)
-            rows.append(f"| {subset} | {name} | {s['n']} | {s['pck5_pct'] / 100:.3f} | "
-                        f"{s['precision_pct'] / 100:.3f} | {s['cd_j2j_pct']:.2f} | {s['lr_swaps']} | {s['failed']} |")
+            # a row over several fits scores each scan once per fit: count scans, not scores
+            scans, swapped, refused = ({r["name"] for r in part if keep(r)} for keep in (
+                lambda r: True, lambda r: r.get("lr_swap"), lambda r: "error" in r))
+            rows.append(f"| {subset} | {name} | {len(scans)} | {s['pck5_pct'] / 100:.3f} | "
+                        f"{s['precision_pct'] / 100:.3f} | {s['cd_j2j_pct']:.2f} | {len(swapped)} | {len(refused)} |")
             joints[(subset, name)] = s["per_joint_pck_pct"]
     names = list(records)
     subsets = sorted({subset for subset, _ in joints})
@@ -72,7 +75,7 @@ def main():
         body = (f"`python benchmarks/skeletons.py --repeats {args.repeats} --seed {args.seed}`: realval, each "
                 f"mesh {args.repeats} times under a seeded SO(3) turn with scan damage, rigged once; each "
                 "subject scored in its subset's convention fitted on the subset's other subjects (leave one "
-                "subject out) and on 5 of them; `scanrig eval --skeleton own` prints the same.\n\n" + text)
+                "subject out) and on 5 of them (drawn 5 times, each held scan scored under each draw); `scanrig eval --skeleton own` prints the same.\n\n" + text)
         report.write_text(with_section(report.read_text() if report.exists() else "", CONVENTIONS, body))
 
 

@@ -61,6 +61,17 @@ def test_a_fitted_convention_is_recovered_on_posed_and_scaled_bodies():
     np.testing.assert_allclose(again.offsets, convention.offsets, atol=1e-9)
 
 
+def test_one_rig_gone_wrong_does_not_pull_the_fit():
+    convention = _a_convention(seed=2)
+    examples = [(p, convention.apply(p)) for p in (_posed(SKELETON, seed) for seed in range(20))]
+    swap = [JOINT_INDEX[("r_" + n[2:]) if n.startswith("l_") else ("l_" + n[2:]) if n.startswith("r_") else n]
+            for n in JOINT_NAMES]
+    predicted, true = examples[7]
+    examples[7] = (predicted[swap], true)  # its left and right joints exchanged
+    np.testing.assert_allclose(fit(examples, "again").offsets, convention.offsets, atol=1e-9)
+    assert np.abs(fit(examples, "untrimmed", trim=0.0).offsets - convention.offsets).max() > 1e-3
+
+
 def test_a_fitted_convention_is_left_right_symmetric():
     convention = _a_convention(seed=3)
     posed = _posed(SKELETON, 5)

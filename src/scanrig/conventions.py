@@ -5,8 +5,8 @@ A convention is one offset per joint, written in that joint's own frame (along i
 bone, and across it towards the body's front or left) and in units of the skeleton's
 length, so it follows the bone when a limb is posed and scales with the body. It is
 fitted from rigged examples, each a predicted skeleton and the standard's true joints
-in the rig's canonical frame, as the median offset over the examples and their mirror
-images (a convention is left-right symmetric). The training skeleton is the default
+in the rig's canonical frame, as the mean offset over the examples and their mirror
+images (a convention is left-right symmetric), the most extreme few left out. The training skeleton is the default
 and maps to itself.
 
 A convention is a JSON file (`scanrig fit-skeleton` writes one); the shipped ones live
@@ -165,13 +165,20 @@ def resolve(skeleton) -> Convention:
     return Convention.from_json(data, name)
 
 
-def fit(examples, name: str) -> Convention:
+def fit(examples, name: str, trim: float = 0.05) -> Convention:
     """The convention that moves predicted skeletons onto true ones.
 
     examples : iterable of (predicted, true), each (21, 3) float, canonical metres (the
         true joints in the frame the rig found)
-    The median offset per joint over the examples and their mirror images.
+    trim : the share of the offsets left out at each end, per joint and axis
+    The mean offset per joint over the examples and their mirror images, trimmed: a
+    mean carries over from a few subjects to others better than a median does (from
+    5 Rocketbox subjects 1.4 points of PCK@5cm below the fit on all but one, against
+    2.1 for the median), and the trim keeps one rig gone wrong (a left/right swap)
+    from pulling it (docs/MODEL_CARD.md, "Skeleton conventions").
     """
+    from scipy.stats import trim_mean  # slow to import, and only fitting needs it
+
     offsets = []
     for predicted, true in examples:
         for p, t in ((predicted, true), (mirror_joints(predicted), mirror_joints(true))):
@@ -179,4 +186,4 @@ def fit(examples, name: str) -> Convention:
             offsets.append(np.einsum("jkd,jd->jk", frames, t - p) / skeleton_length(p))
     if not offsets:
         raise ScanError("no rigged examples to fit a convention on")
-    return Convention(name, np.median(offsets, axis=0), len(offsets) // 2)
+    return Convention(name, trim_mean(np.array(offsets), trim, axis=0), len(offsets) // 2)

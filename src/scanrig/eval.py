@@ -264,14 +264,15 @@ def in_convention(case: Case, rig, convention) -> dict:
     return score(case, dataclasses.replace(rig, joints=joints, skeleton=convention.name))
 
 
-def own_conventions(rigged, *, few: int = 5, seed: int = 0) -> dict:
+def own_conventions(rigged, *, few: int = 5, draws: int = 5, seed: int = 0) -> dict:
     """Records of realval cases rigged with the default skeleton, scored as they are and
     in their subset's own convention fitted leave-one-subject-out: on every other subject
-    of the subset, and on `few` of them (seeded)."""
+    of the subset, and on `few` of them, drawn `draws` times (seeded; each held scan is
+    scored once per draw, so the row averages over the draws)."""
     from .conventions import fit
 
     rigged = list(rigged)
-    names = ("scanrig", "own convention (leave one subject out)", f"own convention ({few} subjects)")
+    names = ("scanrig", "own convention (leave one subject out)", f"own convention ({few} subjects, {draws} draws)")
     records = {name: [] for name in names}
     subjects = sorted({subject_of(case) for case, _ in rigged})
     for k, subject in enumerate(subjects):
@@ -281,11 +282,13 @@ def own_conventions(rigged, *, few: int = 5, seed: int = 0) -> dict:
         if not others:
             raise ScanError(f"{subject}: no other subject of {subset!r} to fit its convention on")
         pool = sorted({subject_of(c) for c, _ in others})
-        chosen = set(np.random.default_rng([seed, k]).choice(pool, min(few, len(pool)), replace=False))
-        conventions = (None, fit(fitting_examples(others), subset),
-                       fit(fitting_examples([(c, r) for c, r in others if subject_of(c) in chosen]), subset))
+        rng = np.random.default_rng([seed, k])
+        chosen = [set(rng.choice(pool, min(few, len(pool)), replace=False)) for _ in range(draws)]
+        fits = [(names[0], None), (names[1], fit(fitting_examples(others), subset))]
+        fits += [(names[2], fit(fitting_examples([(c, r) for c, r in others if subject_of(c) in subjects_drawn]),
+                                subset)) for subjects_drawn in chosen]
         for case, rig in held:
-            for name, convention in zip(names, conventions):
+            for name, convention in fits:
                 if isinstance(rig, str):
                     records[name].append({"name": case.name, "error": rig})
                 else:
