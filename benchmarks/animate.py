@@ -61,7 +61,7 @@ def _line_turn(x):
 
 
 def baked(path):
-    """A clip's rotations and joints, upright, at the frames animate bakes."""
+    """A clip's rotations, joints and rest pose, upright, at the frames animate bakes."""
     motion = read_bvh(path)
     return upright_clip(motion, frame_step(motion))
 
@@ -87,9 +87,9 @@ def compare(heads, turns, keys, clip):
 
 def ours(rig_file, out, clip, wanted=40):
     """(chest, neck and head, flips, torn) from our retargeting and numpy skinning."""
-    clip_turns, positions = clip
+    clip_turns, positions, clip_rest = clip
     rest = rig_file.upright_joints()
-    world = retarget(rest, positions, clip_turns)
+    world = retarget(rest, positions, clip_turns, clip_rest)
     posed = np.zeros_like(positions)
     for k, parent in enumerate(PARENTS):
         posed[:, k] = positions[:, 0] if parent < 0 else \

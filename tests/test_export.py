@@ -173,9 +173,9 @@ def test_the_torso_turns_with_the_clip_and_never_flips(tmp_path, example, clip):
     from scanrig.animate import retarget, upright_clip
 
     rig = load_rig_glb(example.save(tmp_path / "scan.rig.glb"))
-    turns, positions = upright_clip(MOTIONS / f"{clip}.bvh")
+    turns, positions, clip_rest = upright_clip(MOTIONS / f"{clip}.bvh")
     rest = rig.upright_joints()
-    world = retarget(rest, positions, turns)
+    world = retarget(rest, positions, turns, clip_rest)
     posed = np.zeros_like(positions)
     for k, parent in enumerate(PARENTS):
         posed[:, k] = positions[:, 0] if parent < 0 else \
@@ -194,6 +194,20 @@ def test_the_torso_turns_with_the_clip_and_never_flips(tmp_path, example, clip):
     for name in ("chest", "neck", "head"):
         turn = _twist(np.swapaxes(world[:, 0], -1, -2) @ world[:, j[name]])
         assert np.abs(_wrapped(np.diff(turn))).max(initial=0) < 10  # no flip from one frame to the next
+
+
+def test_a_clip_at_its_rest_pose_leaves_the_rigs_torso_as_it_was(tmp_path, example):
+    """The torso turns as the clip's turns from its rest: a rig whose spine joint sits far
+    behind its hips (a skeleton convention, or a stoop) is not pitched to point that bone
+    where the clip's points."""
+    from scanrig.animate import retarget, upright_clip
+
+    rest = load_rig_glb(example.save(tmp_path / "scan.rig.glb")).upright_joints()
+    rest[JOINT_INDEX["spine"]] += [0.0, -0.05, -0.1]
+    _, _, clip_rest = upright_clip(MOTIONS / "cmu_mb_02_01_walk.bvh")
+    world = retarget(rest, clip_rest[None], np.eye(3)[None, None].repeat(len(PARENTS), axis=1), clip_rest)
+    for name in ("hips", "spine", "chest", "neck", "head"):
+        np.testing.assert_allclose(world[0, JOINT_INDEX[name]], np.eye(3), atol=1e-9)
 
 
 def test_a_z_up_pose_is_stood_upright(tmp_path, example):

@@ -1,10 +1,11 @@
 """`scanrig animate RIG.glb MOTION.bvh -o OUT.glb`: retarget a BVH clip onto a rig.
 
 Retargeting by bones and frames: in every frame the torso's joints (hips, spine,
-chest) take the clip's frame, bone and body line together, so its twist carries over,
-and the neck and head the clip's own turn relative to the chest; every other joint
-turns so that its bone points where the clip's bone points, by the smallest turn from
-where its parent put it; bone lengths stay the rig's own. The clip is turned upright
+chest) turn as the clip's torso turns from the clip's rest pose (a frame of bone and
+body line together, so its twist carries over), and the neck and head by the clip's
+own turn relative to the chest; every other joint turns so that its bone points where
+the clip's bone points, by the smallest turn from where its parent put it; bone
+lengths stay the rig's own. The clip is turned upright
 (its up axis found from its first frame: BVH is mostly Y-up, MakeHuman's Z-up) and to
 face +Z; the hips path is scaled by the ratio of hip heights. Clips ship in
 `scanrig/motions/`.
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .bvh import read_bvh, read_bvh_transforms
+from .bvh import Motion, read_bvh, read_bvh_transforms
 from .geometry import rotation_between, unit
 from .skeleton import CHILDREN, JOINT_INDEX, JOINT_NAMES, PARENTS
 
@@ -106,31 +107,43 @@ def _facing_yaw(positions) -> np.ndarray:
 MAIN_CHILD = {"hips": "spine", "spine": "chest", "chest": "neck"}
 HIPS, SHOULDERS = ("l_hip", "r_hip"), ("l_shoulder", "r_shoulder")
 SIDE_LINES = {"hips": (HIPS,), "spine": (HIPS, SHOULDERS), "chest": (SHOULDERS,)}
+# The hips are the pelvis: the hip joints are fixed to it in every skeleton, while the
+# bone to the spine bends with the lower back (CMU's LowerBack turns at the hips), so
+# their body line is kept exactly and the bone made square to it; the other joints
+# keep their bone and square the line to it.
+LINE_FIRST = ("hips",)
 # The neck and head say nothing of their turn through positions (the head is an end):
 # they take the clip's own turn relative to the chest, from its rotations.
 FROM_CHEST = ("neck", "head")
 
 
 def _torso_frame(positions, name) -> np.ndarray:
-    """(3, 3) columns: the body's left (made square to the bone), the bone to the main
-    child, their cross product; positions (21, 3)."""
+    """(3, 3) columns: the body's left, the bone to the main child (one of them made
+    square to the other, see LINE_FIRST), their cross product; positions (21, 3)."""
     k = JOINT_INDEX[name]
     along = unit(positions[JOINT_INDEX[MAIN_CHILD[name]]] - positions[k])
     side = sum(unit(positions[JOINT_INDEX[l]] - positions[JOINT_INDEX[r]]) for l, r in SIDE_LINES[name])
-    side = unit(side - (side @ along) * along)
+    if name in LINE_FIRST:
+        side = unit(side)
+        along = unit(along - (along @ side) * side)
+    else:
+        side = unit(side - (side @ along) * along)
     return np.stack([side, along, np.cross(side, along)], axis=1)
 
 
-def retarget(rest_upright, clip_upright, clip_turns):
+def retarget(rest_upright, clip_upright, clip_turns, clip_rest):
     """Per-frame global rotations (f, 21, 3, 3) of the rig's joints, upright frame, so
     that its bones follow the clip's (both (.., 21, 3), the clip scaled already;
-    clip_turns (f, 21, 3, 3) the clip's global rotations in the same frame): the
-    torso's joints by whole frames, the neck and head by the clip's turn relative to
-    its chest, every other joint with a child by the smallest turn of its bone from
-    where its parent put it, end joints as their parent."""
+    clip_turns (f, 21, 3, 3) the clip's global rotations in the same frame, clip_rest
+    (21, 3) its rest pose standing upright and facing +Z, as upright_clip gives them):
+    the torso's joints turn as the clip's torso turns from its rest (the rig's rest
+    stands upright too: a spine joint placed behind the hips, or a scan's slight stoop,
+    stays as it is), the neck and head by the clip's turn relative to its chest, every
+    other joint with a child by the smallest turn of its bone from where its parent put
+    it (an A-posed rig's arms go where a T-posed clip's go), end joints as their parent."""
     frames = len(clip_upright)
     out = np.tile(np.eye(3), (frames, len(JOINT_NAMES), 1, 1))
-    torso = {name: _torso_frame(rest_upright, name) for name in SIDE_LINES}
+    torso = {name: _torso_frame(clip_rest, name) for name in SIDE_LINES}
     chest = JOINT_INDEX["chest"]
     for f in range(frames):
         for k, name in enumerate(JOINT_NAMES):  # parents come before their children
@@ -150,14 +163,23 @@ def retarget(rest_upright, clip_upright, clip_turns):
     return out
 
 
-def upright_clip(motion, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def _stood(positions) -> np.ndarray:
+    """(3, 3): the turn that stands a clip's frame (positions (1, 21, 3)) upright, facing +Z."""
+    upright = _upright(positions)
+    return _facing_yaw(positions @ upright.T) @ upright
+
+
+def upright_clip(motion, step: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A clip's (a BVH file's, or a bvh.Motion's) rotations (f, 21, 3, 3) and joints
-    (f, 21, 3), every `step`-th frame, turned upright and to face +Z (in its own units)."""
+    (f, 21, 3), every `step`-th frame, turned upright and to face +Z by its first frame
+    (in its own units), and its rest pose (21, 3) (every channel 0), itself stood
+    upright and facing +Z."""
+    motion = motion if isinstance(motion, Motion) else read_bvh(motion)
     turns, clip = read_bvh_transforms(motion)
     turns, clip = turns[::step], clip[::step]
-    upright = _upright(clip)
-    upright = _facing_yaw(clip @ upright.T) @ upright
-    return upright @ turns @ upright.T, clip @ upright.T
+    upright = _stood(clip)
+    rest = read_bvh_transforms(dataclasses.replace(motion, frames=np.zeros((1, motion.frames.shape[1]))))[1]
+    return upright @ turns @ upright.T, clip @ upright.T, (rest @ _stood(rest).T)[0]
 
 
 def rest_edges(rig: RigFile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -187,7 +209,7 @@ def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
     rig = load_rig_glb(rig_path)
     motion = read_bvh(motion_path)
     step = frame_step(motion, max_frames)
-    turns, clip = upright_clip(motion, step)
+    turns, clip, clip_rest = upright_clip(motion, step)
     rest = rig.upright_joints()
     # the clip's hips scaled to the rig's
     feet = min(rest[JOINT_INDEX["l_toe"], 1], rest[JOINT_INDEX["r_toe"], 1])
@@ -195,7 +217,7 @@ def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
     ratio = (rest[0, 1] - feet) / max(clip[0, 0, 1] - clip_floor, 1e-9)
     clip = (clip - [0.0, clip_floor, 0.0]) * ratio + [rest[0, 0] - clip[0, 0, 0] * ratio, feet,
                                                       rest[0, 2] - clip[0, 0, 2] * ratio]
-    world = retarget(rest, clip, turns)
+    world = retarget(rest, clip, turns, clip_rest)
     # each joint's turn from its rest frame, in the file's frame; then local to its parent
     turn = rig.turn()
     posed = np.einsum("ij,fkjl,lm,kmn->fkin", turn.T, world, turn, rig.rotations)
