@@ -5,9 +5,9 @@ chest) turn as the clip's torso turns from the clip's rest pose (a frame of bone
 body line together, so its twist carries over), and the neck and head by the clip's
 own turn relative to the chest; every other joint turns so that its bone points where
 the clip's bone points, by the smallest turn from where its parent put it; bone
-lengths stay the rig's own. The clip is turned upright
-(its up axis found from its first frame: BVH is mostly Y-up, MakeHuman's Z-up) and to
-face +Z; the hips path is scaled by the ratio of hip heights. Clips ship in
+lengths stay the rig's own. The clip is turned upright (its up axis found from its
+first frame: BVH is mostly Y-up, MakeHuman's Z-up) and to face +Z; the hips path is
+scaled by the ratio of hip heights. Clips ship in
 `scanrig/motions/`.
 """
 from __future__ import annotations

@@ -6,8 +6,8 @@ bone, and across it towards the body's front or left) and in units of the skelet
 length, so it follows the bone when a limb is posed and scales with the body. It is
 fitted from rigged examples, each a predicted skeleton and the standard's true joints
 in the rig's canonical frame, as the mean offset over the examples and their mirror
-images (a convention is left-right symmetric), the most extreme few left out. The training skeleton is the default
-and maps to itself.
+images (a convention is left-right symmetric), the most extreme few left out. The
+training skeleton is the default and maps to itself.
 
 A convention is a JSON file (`scanrig fit-skeleton` writes one); the shipped ones live
 in `skeletons/` beside this module and are asked for by name (`--skeleton biped`).
@@ -172,10 +172,9 @@ def fit(examples, name: str, trim: float = 0.05) -> Convention:
         true joints in the frame the rig found)
     trim : the share of the offsets left out at each end, per joint and axis
     The mean offset per joint over the examples and their mirror images, trimmed: a
-    mean carries over from a few subjects to others better than a median does (from
-    5 Rocketbox subjects 1.4 points of PCK@5cm below the fit on all but one, against
-    2.1 for the median), and the trim keeps one rig gone wrong (a left/right swap)
-    from pulling it (docs/MODEL_CARD.md, "Skeleton conventions").
+    mean carries over from a few subjects to others better than a median (the middle
+    subject's offset) does, and the trim keeps one rig gone wrong (a left/right swap)
+    from pulling it (docs/MODEL_CARD.md, "Skeleton conventions", has the sweep).
     """
     from scipy.stats import trim_mean  # slow to import, and only fitting needs it
 
