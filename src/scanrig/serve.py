@@ -335,6 +335,10 @@ class Jobs:
             if process.is_alive():  # SIGTERM can land while a spawned worker still starts up
                 process.kill()
                 process.join(5.0)
+        for pool in pools:  # the pool's own thread reaps its workers too: let it finish
+            thread = getattr(pool, "_executor_manager_thread", None)
+            if thread is not None:
+                thread.join(5.0)
 
     def path(self, job_id: str) -> Path:
         """The job's folder; KeyError for an id that is malformed or unknown."""
