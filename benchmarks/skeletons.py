@@ -75,7 +75,8 @@ def main():
         body = (f"`python benchmarks/skeletons.py --repeats {args.repeats} --seed {args.seed}`: realval, each "
                 f"mesh {args.repeats} times under a seeded SO(3) turn with scan damage, rigged once; each "
                 "subject scored in its subset's convention fitted on the subset's other subjects (leave one "
-                "subject out) and on 5 of them (drawn 5 times, each held scan scored under each draw); `scanrig eval --skeleton own` prints the same.\n\n" + text)
+                "subject out) and on 5 of them (drawn 5 times, each held scan scored under each draw); "
+                "`scanrig eval --skeleton own` prints the same.\n\n" + text)
         report.write_text(with_section(report.read_text() if report.exists() else "", CONVENTIONS, body))
 
 

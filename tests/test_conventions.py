@@ -11,7 +11,7 @@ from conftest import write_rigged_subjects
 from scanrig.cli import main
 from scanrig.conventions import DEFAULT, fit, resolve, shipped
 from scanrig.io import ScanError
-from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, mirror_joints
+from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, MIRROR, mirror_joints
 
 # a hand-made A-pose (canonical: x left, y up, z front; metres, hips at the origin)
 _A_POSE = {"hips": (0, 0, 0), "spine": (0, 0.12, -0.01), "chest": (0, 0.3, 0), "neck": (0, 0.5, 0),
@@ -64,10 +64,8 @@ def test_a_fitted_convention_is_recovered_on_posed_and_scaled_bodies():
 def test_one_rig_gone_wrong_does_not_pull_the_fit():
     convention = _a_convention(seed=2)
     examples = [(p, convention.apply(p)) for p in (_posed(SKELETON, seed) for seed in range(20))]
-    swap = [JOINT_INDEX[("r_" + n[2:]) if n.startswith("l_") else ("l_" + n[2:]) if n.startswith("r_") else n]
-            for n in JOINT_NAMES]
     predicted, true = examples[7]
-    examples[7] = (predicted[swap], true)  # its left and right joints exchanged
+    examples[7] = (predicted[list(MIRROR)], true)  # its left and right joints exchanged
     np.testing.assert_allclose(fit(examples, "again").offsets, convention.offsets, atol=1e-9)
     assert np.abs(fit(examples, "untrimmed", trim=0.0).offsets - convention.offsets).max() > 1e-3
 
