@@ -34,8 +34,9 @@ def table(records: dict) -> str:
         for subset, part in by_subset(found).items():
             s = summarise(part)
             # a row over several fits scores each scan once per fit: count scans, not scores
-            scans, swapped, refused = ({r["name"] for r in part if keep(r)} for keep in (
-                lambda r: True, lambda r: r.get("lr_swap"), lambda r: "error" in r))
+            scans = {r["name"] for r in part}
+            swapped = {r["name"] for r in part if r.get("lr_swap")}
+            refused = {r["name"] for r in part if "error" in r}
             rows.append(f"| {subset} | {name} | {len(scans)} | {s['pck5_pct'] / 100:.3f} | "
                         f"{s['precision_pct'] / 100:.3f} | {s['cd_j2j_pct']:.2f} | {len(swapped)} | {len(refused)} |")
             joints[(subset, name)] = s["per_joint_pck_pct"]

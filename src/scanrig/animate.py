@@ -7,8 +7,7 @@ own turn relative to the chest; every other joint turns so that its bone points 
 the clip's bone points, by the smallest turn from where its parent put it; bone
 lengths stay the rig's own. The clip is turned upright (its up axis found from its
 first frame: BVH is mostly Y-up, MakeHuman's Z-up) and to face +Z; the hips path is
-scaled by the ratio of hip heights. Clips ship in
-`scanrig/motions/`.
+scaled by the ratio of hip heights. Clips ship in `scanrig/motions/`.
 """
 from __future__ import annotations
 

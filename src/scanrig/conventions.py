@@ -112,7 +112,8 @@ class Convention:
 
     def to_json(self) -> dict:
         return {"format": FORMAT, "name": self.name, "examples": self.examples,
-                "offsets": {n: [round(float(x), 5) for x in o] for n, o in zip(JOINT_NAMES, self.offsets)}}
+                "offsets": {n: [round(float(x), 5) + 0.0 for x in o]  # + 0.0: no "-0.0" for a mirrored zero
+                            for n, o in zip(JOINT_NAMES, self.offsets)}}
 
     def save(self, path) -> Path:
         from .io import atomic_write
