@@ -127,6 +127,20 @@ def test_decimate_holes_chunk_remove_faces(posed):
     assert len(chunked) < len(body.faces)
 
 
+def test_decimating_a_mesh_split_at_its_seams_keeps_the_seams_shut(posed):
+    body, vertices, _ = posed
+    faces = np.asarray(body.faces)
+    # a UV seam: the faces left of the body's midplane get copies of their vertices
+    left = vertices[faces].mean(axis=1)[:, 0] > 0
+    split_faces = faces.copy()
+    split_faces[left] += len(vertices)
+    split = np.vstack([vertices, vertices])
+    v, f = damage.decimate(split, split_faces, 0.3)
+    assert 0.25 * len(faces) < len(f) < 0.35 * len(faces)
+    _, uses = np.unique(trimesh.Trimesh(v, f).edges_sorted, axis=0, return_counts=True)
+    assert (uses != 1).all()  # welded as it is decimated: no seam opens (unwelded, 3 m of it did)
+
+
 @pytest.mark.parametrize("operation", [damage.floor, damage.debris, damage.prop])
 def test_extras_are_separate_pieces_the_loader_drops(operation, posed):
     from scanrig.io import load_scan
