@@ -7,10 +7,11 @@ says otherwise, twice: going through the inside of the body, the way from the
 shoulder to such a hand does not pass the elbow, and the forearm it makes runs
 through the air. So an end joint is off its limb when its shortest way inside the
 body from its grandparent misses its parent by more than the parent's own bone, and
-most of its own bone lies outside the body. The end joints tested are the hands
-(END_JOINTS): on 100 synthetic test scans x 2 turns the toes were moved 7 times, never
-for the better and once 40 cm away from a right toe (a foot's bone runs along the
-sole, which a floor's removal or a thin shoe leaves without spheres), and the head
+more than OFF_LIMB_OUTSIDE of its own bone lies outside the body. The end joints
+tested are the hands (END_JOINTS): on 100 synthetic test scans x 2 turns the toes were
+moved 7 times, never for the better and once 40 cm away from a right toe (a foot's
+bone runs along the sole, which a floor's removal or a thin shoe leaves without
+spheres), and the head
 never rightly, once wrongly (a head the cloud had cut off from its neck). A hand its
 shoulder does not reach at all (a cloud in pieces at a layered sleeve) misses its elbow
 too, and faces the second test. A hand on the chest fails the first test only (the way
@@ -27,7 +28,8 @@ GRAPH_REACH x r of a sphere. Swept on realval (60 cases, SO(3) and scan damage;
 benchmarks/confidence.py), with the first test alone: 1.25 leaves damaged clouds in
 pieces and moves a head and two hands wrongly (3 scans with a joint over 20 cm); 1.5
 and 2.0 leave one (4 without this step). On those cases the hands it moved had 67-83 %
-of their bone outside, the others at most 25 %.
+of their bone outside, the others at most 25 %; hands folded onto a sleeved avatar's
+belly, 50 cm from the mesh's hand, had 50 % (OFF_LIMB_OUTSIDE's sweep: docs/MODEL_CARD.md).
 """
 from __future__ import annotations
 
@@ -41,6 +43,7 @@ from .skeleton import JOINT_INDEX, PARENTS
 GRAPH_REACH = 1.5
 GRAPH_NEIGHBOURS = 16
 BONE_SAMPLES = 12       # points along a bone for the inside test
+OFF_LIMB_OUTSIDE = 0.4  # share of an end joint's bone outside the body, beyond which it is off its limb
 END_JOINTS = tuple(JOINT_INDEX[n] for n in ("l_hand", "r_hand"))
 
 
@@ -80,8 +83,8 @@ def limb_ends(centers, radii, joints, graph=None) -> tuple[np.ndarray, np.ndarra
             through_parent = from_grandparent[nodes[1]] + from_parent - from_grandparent  # 0: the way passes it
         if through_parent[nodes[2]] <= bone:  # on the way (nan: the grandparent does not reach it at all)
             continue
-        if outside_share(tree, radii, joints[parent], joints[end]) <= 0.5:  # a hand on the chest, by the way of
-            continue                                                         # its forearm: its bone is inside
+        if outside_share(tree, radii, joints[parent], joints[end]) <= OFF_LIMB_OUTSIDE:
+            continue  # a hand on the chest, by the way of its forearm: its bone is inside
         beyond = (through_parent <= bone) & (from_parent <= 2 * bone)
         if not beyond.any():
             continue
