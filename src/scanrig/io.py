@@ -300,7 +300,7 @@ def _clean_mesh(vertices, faces, options: CleanOptions):
         raise ScanError("the mesh has faces that point at missing vertices")
     finite = np.isfinite(vertices).all(axis=1)
     faces = faces[finite[faces].all(axis=1)]
-    vertices, faces = _weld(vertices, faces)
+    vertices, faces = weld(vertices, faces)
     finite = np.isfinite(vertices).all(axis=1)
     vertices, faces = _zip_cracks(vertices, faces, options.crack_width * np.ptp(vertices[finite], axis=0).max())
     # degenerate: a repeated index or (numerically) zero area
@@ -328,7 +328,7 @@ def _clean_mesh(vertices, faces, options: CleanOptions):
     return vertices[used], remap[faces], levels
 
 
-def _weld(vertices, faces):
+def weld(vertices, faces):
     """Merge vertices at exactly the same position (STL soups, UV and normal seams).
 
     Without it every seam would look like a hole and every STL triangle like a piece.

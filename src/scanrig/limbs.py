@@ -3,22 +3,21 @@
 The segmentation can spread a hand's label over the belly of a body whose arms hang
 free (layered, low-poly or sleeved arms): the hand is then placed folded back against
 the torso, 40 cm and more from the mesh's hand, with high confidence. The geometry
-says otherwise, twice: going through the inside of the body, the way from the
-shoulder to such a hand does not pass the elbow, and the forearm it makes runs
-through the air. So an end joint is off its limb when its shortest way inside the
-body from its grandparent misses its parent by more than the parent's own bone, and
-more than OFF_LIMB_OUTSIDE of its own bone lies outside the body. The end joints
-tested are the hands (END_JOINTS): on 100 synthetic test scans x 2 turns the toes were
-moved 7 times, never for the better and once 40 cm away from a right toe (a foot's
-bone runs along the sole, which a floor's removal or a thin shoe leaves without
-spheres), and the head
+says otherwise, twice: going through the inside of the body, the way from the shoulder
+to such a hand does not pass the elbow, and the forearm it makes runs through the air.
+So an end joint is off its limb when its shortest way inside the body from its
+grandparent misses its parent by more than the parent's own bone, and more than
+OFF_LIMB_OUTSIDE of its own bone lies outside the body. The end joints tested are the
+hands (END_JOINTS): on 100 synthetic test scans x 2 turns the toes were moved 7 times,
+never for the better and once 40 cm away from a right toe (a foot's bone runs along
+the sole, which a floor's removal or a thin shoe leaves without spheres), and the head
 never rightly, once wrongly (a head the cloud had cut off from its neck). A hand its
-shoulder does not reach at all (a cloud in pieces at a layered sleeve) misses its elbow
-too, and faces the second test. A hand on the chest fails the first test only (the way
-from the shoulder runs over the chest) and keeps its place. A joint off its limb goes
-to the far end of the limb, the sphere farthest from the parent among those reached
-from the grandparent through the parent, within twice the parent's bone, and the
-refinement network takes it from there to the joint, as it does for every joint.
+shoulder does not reach at all (a cloud in pieces at a layered sleeve) misses its
+elbow too, and faces the second test. A hand on the chest fails the first test only
+(the way from the shoulder runs over the chest) and keeps its place. A joint off its
+limb goes to the far end of the limb, the sphere farthest from the parent among those
+reached from the grandparent through the parent, within twice the parent's bone, and
+the refinement network takes it from there to the joint, as it does for every joint.
 
 "Inside the body" is the spheres' graph: two spheres are joined when their centres
 are within GRAPH_REACH x (r_i + r_j): the packing keeps accepted spheres at least

@@ -11,7 +11,7 @@ import scipy.ndimage
 import trimesh
 from scipy.spatial import cKDTree
 
-from ..geometry import same_position
+from ..io import weld
 from ..skeleton import JOINT_INDEX, JOINT_NAMES, nearest_bone
 
 J = JOINT_INDEX
@@ -213,9 +213,7 @@ def decimate(vertices, faces, keep):
     the decimator moves each copy on its own and would open the seams centimetres wide."""
     import fast_simplification
 
-    index = same_position(vertices)
-    _, first = np.unique(index, return_index=True)
-    vertices, faces = vertices[first], index[faces]
+    vertices, faces = weld(vertices, faces)
     v, f = fast_simplification.simplify(vertices.astype(np.float32), faces.astype(np.int32), 1.0 - keep)
     return v.astype(np.float64), f.astype(np.int64)
 
