@@ -852,6 +852,35 @@ def test_skin_past_a_hands_or_the_heads_reach_follows_it(sample):
     assert left_alone > 500 and mended < 0.15 * left_alone, (mended, left_alone)
 
 
+def test_a_shoes_sole_and_heel_follow_the_foot(sample):
+    """A shoe's sole and heel stand out from the foot's bones farther than a bare foot's
+    skin: the skin nearest the foot's bone or past the end of the shin's, pushed 1 cm
+    farther from the bones, follows the shin and the foot with at least half its
+    weight where it lies within protrusion_m of the foot's reach. Without the foot's
+    end (nearest_ends) 5 of its vertices here follow the thigh or the hips, and with
+    it none."""
+    from scanrig import skin
+    from scanrig.skeleton import bone_distances, bone_segments
+
+    vertices, centers, radii, labels, joints = _skin_inputs(sample)
+    gap, t = bone_distances(vertices, joints)
+    ends, first, last = bone_segments(joints)
+    nearest, rows = gap.argmin(axis=1), np.arange(len(vertices))
+    ankles = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]
+    sole = sample["is_body"] & (np.isin(first[nearest], ankles) | (np.isin(last[nearest], ankles)
+                                                                    & (t[rows, nearest] >= 1)))
+    on_bone = ends[nearest, 0] + np.clip(t[rows, nearest], 0, 1)[:, None] * (ends[nearest, 1] - ends[nearest, 0])
+    shoe = np.where(sole[:, None], vertices + 0.01 * (vertices - on_bone) / gap[rows, nearest][:, None], vertices)
+    weights = skin_weights(shoe, sample["faces"], centers, radii, labels, joints)
+    fixed = skin.plausible_labels(centers, radii, labels, joints)
+    reach = skin.part_reach(centers, radii, fixed, skin.sphere_deformers(centers, fixed, joints), joints)
+    slack = skin.reach_slack(skin._part_distances(bone_distances(shoe, joints)[0], first, last), reach)
+    within = sole & (slack[:, ankles].max(axis=1) >= -skin.SkinOptions().protrusion_m)
+    below_knees = [JOINT_INDEX[f"{side}_{name}"] for side in "lr" for name in ("knee", "ankle", "toe")]
+    assert within.sum() > 300
+    assert (weights[within][:, below_knees].sum(axis=1) < 0.5).sum() == 0
+
+
 def _fingertip_island(sample):
     """The fixed sample's skin weights, and a patch of its right hand's fingertips (the
     vertices within 2 cm of the end of the hand's virtual bone) made to follow the hips."""

@@ -33,12 +33,15 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    that arm wholly). A joint placed far off (an ankle on the
    other foot) would otherwise drag skin that lies nowhere near its bones, and a
    waist sphere labelled as the thigh would let the thigh drag the waist. But skin
-   nearest the end bone of a hand, foot or the head (or the upper half of the neck's
-   bone: the jaw), on a sphere of that end or of the joint above it, where the end's
-   reach fades, follows the end alone, up to protrusion_m past its reach: a thumb, a
-   nose or a chin is too thin or sticks out too far to hold spheres, and the joint two
-   above (the shoulder, the chest), whose reach is the upper arm's or the trunk's,
-   took it, so that it tore away when the elbow or the neck bent.
+   nearest the end bone of a hand, a toe or the head (or the upper half of the neck's
+   bone: the jaw; or the foot's bone, or past the end of the shin's: a shoe's sole and
+   heel), on a sphere of that end or of the joint above it, where the end's reach
+   fades, follows the end alone, up to protrusion_m past its reach (and past the
+   reach of each joint above it): a thumb, a nose or a chin is too thin or sticks out
+   too far to hold spheres, a shoe stands out farther than any bare foot, and the
+   joint two above (the shoulder, the chest, the thigh), whose reach is the upper
+   arm's, the trunk's or the thigh's, took it, so that it tore away when the elbow,
+   the neck or the knee bent.
    (Step 6 lets fingers, which hold no spheres, follow their arm past that reach.)
 3. Within those, a small learned model (`scanrig train skin`, weights/skin.onnx) gives
    the weights from where the vertex lies along and away from each bone and from the
@@ -77,6 +80,7 @@ CAPS = Path(__file__).parent / "weights" / "skin_caps.json"
 TRUNK = [JOINT_INDEX[name] for name in ("hips", "spine", "chest")]
 SPINE = JOINT_INDEX["spine"]  # step 0: its limit is its cap alone, not its median
 HEAD = JOINT_INDEX["head"]
+ANKLES = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]  # step 2: a foot's end reaches up to its ankle
 # step 6: the extremities (their joint, the limb's first joint; left before right)
 EXTREMITIES = (("l_hand", "l_shoulder"), ("r_hand", "r_shoulder"), ("l_toe", "l_hip"), ("r_toe", "r_hip"))
 
@@ -294,28 +298,39 @@ def part_medians(size, labels, options: SkinOptions | None = None) -> np.ndarray
                      for k in range(N_JOINTS)])
 
 
-def reach_weights(part_gap, reach, options: SkinOptions | None = None) -> np.ndarray:
-    """(v, 21) in [0, 1]: how much each joint's turn may move each vertex (step 2's
-    reach): 1 up to reach_fade_m inside the joint's part's reach + reach_margin_m,
-    falling linearly to 0 there; for the joint and each of its ancestors, the least.
-    part_gap (v, 21): the vertices' distances to each part's bones (_part_distances),
-    metres."""
+def reach_slack(part_gap, reach, options: SkinOptions | None = None) -> np.ndarray:
+    """(v, 21) metres: how far inside each joint's part's reach + reach_margin_m each
+    vertex lies (negative: outside it); for the joint and each of its ancestors, the
+    least. part_gap (v, 21): the vertices' distances to each part's bones
+    (_part_distances), metres."""
     options = options or SkinOptions()
     slack = reach + options.reach_margin_m - part_gap
     for j in DEPTH_ORDER:  # parents first
         if PARENTS[j] >= 0:
             slack[:, j] = np.minimum(slack[:, j], slack[:, PARENTS[j]])
+    return slack
+
+
+def reach_weights(slack, options: SkinOptions | None = None) -> np.ndarray:
+    """(v, 21) in [0, 1]: how much each joint's turn may move each vertex (step 2's
+    reach): 1 up to reach_fade_m inside its reach_slack, falling linearly to 0 at 0."""
+    options = options or SkinOptions()
     return np.clip(slack / options.reach_fade_m, 0.0, 1.0)
 
 
 def nearest_ends(gap, t, joints) -> np.ndarray:
-    """(v,) int: for each vertex whose nearest bone is the end bone of a hand, a foot or
+    """(v,) int: for each vertex whose nearest bone is the end bone of a hand, a toe or
     the head, or the upper half of the neck's bone (the jaw hangs below the head
-    joint), that end's joint; else -1. gap, t (v, s): from bone_distances."""
+    joint), that end's joint; for one nearest the foot's bone or past the end of the
+    shin's (a shoe's sole and heel, under and behind the ankle), the ankle; else -1.
+    gap, t (v, s): from bone_distances."""
     _, first, last = bone_segments(joints)
     nearest = gap.argmin(axis=1)
-    jaw = (last[nearest] == HEAD) & (t[np.arange(len(gap)), nearest] >= 0.5)
-    return np.where(jaw, HEAD, np.where(last[nearest] < 0, first[nearest], -1))
+    along = t[np.arange(len(gap)), nearest]
+    start, end = first[nearest], last[nearest]
+    jaw = (end == HEAD) & (along >= 0.5)
+    heel = np.isin(end, ANKLES) & (along >= 1)
+    return np.where(jaw, HEAD, np.where(heel, end, np.where(np.isin(start, ANKLES) | (end < 0), start, -1)))
 
 
 def own_spheres(distance, index, radii) -> np.ndarray:
@@ -342,12 +357,13 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
     _, first, last = bone_segments(joints)
     part_gap = _part_distances(gap, first, last)
     reach = part_reach(centers, radii, labels, deformer, joints, options)
-    fade = reach_weights(part_gap, reach, options)
+    slack = reach_slack(part_gap, reach, options)
+    fade = reach_weights(slack, options)
     own = deformer[own_spheres(distance, index, radii)]
     allowed = NEIGHBOURHOOD[own] & (fade > 0)
     end, rows = nearest_ends(gap, t, joints), np.arange(len(vertices))
     protrusion = ((end >= 0) & ((own == end) | (own == np.asarray(PARENTS)[end]))
-                  & (fade[rows, end] < 1) & (part_gap[rows, end] <= reach[end] + options.reach_margin_m + options.protrusion_m))
+                  & (fade[rows, end] < 1) & (slack[rows, end] >= -options.protrusion_m))
     allowed[protrusion] = False
     allowed[protrusion, end[protrusion]] = True
     lost = ~allowed.any(axis=1)
