@@ -237,11 +237,12 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6)
     foot (a misplaced joint, as in a crouch): weights on a joint or any joint below it
     only within its part's reach (+ the margin), on every vertex, after the smoothing
     too. Without the rule 14 of the 20 joints break it here, 2 to 389 vertices each.
-    (Skin nearest the end bone of a hand, a foot or the head may lie protrusion_m
+    (Skin nearest the end bone of a hand, a foot or the head may lie protrusion_limits
     farther out; step 6 is left out: it gives fingers, which hold no spheres, their
     arm's weights past the reach that the arm's spheres give.)"""
     from scanrig.skeleton import bone_distances, bone_segments
-    from scanrig.skin import SUBTREE, SkinOptions, _part_distances, nearest_ends, part_reach, sphere_deformers
+    from scanrig.skin import (SUBTREE, SkinOptions, _part_distances, nearest_ends, part_reach, protrusion_limits,
+                              sphere_deformers)
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     j = JOINT_INDEX
@@ -253,7 +254,7 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6)
     gap, t = bone_distances(vertices, joints)
     near = _part_distances(gap, first, last)
     options = SkinOptions()
-    margin = options.reach_margin_m + options.protrusion_m * (nearest_ends(gap, t, joints) >= 0)  # a protrusion's
+    margin = options.reach_margin_m + protrusion_limits(nearest_ends(gap, t, joints), options)  # a protrusion's
     for k in range(1, N_JOINTS):
         beyond = near[:, k] > reach[k] + margin
         assert weights[beyond][:, SUBTREE[k]].sum() == 0, k
@@ -264,7 +265,7 @@ def test_no_vertex_follows_a_part_that_does_not_reach_it(sample, without_step_6)
 def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, without_step_6):
     """Within reach_fade_m of the edge of a part's reach (+ the margin) the vertices
     carry less of the part than with a hard edge, and beyond it none (but skin nearest
-    an end bone up to protrusion_m past it; step 6, for fingers, left out as above)."""
+    an end bone up to its protrusion_limits past it; step 6, for fingers, left out as above)."""
     from scanrig import skin
     from scanrig.skeleton import bone_distances, bone_segments
 
@@ -276,7 +277,8 @@ def test_a_joints_weight_fades_out_at_the_edge_of_its_reach(sample, without_step
     gap, t = bone_distances(vertices, joints)
     options = skin.SkinOptions()
     slack = reach + options.reach_margin_m - skin._part_distances(gap, first, last)
-    out = slack + options.protrusion_m * (skin.nearest_ends(gap, t, joints) >= 0)[:, None] < 0  # protrusions: farther
+    # protrusions: farther
+    out = slack + skin.protrusion_limits(skin.nearest_ends(gap, t, joints), options)[:, None] < 0
     faded, fade = skin_weights(*args), options.reach_fade_m
     hard = skin_weights(*args, options=skin.SkinOptions(reach_fade_m=1e-9))
     edge, beyond = 0, 0
@@ -848,17 +850,14 @@ def test_skin_past_a_hands_or_the_heads_reach_follows_it(sample):
         return int((at_end & (weights[rows, end] + weights[rows, np.asarray(PARENTS)[end]] < 0.5)).sum())
 
     mended = torn()
-    left_alone = torn(skin.SkinOptions(protrusion_m=-1.0))
+    left_alone = torn(skin.SkinOptions(protrusion_m=-1.0, worn_protrusion_m=-1.0))
     assert left_alone > 500 and mended < 0.15 * left_alone, (mended, left_alone)
 
 
-def test_a_shoes_sole_and_heel_follow_the_foot(sample):
-    """A shoe's sole and heel stand out from the foot's bones farther than a bare foot's
-    skin: the skin nearest the foot's bone or past the end of the shin's, pushed 1 cm
-    farther from the bones, follows the shin and the foot with at least half its
-    weight where it lies within protrusion_m of the foot's reach. Without the foot's
-    end (nearest_ends) 5 of its vertices here follow the thigh or the hips, and with
-    it none."""
+def _worn(sample, where, push_m):
+    """The fixed sample's skin inputs with the skin nearest some bones (where(first,
+    last, t): bool, per vertex) pushed push_m farther from them, what was pushed, and
+    which of it lies within worn_protrusion_m of the reach of the joints given."""
     from scanrig import skin
     from scanrig.skeleton import bone_distances, bone_segments
 
@@ -866,19 +865,56 @@ def test_a_shoes_sole_and_heel_follow_the_foot(sample):
     gap, t = bone_distances(vertices, joints)
     ends, first, last = bone_segments(joints)
     nearest, rows = gap.argmin(axis=1), np.arange(len(vertices))
-    ankles = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]
-    sole = sample["is_body"] & (np.isin(first[nearest], ankles) | (np.isin(last[nearest], ankles)
-                                                                    & (t[rows, nearest] >= 1)))
+    pushed = sample["is_body"] & where(first[nearest], last[nearest], t[rows, nearest])
     on_bone = ends[nearest, 0] + np.clip(t[rows, nearest], 0, 1)[:, None] * (ends[nearest, 1] - ends[nearest, 0])
-    shoe = np.where(sole[:, None], vertices + 0.01 * (vertices - on_bone) / gap[rows, nearest][:, None], vertices)
-    weights = skin_weights(shoe, sample["faces"], centers, radii, labels, joints)
+    worn = np.where(pushed[:, None], vertices + push_m * (vertices - on_bone) / gap[rows, nearest][:, None], vertices)
     fixed = skin.plausible_labels(centers, radii, labels, joints)
     reach = skin.part_reach(centers, radii, fixed, skin.sphere_deformers(centers, fixed, joints), joints)
-    slack = skin.reach_slack(skin._part_distances(bone_distances(shoe, joints)[0], first, last), reach)
-    within = sole & (slack[:, ankles].max(axis=1) >= -skin.SkinOptions().protrusion_m)
+    slack = skin.reach_slack(skin._part_distances(bone_distances(worn, joints)[0], first, last), reach)
+    return (worn, centers, radii, labels, joints), pushed, slack >= -skin.SkinOptions().worn_protrusion_m
+
+
+def _off(sample, inputs, within, kept, options=None) -> int:
+    """How many vertices of `within` carry under half their weight on the joints `kept`."""
+    weights = skin_weights(inputs[0], sample["faces"], *inputs[1:], options=options)
+    return int((weights[within][:, kept].sum(axis=1) < 0.5).sum())
+
+
+def test_a_shoes_sole_and_heel_follow_the_foot(sample):
+    """A shoe's sole and heel stand out from the foot's bones farther than a bare foot's
+    skin: the skin nearest the foot's bone or past the end of the shin's, pushed 2 cm
+    farther from the bones, follows the shin and the foot with at least half its
+    weight where it lies within worn_protrusion_m of the foot's reach. Without that
+    protrusion 68 of its vertices here follow the thigh or the hips, and with it none."""
+    from scanrig.skin import SkinOptions
+
+    ankles = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]
+    def under_and_behind_the_ankles(first, last, t):
+        return np.isin(first, ankles) | (np.isin(last, ankles) & (t >= 1))
+
+    inputs, sole, near = _worn(sample, under_and_behind_the_ankles, 0.02)
+    within = sole & near[:, ankles].any(axis=1)
     below_knees = [JOINT_INDEX[f"{side}_{name}"] for side in "lr" for name in ("knee", "ankle", "toe")]
     assert within.sum() > 300
-    assert (weights[within][:, below_knees].sum(axis=1) < 0.5).sum() == 0
+    assert _off(sample, inputs, within, below_knees) == 0
+    assert _off(sample, inputs, within, below_knees, SkinOptions(worn_protrusion_m=-1.0)) > 50
+
+
+def test_hair_standing_out_from_the_head_follows_it(sample):
+    """A hair bun or a hat stands out from the head farther than the bare head: the
+    skin nearest the head's bone, pushed 6 cm farther from it, follows the head and the
+    neck with at least half its weight where it lies within worn_protrusion_m of the
+    head's reach. Without that protrusion 3,153 of its vertices here follow the chest
+    or below, and with it none."""
+    from scanrig.skin import SkinOptions
+
+    head = JOINT_INDEX["head"]
+    inputs, hair, near = _worn(sample, lambda first, last, t: (first == head) & (last < 0), 0.06)
+    within = hair & near[:, head]
+    kept = [head, JOINT_INDEX["neck"]]
+    assert within.sum() > 300
+    assert _off(sample, inputs, within, kept) == 0
+    assert _off(sample, inputs, within, kept, SkinOptions(worn_protrusion_m=-1.0)) > 1000
 
 
 def _fingertip_island(sample):

@@ -80,6 +80,7 @@ CAPS = Path(__file__).parent / "weights" / "skin_caps.json"
 TRUNK = [JOINT_INDEX[name] for name in ("hips", "spine", "chest")]
 SPINE = JOINT_INDEX["spine"]  # step 0: its limit is its cap alone, not its median
 HEAD = JOINT_INDEX["head"]
+HANDS = [JOINT_INDEX["l_hand"], JOINT_INDEX["r_hand"]]  # step 2: their protrusions are held closer
 ANKLES = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]  # step 2: a foot's end reaches up to its ankle
 # step 6: the extremities (their joint, the limb's first joint; left before right)
 EXTREMITIES = (("l_hand", "l_shoulder"), ("r_hand", "r_shoulder"), ("l_toe", "l_hip"), ("r_toe", "r_hip"))
@@ -115,7 +116,8 @@ class SkinOptions:
     reach_margin_m: float = 0.015    # step 2: a vertex follows a joint this far past its part's reach
     reach_fade_m: float = 0.04       # step 2: over this much before that, the weight fades out
     reach_fit_factor: float = 1.0    # step 2: a part's reach counts its spheres within this of its limit
-    protrusion_m: float = 0.025      # step 2: how far past an end's reach a protrusion follows the end
+    protrusion_m: float = 0.025      # step 2: how far past a hand's reach a protrusion follows it (a thumb) ...
+    worn_protrusion_m: float = 0.10  # ... and past the head's or a foot's (hair, a hat, a shoe)
     edge_fade: float = 0.5           # step 2: where every joint's fade is under this, the fade's loss goes up
     bone_samples: int = 8            # step 5: points along each bone that mark the body's pieces
     island_reach: float = 1.5        # step 6: an island lies within this many virtual bones of its joint
@@ -333,6 +335,17 @@ def nearest_ends(gap, t, joints) -> np.ndarray:
     return np.where(jaw, HEAD, np.where(heel, end, np.where(np.isin(start, ANKLES) | (end < 0), start, -1)))
 
 
+def protrusion_limits(end, options: SkinOptions | None = None) -> np.ndarray:
+    """(v,) metres: how far past the reach of its end (nearest_ends) each vertex may
+    lie and still follow the end (step 2), 0 where it is nearest none: a hand's
+    protrusions (a thumb) are its own, but a hand resting on the thigh would take the
+    thigh's skin farther out; the head and the feet wear what stands out farther (a
+    hair bun, a hat, a shoe's sole)."""
+    options = options or SkinOptions()
+    limit = np.where(np.isin(end, HANDS), options.protrusion_m, options.worn_protrusion_m)
+    return np.where(end >= 0, limit, 0.0)
+
+
 def own_spheres(distance, index, radii) -> np.ndarray:
     """(v,) int: each vertex's own sphere among its nearest ones (distance, index: (v, k)
     from the k-d tree), the one of least power distance |v - c|^2 - r^2 (step 2; see
@@ -363,7 +376,7 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
     allowed = NEIGHBOURHOOD[own] & (fade > 0)
     end, rows = nearest_ends(gap, t, joints), np.arange(len(vertices))
     protrusion = ((end >= 0) & ((own == end) | (own == np.asarray(PARENTS)[end]))
-                  & (fade[rows, end] < 1) & (slack[rows, end] >= -options.protrusion_m))
+                  & (fade[rows, end] < 1) & (slack[rows, end] >= -protrusion_limits(end, options)))
     allowed[protrusion] = False
     allowed[protrusion, end[protrusion]] = True
     lost = ~allowed.any(axis=1)
