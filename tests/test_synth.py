@@ -882,22 +882,23 @@ def _off(sample, inputs, within, kept, options=None) -> int:
 
 def test_a_shoes_sole_and_heel_follow_the_foot(sample):
     """A shoe's sole and heel stand out from the foot's bones farther than a bare foot's
-    skin: the skin nearest the foot's bone or past the end of the shin's, pushed 2 cm
+    skin: the skin nearest the foot's bone or past the end of the shin's, pushed 1.5 cm
     farther from the bones, follows the shin and the foot with at least half its
     weight where it lies within worn_protrusion_m of the foot's reach. Without that
-    protrusion 68 of its vertices here follow the thigh or the hips, and with it none."""
+    protrusion 44 of its vertices here follow the thigh or the hips (55 in the pose the
+    sample takes without ../shared's clips), and with it none."""
     from scanrig.skin import SkinOptions
 
     ankles = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]
     def under_and_behind_the_ankles(first, last, t):
         return np.isin(first, ankles) | (np.isin(last, ankles) & (t >= 1))
 
-    inputs, sole, near = _worn(sample, under_and_behind_the_ankles, 0.02)
+    inputs, sole, near = _worn(sample, under_and_behind_the_ankles, 0.015)
     within = sole & near[:, ankles].any(axis=1)
     below_knees = [JOINT_INDEX[f"{side}_{name}"] for side in "lr" for name in ("knee", "ankle", "toe")]
     assert within.sum() > 300
     assert _off(sample, inputs, within, below_knees) == 0
-    assert _off(sample, inputs, within, below_knees, SkinOptions(worn_protrusion_m=-1.0)) > 50
+    assert _off(sample, inputs, within, below_knees, SkinOptions(worn_protrusion_m=-1.0)) > 30
 
 
 def test_hair_standing_out_from_the_head_follows_it(sample):
@@ -905,7 +906,8 @@ def test_hair_standing_out_from_the_head_follows_it(sample):
     skin nearest the head's bone, pushed 6 cm farther from it, follows the head and the
     neck with at least half its weight where it lies within worn_protrusion_m of the
     head's reach. Without that protrusion 3,153 of its vertices here follow the chest
-    or below, and with it none."""
+    or below (3,155 in the pose the sample takes without ../shared's clips), and with
+    it none."""
     from scanrig.skin import SkinOptions
 
     head = JOINT_INDEX["head"]

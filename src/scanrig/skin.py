@@ -36,9 +36,10 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    nearest the end bone of a hand, a toe or the head (or the upper half of the neck's
    bone: the jaw; or the foot's bone, or past the end of the shin's: a shoe's sole and
    heel), on a sphere of that end or of the joint above it, where the end's reach
-   fades, follows the end alone, up to protrusion_m past its reach (and past the
-   reach of each joint above it): a thumb, a nose or a chin is too thin or sticks out
-   too far to hold spheres, a shoe stands out farther than any bare foot, and the
+   fades, follows the end alone, up to protrusion_limits past its reach and the reach
+   of each joint above it (protrusion_m for a hand, worn_protrusion_m for the head and
+   the feet): a thumb, a nose or a chin is too thin or sticks out too far to hold
+   spheres, hair, a hat or a shoe stands out farther than any bare body, and the
    joint two above (the shoulder, the chest, the thigh), whose reach is the upper
    arm's, the trunk's or the thigh's, took it, so that it tore away when the elbow,
    the neck or the knee bent.
