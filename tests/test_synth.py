@@ -764,8 +764,9 @@ def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(s
 
 def test_a_loose_piece_takes_the_weights_of_the_body_skin_nearest_it(sample):
     """A piece of the mesh that holds no bone's nearest skin (a scrap beside the right
-    foot) follows the body's skin nearest it; the body's own weights do not change."""
-    from scanrig.skin import loose_vertices
+    foot) follows the body's skin nearest it, and being small moves as one (the mean of
+    those weights); the body's own weights do not change."""
+    from scanrig.skin import _top, loose_vertices
 
     vertices, centers, radii, labels, joints = _skin_inputs(sample)
     faces = sample["faces"]
@@ -784,7 +785,7 @@ def test_a_loose_piece_takes_the_weights_of_the_body_skin_nearest_it(sample):
     assert np.allclose(weights[:len(vertices)], alone, rtol=0, atol=1e-5)
     body = np.flatnonzero(~loose)
     nearest = body[np.argmin(np.linalg.norm(vertices[body][:, None] - scrap[None], axis=2), axis=0)]
-    assert np.allclose(weights[len(vertices):], alone[nearest], atol=1e-6)
+    assert np.allclose(weights[len(vertices):], _top(alone[nearest].mean(axis=0, keepdims=True), 4), atol=1e-6)
     assert alone[foot].argmax() in (JOINT_INDEX["r_toe"], JOINT_INDEX["r_ankle"])
 
 
@@ -917,6 +918,31 @@ def test_hair_standing_out_from_the_head_follows_it(sample):
     assert within.sum() > 300
     assert _off(sample, inputs, within, kept) == 0
     assert _off(sample, inputs, within, kept, SkinOptions(worn_protrusion_m=-1.0)) > 1000
+
+
+def test_a_small_separate_piece_moves_as_one(sample):
+    """A pouch hung on the belt over the hip joint (a separate 6 cm box) takes one set
+    of weights for all its vertices: blended across it, it stretched between the hips
+    and the thigh. The body's own weights stay as they were."""
+    import trimesh
+
+    from scanrig.skin import SkinOptions
+
+    vertices, centers, radii, labels, joints = _skin_inputs(sample)
+    hip = joints[JOINT_INDEX["r_hip"]]
+    nearest = vertices[np.argmin(np.linalg.norm(vertices - hip, axis=1))]
+    box = trimesh.creation.box(extents=(0.06, 0.06, 0.06))
+    pouch = np.asarray(box.vertices) + nearest + 0.03 * (nearest - hip) / np.linalg.norm(nearest - hip)
+    both = np.concatenate([vertices, pouch])
+    faces = np.concatenate([sample["faces"], np.asarray(box.faces) + len(vertices)])
+
+    def weights(options=None):
+        return skin_weights(both, faces, centers, radii, labels, joints, options=options)
+
+    rigid, blended = weights(), weights(SkinOptions(rigid_piece_size=0.0))
+    assert np.ptp(rigid[len(vertices):], axis=0).max() < 1e-6
+    assert np.ptp(blended[len(vertices):], axis=0).max() > 0.1
+    assert np.allclose(rigid[:len(vertices)], blended[:len(vertices)])
 
 
 def _fingertip_island(sample):

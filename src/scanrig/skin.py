@@ -60,6 +60,10 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    on the thigh hold no spheres of their own (too thin), so their own sphere is the
    thigh's and they would stay on the hips when the arm moves. Not where the other
    hand or foot is near (clasped hands), whose labels cannot be told apart.
+7. On meshes, a small piece (under rigid_piece_size mean bone lengths across: an eye,
+   a button, a buckle, a pouch on the belt) takes its vertices' mean weights and moves
+   as one: blended across it, it would stretch between two joints (a pouch between the
+   hips and the thigh tore as the thigh swung).
 """
 from __future__ import annotations
 
@@ -122,6 +126,7 @@ class SkinOptions:
     edge_fade: float = 0.5           # step 2: where every joint's fade is under this, the fade's loss goes up
     bone_samples: int = 8            # step 5: points along each bone that mark the body's pieces
     island_reach: float = 1.5        # step 6: an island lies within this many virtual bones of its joint
+    rigid_piece_size: float = 0.7    # step 7: a piece under this many mean bone lengths across moves as one
     # the per-part caps (in mean bone lengths, and for reach_size_cap in the part's
     # median sphere size): the 99th percentile over the training bodies
     part_size_cap: np.ndarray = dataclasses.field(default_factory=lambda: shipped_caps()["part_size_cap"])
@@ -448,7 +453,7 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model=None,
         taken = weights[body[nearest]] * fade[stray]
         total = taken.sum(axis=1)
         weights[stray[total > 0]] = taken[total > 0] / total[total > 0, None]
-    return limb_islands(vertices, faces, weights, joints, options)
+    return rigid_pieces(vertices, faces, limb_islands(vertices, faces, weights, joints, options), joints, options)
 
 
 def limb_islands(vertices, faces, weights, joints, options: SkinOptions | None = None) -> np.ndarray:
@@ -518,11 +523,7 @@ def loose_vertices(vertices, faces, joints, options: SkinOptions | None = None) 
     (connected over edges, vertices at one position joined: a mesh as given is cut at
     its UV seams) that hold no vertex nearest one of bone_samples points along a bone."""
     options = options or SkinOptions()
-    count, piece = _pieces(len(vertices), _mesh_edges(faces))
-    if count > 1:
-        same = same_position(vertices)
-        count, piece = _pieces(same.max() + 1, _mesh_edges(same[faces]))
-        piece = piece[same]
+    count, piece = _welded_pieces(vertices, faces)
     if count == 1:
         return np.zeros(len(vertices), dtype=bool)
     ends, _, _ = bone_segments(joints)
@@ -532,6 +533,38 @@ def loose_vertices(vertices, faces, joints, options: SkinOptions | None = None) 
     holds = np.zeros(count, dtype=bool)
     holds[piece[nearest]] = True
     return ~holds[piece]
+
+
+def rigid_pieces(vertices, faces, weights, joints, options: SkinOptions | None = None) -> np.ndarray:
+    """Step 7: the weights with each small piece of the mesh (_welded_pieces, under
+    rigid_piece_size mean bone lengths across its bounding box) given its vertices'
+    mean weights, so that it moves as one."""
+    options = options or SkinOptions()
+    count, piece = _welded_pieces(vertices, faces)
+    if count == 1:
+        return weights
+    low, high = np.full((count, 3), np.inf), np.full((count, 3), -np.inf)
+    np.minimum.at(low, piece, vertices)
+    np.maximum.at(high, piece, vertices)
+    small = (np.linalg.norm(high - low, axis=1) < options.rigid_piece_size * _mean_bone_length(joints))[piece]
+    if not small.any():
+        return weights
+    mean = np.zeros((count, weights.shape[1]))
+    np.add.at(mean, piece[small], weights[small])
+    weights = weights.copy()
+    weights[small] = _top(mean[piece[small]], options.max_influences)
+    return weights
+
+
+def _welded_pieces(vertices, faces):
+    """The mesh's pieces, connected over edges with the vertices at one position joined
+    (a mesh as given is cut at its UV seams): their number and each vertex's piece."""
+    count, piece = _pieces(len(vertices), _mesh_edges(faces))
+    if count > 1:
+        same = same_position(vertices)
+        count, piece = _pieces(same.max() + 1, _mesh_edges(same[faces]))
+        piece = piece[same]
+    return count, piece
 
 
 def _mesh_edges(faces) -> np.ndarray:
