@@ -446,14 +446,15 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model=None,
         weights = average @ weights
     # the fade again, not only its mask (the averaging carries a part back out)
     weights = _top(_faded(weights, reach, edge_joint, options.edge_fade), options.max_influences)
-    loose = loose_vertices(vertices, faces, joints, options)
+    pieces = _welded_pieces(vertices, faces)
+    loose = loose_vertices(vertices, faces, joints, options, pieces)
     if loose.any():  # within the loose vertices' own reach (a piece far out keeps its own)
         body, stray = np.flatnonzero(~loose), np.flatnonzero(loose)
         _, nearest = cKDTree(vertices[body]).query(vertices[stray], workers=-1)
         taken = weights[body[nearest]] * fade[stray]
         total = taken.sum(axis=1)
         weights[stray[total > 0]] = taken[total > 0] / total[total > 0, None]
-    return rigid_pieces(vertices, faces, limb_islands(vertices, faces, weights, joints, options), joints, options)
+    return rigid_pieces(vertices, limb_islands(vertices, faces, weights, joints, options), joints, pieces, options)
 
 
 def limb_islands(vertices, faces, weights, joints, options: SkinOptions | None = None) -> np.ndarray:
@@ -518,12 +519,13 @@ def _faded(weights, fade, edge_joint, edge_fade: float) -> np.ndarray:
     return weights
 
 
-def loose_vertices(vertices, faces, joints, options: SkinOptions | None = None) -> np.ndarray:
+def loose_vertices(vertices, faces, joints, options: SkinOptions | None = None, pieces=None) -> np.ndarray:
     """(v,) bool: the vertices of the mesh's loose pieces (step 5), those of its pieces
     (connected over edges, vertices at one position joined: a mesh as given is cut at
-    its UV seams) that hold no vertex nearest one of bone_samples points along a bone."""
+    its UV seams) that hold no vertex nearest one of bone_samples points along a bone.
+    pieces: _welded_pieces(vertices, faces), if known."""
     options = options or SkinOptions()
-    count, piece = _welded_pieces(vertices, faces)
+    count, piece = _welded_pieces(vertices, faces) if pieces is None else pieces
     if count == 1:
         return np.zeros(len(vertices), dtype=bool)
     ends, _, _ = bone_segments(joints)
@@ -535,12 +537,12 @@ def loose_vertices(vertices, faces, joints, options: SkinOptions | None = None) 
     return ~holds[piece]
 
 
-def rigid_pieces(vertices, faces, weights, joints, options: SkinOptions | None = None) -> np.ndarray:
-    """Step 7: the weights with each small piece of the mesh (_welded_pieces, under
-    rigid_piece_size mean bone lengths across its bounding box) given its vertices'
-    mean weights, so that it moves as one."""
+def rigid_pieces(vertices, weights, joints, pieces, options: SkinOptions | None = None) -> np.ndarray:
+    """Step 7: the weights with each small piece of the mesh (pieces: _welded_pieces;
+    under rigid_piece_size mean bone lengths across its bounding box) given its
+    vertices' mean weights, so that it moves as one."""
     options = options or SkinOptions()
-    count, piece = _welded_pieces(vertices, faces)
+    count, piece = pieces
     if count == 1:
         return weights
     low, high = np.full((count, 3), np.inf), np.full((count, 3), -np.inf)
