@@ -888,14 +888,13 @@ def test_a_shoes_sole_and_heel_follow_the_foot(sample):
     weight where it lies within worn_protrusion_m of the foot's reach. Without that
     protrusion 44 of its vertices here follow the thigh or the hips (55 in the pose the
     sample takes without ../shared's clips), and with it none."""
-    from scanrig.skin import SkinOptions
+    from scanrig.skin import ANKLES, SkinOptions
 
-    ankles = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]
     def under_and_behind_the_ankles(first, last, t):
-        return np.isin(first, ankles) | (np.isin(last, ankles) & (t >= 1))
+        return np.isin(first, ANKLES) | (np.isin(last, ANKLES) & (t >= 1))
 
     inputs, sole, near = _worn(sample, under_and_behind_the_ankles, 0.015)
-    within = sole & near[:, ankles].any(axis=1)
+    within = sole & near[:, ANKLES].any(axis=1)
     below_knees = [JOINT_INDEX[f"{side}_{name}"] for side in "lr" for name in ("knee", "ankle", "toe")]
     assert within.sum() > 300
     assert _off(sample, inputs, within, below_knees) == 0

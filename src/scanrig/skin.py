@@ -338,7 +338,7 @@ def nearest_ends(gap, t, joints) -> np.ndarray:
     start, end = first[nearest], last[nearest]
     jaw = (end == HEAD) & (along >= 0.5)
     heel = np.isin(end, ANKLES) & (along >= 1)
-    return np.where(jaw, HEAD, np.where(heel, end, np.where(np.isin(start, ANKLES) | (end < 0), start, -1)))
+    return np.select([jaw, heel, np.isin(start, ANKLES) | (end < 0)], [HEAD, end, start], -1)
 
 
 def protrusion_limits(end, options: SkinOptions | None = None) -> np.ndarray:
