@@ -59,15 +59,11 @@ def run_case(name, vertices, faces, joints, kind, rng):
     units = ("m", "cm", "mm")[rng.integers(3)]
     shift = rng.uniform(-1.0, 1.0, 3)
     moved = (points @ turn.T + shift) / UNIT_SCALE[units]
-    if tris is not None:
-        source = (moved, tris)
-    else:
-        source = moved if normals is None else np.hstack([moved, normals @ turn.T])
     case = Case(name, moved, tris, units, (joints @ turn.T + shift) / UNIT_SCALE[units], turn[:, 1], turn[:, 2],
-                float(np.ptp(vertices[:, 1])), 0.0)
+                float(np.ptp(vertices[:, 1])), 0.0, None if normals is None else normals @ turn.T)
     start, coverage = time.perf_counter(), None
     try:  # scanrig.rig's steps, to keep the cloud's coverage
-        scan = scanrig.load_scan(source)
+        scan = scanrig.load_scan(case.source)
         cloud = scanrig.interior_cloud(scan)
         coverage = cloud.coverage
         check_cloud(cloud)

@@ -514,6 +514,34 @@ def test_a_dataset_posed_from_chosen_clips(tmp_path):
     assert main(["synth", "--n", "1", "--out", str(tmp_path / "other"), "--clips", "no_such_clip"]) == 2
 
 
+def test_a_dataset_given_as_other_kinds_of_input(tmp_path):
+    """--input-kinds: a sample made as a point cloud has points, no faces, its normals and
+    ground truth per point, and reads back as the point cloud it is (eval's cases)."""
+    from scanrig.cli import main
+    from scanrig.eval import load_cases
+
+    out = tmp_path / "ds"
+    assert main(["synth", "--n", "1", "--out", str(out), "--workers", "0", "--quiet",
+                 "--input-kinds", "points_normals:1"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["params"]["input_kinds"] == {"points_normals": 1.0}
+    assert "--input-kinds points_normals:1.0" in manifest["command"]
+    sample = load_sample(sample_path(out, 0))
+    assert sample["meta"]["input"] == "points_normals" and sample["faces"].shape == (0, 3)
+    n = len(sample["vertices"])
+    assert n == 60_000 and sample["normals"].shape == (n, 3) and len(sample["is_body"]) == n
+    assert np.allclose(np.linalg.norm(sample["normals"], axis=1), 1, atol=1e-3)
+    assert dense_weights(sample).shape == (n, N_JOINTS) and 1500 < len(sample["labels"]) < 3000
+    case = next(load_cases(out, rotate_mode="so3", split="test"))
+    assert case.source.shape == (n, 6)  # points with their normals, turned with them
+    turn = np.linalg.lstsq(sample["vertices"].astype(float), case.source[:, :3], rcond=None)[0]
+    assert np.allclose(sample["normals"] @ turn, case.source[:, 3:], atol=1e-4)
+    again = make_sample(seed=0, index=0, params={"input_kinds": {"points_normals": 1.0}})
+    assert np.array_equal(again["vertices"], sample["vertices"])
+    for bad in ("bogus:0.1", "points:2", "points:0.6,soup:0.6", "points"):
+        assert main(["synth", "--n", "1", "--out", str(tmp_path / "bad"), "--input-kinds", bad]) == 2
+
+
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     """A 3-scan dataset: 0 test, 1 val, 2 train."""

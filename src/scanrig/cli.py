@@ -262,6 +262,26 @@ def _lacks_extra(command: str, modules) -> bool:
     return bool(missing)
 
 
+def _input_shares(text: str) -> dict:
+    """'points:0.1,soup:0.05' -> {'points': 0.1, 'soup': 0.05}, checked."""
+    from .synth.damage import INPUT_KINDS
+
+    shares = {}
+    for item in text.split(","):
+        kind, _, share = item.partition(":")
+        if kind not in INPUT_KINDS or kind == "mesh":
+            raise ValueError(f"no input kind {kind!r}; known: {', '.join(k for k in INPUT_KINDS if k != 'mesh')}")
+        try:
+            shares[kind] = float(share)
+        except ValueError:
+            raise ValueError(f"{item!r} is not KIND:SHARE") from None
+        if not 0.0 <= shares[kind] <= 1.0:
+            raise ValueError(f"the share of {kind} must be between 0 and 1")
+    if sum(shares.values()) > 1.0 + 1e-9:
+        raise ValueError("the shares add up to more than 1")
+    return dict(sorted(shares.items()))
+
+
 def _synth(args) -> int:
     if _lacks_extra("synth", ("anny", "torch")):
         return EXIT_USAGE
@@ -284,6 +304,12 @@ def _synth(args) -> int:
             print("scanrig: error: --mocap-share must be between 0 and 1", file=sys.stderr)
             return EXIT_USAGE
         params["mocap_share"] = args.mocap_share
+    if args.input_kinds:
+        try:
+            params["input_kinds"] = _input_shares(args.input_kinds)
+        except ValueError as error:
+            print(f"scanrig: error: --input-kinds: {error}", file=sys.stderr)
+            return EXIT_USAGE
     try:
         summary = synthesize(args.out, args.n, args.seed, workers=args.workers,
                              scheduler=args.scheduler, params=params, motions=motions,
@@ -533,6 +559,9 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--motions", help="folder of BVH clips to pose from (default ../shared/data/motions)")
     synth.add_argument("--clips", help="pose from these clips only: comma-separated names of the motions folder's BVH files, without .bvh")
     synth.add_argument("--mocap-share", type=float, help="share of poses from the clips (default 0.4; the rest are procedural)")
+    synth.add_argument("--input-kinds", metavar="KIND:SHARE,...",
+                       help="give these shares of the samples as other kinds of input than a mesh "
+                            "(synth.damage.INPUT_KINDS: points, scanner_8, soup, ...); default none")
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
     synth.set_defaults(run=_synth)
 

@@ -36,6 +36,16 @@ class Case:
     facing: np.ndarray      # (3,) true facing, unit
     height_m: float
     rotation_deg: float     # how far the case is turned from upright, facing +Z
+    normals: np.ndarray | None = None  # of a point cloud's points, if it has them
+
+    @property
+    def source(self):
+        """What load_scan takes: (vertices, faces) for a mesh, the points (with their
+        normals as columns 3..5) for a point cloud."""
+        from .synth.damage import as_source
+
+        faces = self.faces if self.faces is not None and len(self.faces) else None
+        return as_source(self.vertices, faces, self.normals)
 
 
 def is_synthetic(folder) -> bool:
@@ -83,14 +93,15 @@ def _synthetic_cases(folder, mode, damage, repeats, seed, split):
         index = int(path.stem)
         if split_of(index) != split:
             continue
-        s = load_sample(path, ("vertices", "faces", "units", "joints", "up", "facing", "height_m", "rotation"))
+        s = load_sample(path)
         for r in range(repeats):
             rng = np.random.default_rng([seed, index, r])
             turn = _turn(rng, mode, s["up"])
             placement = turn @ s["rotation"]
             yield Case(f"{index:06d}/{r}", s["vertices"].astype(np.float64) @ turn.T, s["faces"],
                        str(s["units"]), s["joints"].astype(np.float64) @ turn.T, turn @ s["up"],
-                       turn @ s["facing"], float(s["height_m"]), _angle_of(placement))
+                       turn @ s["facing"], float(s["height_m"]), _angle_of(placement),
+                       None if "normals" not in s else s["normals"].astype(np.float64) @ turn.T)
 
 
 def _angle_of(rotation) -> float:
@@ -186,7 +197,7 @@ def evaluate(cases, pipelines=None, *, progress: bool = False, total: int | None
     for case in tqdm(cases, total=total, disable=not progress, desc="eval"):
         start = time.perf_counter()
         try:
-            scan = load_scan((case.vertices, case.faces), units=case.units)
+            scan = load_scan(case.source, units=case.units)
             load_s = time.perf_counter() - start
             cloud = interior_cloud(scan)
             check_cloud(cloud)
@@ -220,7 +231,7 @@ def rig_each(cases, options, *, progress: bool = False, total: int | None = None
     for case in tqdm(cases, total=total, disable=not progress, desc="rig"):
         start = time.perf_counter()
         try:
-            scan = load_scan((case.vertices, case.faces), units=case.units, cleaning=options.cleaning)
+            scan = load_scan(case.source, units=case.units, cleaning=options.cleaning)
             loaded = time.perf_counter()
             cloud = interior_cloud(scan)
             check_cloud(cloud)

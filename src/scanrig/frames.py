@@ -414,7 +414,7 @@ def collect(cases, cache: Path, *, progress: bool = False) -> list:
         if not path.exists():
             record = {"name": case.name}
             try:
-                scan = load_scan((case.vertices, case.faces), units=case.units)
+                scan = load_scan(case.source, units=case.units)
                 cloud = interior_cloud(scan)
                 check_cloud(cloud)
                 clock = _Clock()

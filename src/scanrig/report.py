@@ -101,7 +101,7 @@ def worst_gallery(records, cases, path: Path, count: int = 12) -> str | None:
         ax.axis("off")
     for ax, r in zip(axes.ravel(), [w for w in worst if w["name"] in found]):
         case = found[r["name"]]
-        result = rig((case.vertices, case.faces), RigOptions(skin=False, units=case.units))
+        result = rig(case.source, RigOptions(skin=False, units=case.units))
         points = result.frame.to_canonical(result.scan.vertices)
         points = points[:: max(1, len(points) // 8000)]
         ax.scatter(points[:, 0], points[:, 1], s=0.2, c="#aaaaaa", linewidths=0)

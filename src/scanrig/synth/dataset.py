@@ -68,7 +68,10 @@ def manifest_for(n: int, seed: int, params: dict, motions: Path) -> dict:
 def _options(params: dict) -> str:
     """The command-line options that give these non-default parameters."""
     options = f" --clips {','.join(params['clips'])}" if params.get("clips") else ""
-    return options + (f" --mocap-share {params['mocap_share']}" if "mocap_share" in params else "")
+    options += f" --mocap-share {params['mocap_share']}" if "mocap_share" in params else ""
+    if params.get("input_kinds"):
+        options += " --input-kinds " + ",".join(f"{k}:{v}" for k, v in params["input_kinds"].items())
+    return options
 
 
 def synthesize(out, n: int, seed: int, *, workers: int = 2, scheduler: str | None = None,

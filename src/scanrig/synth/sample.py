@@ -21,7 +21,7 @@ from ..io import load_scan
 from ..skeleton import part_labels
 from ..units import UNIT_SCALE
 from .body import rest_body, rig_joints, sample_phenotype
-from .damage import damage_scan
+from .damage import as_source, damage_scan, input_kind
 from .pose import bvh_poses, limbs_collide, mocap_pose, pose_body, sample_procedural_pose
 
 # 2: spine and chest by rig_joints; 3: the loader keeps touching pieces, drops floors
@@ -74,6 +74,11 @@ def make_sample(seed: int, index: int, params: dict | None = None, motions=MOTIO
     weights = body.joint_weights()
     height = float(np.ptp(vertices[:, 1]))
     scan_v, scan_f, is_body, damage = damage_scan(vertices, body.faces, joints, rng)
+    kind, scan_n = _draw_input_kind(rng, params.get("input_kinds")), None
+    if kind != "mesh":  # the damaged scan as another kind of input: points keep the nearest vertex's is_body
+        damaged = scan_v
+        scan_v, scan_f, scan_n = input_kind(kind, scan_v, scan_f, joints, rng)
+        is_body = is_body[cKDTree(damaged).query(scan_v, workers=1)[1]]
     joints = rig_joints(joints)  # after the damage, which places clothing by bone heads
     # ground truth weights follow the nearest skin point of the clean posed body
     _, nearest = cKDTree(vertices).query(scan_v, workers=1)
@@ -86,8 +91,9 @@ def make_sample(seed: int, index: int, params: dict | None = None, motions=MOTIO
     scale = UNIT_SCALE[units]
     placed_v = (scan_v @ rotation.T + translation) / scale
     placed_joints = (joints @ rotation.T + translation) / scale
+    placed_n = None if scan_n is None else scan_n @ rotation.T
 
-    scan = load_scan((placed_v, scan_f), units=units)
+    scan = load_scan(as_source(placed_v, scan_f, placed_n), units=units)
     cloud = interior_cloud(scan, n_spheres=params["n_spheres"])
     joints_m = placed_joints * scale
     labels = part_labels(cloud.centers, joints_m)
@@ -95,10 +101,12 @@ def make_sample(seed: int, index: int, params: dict | None = None, motions=MOTIO
     attention = 1.0 / (1.0 + joint_distance / params["attention_sigma_m"])
     skin_index, skin_weight = _top_weights(scan_weights, 4)
     meta = {"generator": GENERATOR_VERSION, "seed": seed, "index": index, "phenotype": phenotype,
-            "pose": pose.name, "damage": damage, "yaw_only": yaw_only, "units": units}
+            "pose": pose.name, "damage": damage, "input": kind, "yaw_only": yaw_only, "units": units}
+    extra = {} if placed_n is None else {"normals": placed_n.astype(np.float32)}
     return {
         "vertices": placed_v.astype(np.float32),
-        "faces": scan_f.astype(np.int32),
+        "faces": np.zeros((0, 3), np.int32) if scan_f is None else scan_f.astype(np.int32),  # none: points
+        **extra,
         "is_body": is_body,
         "units": np.array(units),
         "joints": placed_joints.astype(np.float32),
@@ -116,6 +124,18 @@ def make_sample(seed: int, index: int, params: dict | None = None, motions=MOTIO
         "joint_distance_m": joint_distance.astype(np.float32),
         "meta": np.array(json.dumps(meta)),
     }
+
+
+def _draw_input_kind(rng, shares):
+    """The kind of input a sample is given as (INPUT_KINDS): 'mesh' unless `shares`
+    (kind -> probability, the rest 'mesh') draws another. No draw without shares, so
+    datasets made without them keep their samples."""
+    if not shares:
+        return "mesh"
+    names = sorted(shares)
+    p = np.array([shares[n] for n in names], float)
+    pick = rng.choice(len(names) + 1, p=np.append(p, max(0.0, 1.0 - p.sum())))
+    return names[pick] if pick < len(names) else "mesh"
 
 
 def _placement_rotation(rng, yaw_only_share):
