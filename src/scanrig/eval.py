@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import random_rotation
-from .io import ScanError
+from .io import ScanError, as_source
 from .metrics import angle_deg, cd_j2j, hungarian_iou, joint_errors, precision_recall
 from .skeleton import JOINT_NAMES, MIRROR
 from .units import UNIT_SCALE
@@ -42,8 +42,6 @@ class Case:
     def source(self):
         """What load_scan takes: (vertices, faces) for a mesh, the points (with their
         normals as columns 3..5) for a point cloud."""
-        from .synth.damage import as_source
-
         faces = self.faces if self.faces is not None and len(self.faces) else None
         return as_source(self.vertices, faces, self.normals)
 

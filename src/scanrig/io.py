@@ -104,6 +104,14 @@ class Levels(NamedTuple):
     floor_area: float = 0.0  # the floor's area, a share of the body's
 
 
+def as_source(vertices, faces=None, normals=None):
+    """Arrays as load_scan takes them: (vertices, faces) for a mesh, an (n, 3) array
+    for points, (n, 6) with their normals."""
+    if faces is not None:
+        return vertices, faces
+    return vertices if normals is None else np.hstack([vertices, normals])
+
+
 def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
               cleaning: CleanOptions | None = None) -> Scan:
     """Load and clean a scan.

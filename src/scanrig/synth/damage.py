@@ -421,14 +421,6 @@ def _compact(vertices, faces):
     return vertices[used], inverse.reshape(faces.shape)
 
 
-def as_source(vertices, faces=None, normals=None):
-    """An input kind's arrays as load_scan takes them: (vertices, faces) for a mesh, an
-    (n, 3) array for points, (n, 6) with normals."""
-    if faces is not None:
-        return vertices, faces
-    return vertices if normals is None else np.hstack([vertices, normals])
-
-
 def input_kind(kind, vertices, faces, joints, rng):
     """A clean body as one kind of input (INPUT_KINDS): (vertices, faces or None,
     normals or None), seeded by rng."""

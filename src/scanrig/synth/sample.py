@@ -17,11 +17,11 @@ from scipy.spatial.transform import Rotation
 
 from ..geometry import random_rotation
 from ..interior import interior_cloud
-from ..io import load_scan
+from ..io import as_source, load_scan
 from ..skeleton import part_labels
 from ..units import UNIT_SCALE
 from .body import rest_body, rig_joints, sample_phenotype
-from .damage import as_source, damage_scan, input_kind
+from .damage import damage_scan, input_kind
 from .pose import bvh_poses, limbs_collide, mocap_pose, pose_body, sample_procedural_pose
 
 # 2: spine and chest by rig_joints; 3: the loader keeps touching pieces, drops floors
