@@ -35,7 +35,7 @@ def main():
     scan = load_scan((mesh.vertices, mesh.faces[near > 0.05]))
     v, f = scan.vertices, scan.faces
     surface = I._MeshSurface(v, f)
-    queries, _ = I._leaf_cells(surface, 0.01)
+    queries, _, _ = I._octree_leaves(surface, 0.01)
     queries = queries @ surface.rotation.T + surface.origin  # back to the scan's frame
     print(f"{len(f):,} faces (holed), {len(queries):,} queries (octree leaves)\n")
     exact, t_exact = timed(igl.winding_number, v, f, queries)

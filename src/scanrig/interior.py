@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 
 import numpy as np
 import point_cloud_utils as pcu
@@ -118,8 +119,6 @@ def interior_cloud(scan, *, n_spheres: int = 2200,
     else:
         surface = _MeshSurface(points_m, scan.faces)
     centers, radii = _leaf_cells(surface, cell_size)
-    inside = surface.inside(centers)
-    centers, radii = centers[inside], radii[inside]
     keep = _pack_spheres(centers, radii, n_spheres)
     centers_m = centers[keep] @ surface.rotation.T + surface.origin
     return InteriorCloud(centers=centers_m, radii=radii[keep], scale=scan.scale,
@@ -211,7 +210,7 @@ class _MeshSurface(_Surface):
             self.cap_faces = self.cap_faces[outer[self.cap_faces[:, 0]] | outer[self.cap_faces[:, 1]]]
             self.wn_faces = np.ascontiguousarray(np.vstack([wn_faces[~inner], self.cap_faces]))
         samples = np.vstack([samples, _face_samples(self.wn_vertices, self.cap_faces, spacing=0.004)])
-        self.tree = cKDTree(samples)
+        self.tree = cKDTree(samples, balanced_tree=False)  # builds in half the time; queries as fast
         self.extent = np.abs(samples).max()
 
     def _close(self, vertices, faces):
@@ -449,17 +448,18 @@ def _oriented_normals(points, k=10):
     forest = scipy.sparse.coo_matrix((forest.data[smooth] + 1e-12, (forest.row[smooth], forest.col[smooth])),
                                      shape=forest.shape).tocsr()
     count, piece = scipy.sparse.csgraph.connected_components(forest, directed=False)
-    # sign relative to each piece's root, by breadth-first propagation
-    relative = np.zeros(len(points), bool)
+    # sign relative to each piece's root: the parity of the disagreements on the way up
+    # the tree, by pointer jumping (each step doubles the stretch a point has summed)
+    parent = np.arange(len(points))
     roots = np.full(count, -1)
     roots[piece[::-1]] = np.arange(len(points))[::-1]  # first point of each piece
     for root in roots.tolist():
         order, predecessor = scipy.sparse.csgraph.breadth_first_order(
             forest, root, directed=False, return_predecessors=True)
-        child, parent = order[1:], predecessor[order[1:]]
-        disagree = (np.einsum("ij,ij->i", normals[parent], normals[child]) < 0).tolist()
-        for c, par, d in zip(child.tolist(), parent.tolist(), disagree):
-            relative[c] = relative[par] ^ d  # a parent comes before its children
+        parent[order[1:]] = predecessor[order[1:]]
+    relative = np.einsum("ij,ij->i", normals[parent], normals) < 0
+    while (parent[parent] != parent).any():
+        relative, parent = relative ^ relative[parent], parent[parent]
     normals = np.where(relative[:, None], -normals, normals)
     vote = np.sign(np.einsum("ij,ij->i", normals, _towards_outside(points)))
     flip_piece = np.bincount(piece, vote, minlength=count) < 0
@@ -487,13 +487,29 @@ def _towards_outside(points, voxel=0.015):
 # ---------------------------------------------------------------- octree
 
 def _leaf_cells(surface, cell_size):
-    """Leaf cells of the surface octree: centres (c, 3) and depths (c,), metres.
+    """The inside leaf cells of the surface octree (_octree_leaves): centres (c, 3) and
+    depths (c,), metres. A coarse leaf's depth is measured once it is known to be
+    inside: far outside the body the k-d tree's search is at its dearest."""
+    centres, sizes, depths = _octree_leaves(surface, cell_size)
+    inside = surface.inside(centres)
+    for size in np.unique(sizes[inside & np.isnan(depths)]):
+        at = np.flatnonzero(inside & (sizes == size))
+        # a leaf that does not touch the surface is a child of one that does: nearer than 2.6 x its size
+        depths[at], _ = surface.tree.query(centres[at], distance_upper_bound=3 * size, workers=-1)
+    keep = inside & np.isfinite(depths)
+    return centres[keep], depths[keep]
+
+
+def _octree_leaves(surface, cell_size):
+    """Leaf cells of the surface octree: centres (c, 3), sizes (c,) and depths (c,),
+    metres, the depth NaN (not yet measured) but at the finest level.
 
     Start from a cubic grid of 16 cm cells centred on the origin and split every cell
-    that touches the surface, down to `cell_size`. A leaf that does not touch the
-    surface is a child of one that does, so its depth d lies between 0.87 and 2.6 times
-    its size: cells come out finer where the body is thinner, as the paper's octree.
-    Leaves are kept when at least cell_size / 2 deep; the inside test comes later.
+    that touches the surface (whether it does needs the distance only up to its half
+    diagonal), down to `cell_size`. A leaf that does not touch the surface is a child
+    of one that does, so its depth d lies between 0.87 and 2.6 times its size: cells
+    come out finer where the body is thinner, as the paper's octree. The finest leaves
+    are kept when at least cell_size / 2 deep.
     """
     levels = max(0, int(np.ceil(np.log2(0.16 / cell_size))))
     size = cell_size * 2 ** levels
@@ -501,19 +517,20 @@ def _leaf_cells(surface, cell_size):
     axis = (np.arange(-half_count, half_count) + 0.5) * size
     cells = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
     children = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) / 4.0
-    leaves, depths = [], []
-    while len(cells):
-        finest = size <= cell_size * (1 + 1e-9)
+    leaves, sizes = [], []
+    while size > cell_size * (1 + 1e-9):
         half_diagonal = size * np.sqrt(3) / 2
-        # a child of a touching cell is nearer than 2.6 x its size: the bound loses nothing
-        depth, _ = surface.tree.query(cells, distance_upper_bound=3 * size, workers=-1)
-        split = depth <= half_diagonal if not finest else np.zeros(len(cells), bool)
-        leaf = ~split & (depth >= 0.5 * cell_size) & np.isfinite(depth)
-        leaves.append(cells[leaf])
-        depths.append(depth[leaf])
+        depth, _ = surface.tree.query(cells, distance_upper_bound=half_diagonal * (1 + 1e-6), workers=-1)
+        split = depth <= half_diagonal
+        leaves.append(cells[~split])
+        sizes.append(np.full(int((~split).sum()), size))
         cells = (cells[split][:, None, :] + children[None] * size).reshape(-1, 3)
         size /= 2
-    return np.vstack(leaves), np.concatenate(depths)
+    depth, _ = surface.tree.query(cells, distance_upper_bound=3 * size, workers=-1)
+    finest = (depth >= 0.5 * cell_size) & np.isfinite(depth)
+    coarse = sum(len(leaf) for leaf in leaves)
+    return (np.vstack(leaves + [cells[finest]]), np.concatenate(sizes + [np.full(int(finest.sum()), size)]),
+            np.concatenate([np.full(coarse, np.nan), depth[finest]]))
 
 
 # ---------------------------------------------------------------- packing
@@ -548,20 +565,34 @@ def _pack_spheres(centers, radii, n_spheres):
     return best
 
 
-def _greedy_packing(tree, centers, radii, order, overlap):
+def _greedy_packing(tree, centers, radii, order, overlap, batch=128):
     """Accept spheres in `order`; each accepted one blocks the smaller ones it overlaps.
 
     Spheres i and j overlap when |c_i - c_j| < overlap x (r_i + r_j). A later sphere is
     never larger, so the ball of radius 2 x overlap x r_i around i holds all it blocks.
+    The balls are queried `batch` places of the order at a time, for the spheres not yet
+    blocked there; one that an earlier one of its batch blocks is passed over as before.
     """
     blocked = np.zeros(len(radii), bool)
     kept = []
-    for i in order.tolist():
-        if blocked[i]:
+    for start in range(0, len(order), batch):
+        block = order[start:start + batch]
+        block = block[~blocked[block]]
+        if not len(block):
             continue
-        kept.append(i)
-        near = tree.query_ball_point(centers[i], 2 * overlap * radii[i])
-        offset = centers[near] - centers[i]
-        reach = overlap * (radii[i] + radii[near])
-        blocked[np.asarray(near)[np.einsum("ij,ij->i", offset, offset) < reach * reach]] = True
+        near = tree.query_ball_point(centers[block], 2 * overlap * radii[block], return_sorted=False)
+        counts = np.fromiter(map(len, near), np.int64, len(near))
+        j = np.fromiter(itertools.chain.from_iterable(near), np.int64, int(counts.sum()))
+        i = np.repeat(block, counts)
+        offset = centers[j] - centers[i]
+        reach = overlap * (radii[i] + radii[j])
+        hit = np.einsum("ij,ij->i", offset, offset) < reach * reach
+        ends = np.cumsum(np.bincount(np.repeat(np.arange(len(block)), counts)[hit], minlength=len(block))).tolist()
+        j = j[hit]
+        begin = 0
+        for k, end in zip(block.tolist(), ends):
+            if not blocked[k]:
+                kept.append(k)
+                blocked[j[begin:end]] = True
+            begin = end
     return np.asarray(kept, np.int64)
