@@ -394,7 +394,7 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
     cell = np.arange(len(vertices))[:, None] * N_JOINTS + labels[index]
     label_share = np.bincount(cell.ravel(), mix.ravel(), len(vertices) * N_JOINTS).reshape(-1, N_JOINTS)
     gap = gap / _mean_bone_length(joints)
-    features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1)
+    features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1, dtype=np.float32)
     follow = np.where(allowed, fade, 0.0)
     follow[protrusion, end[protrusion]] = 1.0
     # at the edge of every reach (a few vertices a scan): the nearest bone that starts at
@@ -404,7 +404,7 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
     above = SUBTREE.T[own[edge]][:, first] & (fade[edge][:, first] >= 1)
     edge_joint = np.full(len(vertices), -1)
     edge_joint[edge] = first[np.where(above, gap[edge], np.inf).argmin(axis=1)]
-    return features.astype(np.float32), follow.astype(np.float32), fade, edge_joint
+    return features, follow.astype(np.float32), fade, edge_joint
 
 
 @functools.lru_cache(maxsize=1)
@@ -491,7 +491,7 @@ def limb_islands(vertices, faces, weights, joints, options: SkinOptions | None =
         mine = island & (owner[piece] == x)
         other = np.flatnonzero(limb == (x ^ 1))  # the other side's hand or foot
         if mine.any() and len(other):
-            gap, _ = cKDTree(vertices[other]).query(vertices[mine], workers=-1)
+            gap, _ = cKDTree(vertices[other]).query(vertices[mine], distance_upper_bound=r, workers=-1)
             contact = np.zeros(count, dtype=bool)
             contact[piece[np.flatnonzero(mine)[gap < r]]] = True
             mine &= ~contact[piece]
@@ -499,7 +499,8 @@ def limb_islands(vertices, faces, weights, joints, options: SkinOptions | None =
         if not mine.any() or not len(sources):
             continue
         if graph is None:
-            length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1) + 1e-12
+            step = vertices[edges[:, 0]] - vertices[edges[:, 1]]
+            length = np.sqrt(np.einsum("ij,ij->i", step, step)) + 1e-12
             graph = sp.coo_matrix((length, (edges[:, 0], edges[:, 1])), shape=(len(vertices),) * 2).tocsr()
         distance, _, origin = dijkstra(graph, directed=False, indices=sources, min_only=True, limit=r,
                                        return_predecessors=True)
