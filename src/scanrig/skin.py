@@ -89,6 +89,7 @@ HANDS = [JOINT_INDEX["l_hand"], JOINT_INDEX["r_hand"]]  # step 2: their protrusi
 ANKLES = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]  # step 2: a foot's end reaches up to its ankle
 # step 6: the extremities (their joint, the limb's first joint; left before right)
 EXTREMITIES = (("l_hand", "l_shoulder"), ("r_hand", "r_shoulder"), ("l_toe", "l_hip"), ("r_toe", "r_hip"))
+VERTEX_BLOCK = 32_768  # vertices worked out at a time where each vertex's weights are its own (_by_blocks)
 
 
 @functools.lru_cache(maxsize=1)
@@ -366,45 +367,82 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
     vertex's own sphere; and for each vertex the joint that takes what the fade leaves
     at the edge of the reach (edge_fade), (v,) int, -1 away from that edge.
     probabilities: the segmentation's, for step 0 (or None)."""
-    options = options or SkinOptions()
-    labels = plausible_labels(centers, radii, labels, joints, probabilities, options)
-    deformer = sphere_deformers(centers, labels, joints)
-    k = min(options.nearest_spheres, len(centers))
-    distance, index = cKDTree(centers).query(vertices, k=k, workers=-1)
-    distance, index = distance.reshape(len(vertices), k), index.reshape(len(vertices), k)
-    gap, t = bone_distances(vertices, joints)
-    _, first, last = bone_segments(joints)
-    part_gap = _part_distances(gap, first, last)
-    reach = part_reach(centers, radii, labels, deformer, joints, options)
-    slack = reach_slack(part_gap, reach, options)
-    fade = reach_weights(slack, options)
-    own = deformer[own_spheres(distance, index, radii)]
-    allowed = NEIGHBOURHOOD[own] & (fade > 0)
-    end, rows = nearest_ends(gap, t, joints), np.arange(len(vertices))
-    protrusion = ((end >= 0) & ((own == end) | (own == np.asarray(PARENTS)[end]))
-                  & (fade[rows, end] < 1) & (slack[rows, end] >= -protrusion_limits(end, options)))
-    allowed[protrusion] = False
-    allowed[protrusion, end[protrusion]] = True
-    lost = ~allowed.any(axis=1)
-    if lost.any():  # no joint near its sphere's in reach: the in-reach joint of its nearest bone
-        nearest = first[np.where(fade[lost][:, first] > 0, gap[lost], np.inf).argmin(axis=1)]
-        allowed[np.flatnonzero(lost), nearest] = True
-    mix = 1.0 / np.maximum(distance, 1e-4) ** 2
-    mix /= mix.sum(axis=1, keepdims=True)
-    cell = np.arange(len(vertices))[:, None] * N_JOINTS + labels[index]
-    label_share = np.bincount(cell.ravel(), mix.ravel(), len(vertices) * N_JOINTS).reshape(-1, N_JOINTS)
-    gap = gap / _mean_bone_length(joints)
-    features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1, dtype=np.float32)
-    follow = np.where(allowed, fade, 0.0)
-    follow[protrusion, end[protrusion]] = 1.0
-    # at the edge of every reach (a few vertices a scan): the nearest bone that starts at
-    # the deformer or above it and fully reaches the vertex (there is one: the root's
-    # reach is infinite)
-    edge = np.flatnonzero(follow.max(axis=1) < options.edge_fade)
-    above = SUBTREE.T[own[edge]][:, first] & (fade[edge][:, first] >= 1)
-    edge_joint = np.full(len(vertices), -1)
-    edge_joint[edge] = first[np.where(above, gap[edge], np.inf).argmin(axis=1)]
-    return features, follow.astype(np.float32), fade, edge_joint
+    spheres = _SphereParts(centers, radii, labels, joints, probabilities, options or SkinOptions())
+    return _by_blocks(spheres.vertex_features, vertices)
+
+
+def _by_blocks(function, *arrays):
+    """function(*arrays) worked out VERTEX_BLOCK rows at a time, its answers joined: for
+    the steps where each vertex's answer is its own, whose (block, 21) arrays then stay
+    in the processor's cache (a million vertices at once ran 2.5 times slower each)."""
+    blocks = [function(*(a[start:start + VERTEX_BLOCK] for a in arrays))
+              for start in range(0, len(arrays[0]), VERTEX_BLOCK)]
+    if not isinstance(blocks[0], tuple):
+        return np.concatenate(blocks)
+    return tuple(np.concatenate(parts) for parts in zip(*blocks))
+
+
+class _SphereParts:
+    """What the vertices' features need of the spheres (steps 0 to 2): their plausible
+    labels, their deformers, each part's reach and the spheres' k-d tree."""
+
+    def __init__(self, centers, radii, labels, joints, probabilities, options: SkinOptions):
+        self.radii, self.joints, self.options = radii, joints, options
+        self.labels = plausible_labels(centers, radii, labels, joints, probabilities, options)
+        self.deformer = sphere_deformers(centers, self.labels, joints)
+        self.reach = part_reach(centers, radii, self.labels, self.deformer, joints, options)
+        self.tree = cKDTree(centers)
+        self.k = min(options.nearest_spheres, len(centers))
+
+    def vertex_features(self, vertices):
+        """vertex_features's four answers for these vertices."""
+        options, joints, radii, labels, k = self.options, self.joints, self.radii, self.labels, self.k
+        distance, index = self.tree.query(vertices, k=k, workers=-1)
+        distance, index = distance.reshape(len(vertices), k), index.reshape(len(vertices), k)
+        gap, t = bone_distances(vertices, joints)
+        _, first, last = bone_segments(joints)
+        part_gap = _part_distances(gap, first, last)
+        slack = reach_slack(part_gap, self.reach, options)
+        fade = reach_weights(slack, options)
+        own = self.deformer[own_spheres(distance, index, radii)]
+        allowed = NEIGHBOURHOOD[own] & (fade > 0)
+        end, rows = nearest_ends(gap, t, joints), np.arange(len(vertices))
+        protrusion = ((end >= 0) & ((own == end) | (own == np.asarray(PARENTS)[end]))
+                      & (fade[rows, end] < 1) & (slack[rows, end] >= -protrusion_limits(end, options)))
+        allowed[protrusion] = False
+        allowed[protrusion, end[protrusion]] = True
+        lost = ~allowed.any(axis=1)
+        if lost.any():  # no joint near its sphere's in reach: the in-reach joint of its nearest bone
+            nearest = first[np.where(fade[lost][:, first] > 0, gap[lost], np.inf).argmin(axis=1)]
+            allowed[np.flatnonzero(lost), nearest] = True
+        mix = 1.0 / np.maximum(distance, 1e-4) ** 2
+        mix /= mix.sum(axis=1, keepdims=True)
+        cell = np.arange(len(vertices))[:, None] * N_JOINTS + labels[index]
+        label_share = np.bincount(cell.ravel(), mix.ravel(), len(vertices) * N_JOINTS).reshape(-1, N_JOINTS)
+        gap = gap / _mean_bone_length(joints)
+        features = np.concatenate([np.minimum(gap, 4.0), np.clip(t, -1.0, 2.0), label_share], axis=1,
+                                  dtype=np.float32)
+        follow = np.where(allowed, fade, 0.0)
+        follow[protrusion, end[protrusion]] = 1.0
+        # at the edge of every reach (a few vertices a scan): the nearest bone that starts at
+        # the deformer or above it and fully reaches the vertex (there is one: the root's
+        # reach is infinite)
+        edge = np.flatnonzero(follow.max(axis=1) < options.edge_fade)
+        above = SUBTREE.T[own[edge]][:, first] & (fade[edge][:, first] >= 1)
+        edge_joint = np.full(len(vertices), -1)
+        edge_joint[edge] = first[np.where(above, gap[edge], np.inf).argmin(axis=1)]
+        return features, follow.astype(np.float32), fade, edge_joint
+
+    def first_weights(self, vertices, model=None):
+        """Steps 0 to 3 for these vertices: the weights (v, 21), how much each vertex may
+        follow each joint and the joint at the edge of its reach (vertex_features)."""
+        features, reach, _, edge_joint = self.vertex_features(vertices)
+        allowed = reach > 0
+        logits = np.zeros(allowed.shape, dtype=np.float32)
+        several = allowed.sum(axis=1) > 1  # about half the skin may follow one joint only: no model needed
+        if several.any():
+            logits[several] = (model or shipped_model())(features[several])
+        return _faded(masked_softmax(logits, allowed), reach, edge_joint, self.options.edge_fade), reach, edge_joint
 
 
 @functools.lru_cache(maxsize=1)
@@ -431,27 +469,22 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model=None,
     and probabilities (n, 21) the segmentation's for them, if known (step 0).
     """
     options = options or SkinOptions()
-    features, reach, fade, edge_joint = vertex_features(vertices, centers, radii, labels, joints, probabilities,
-                                                        options)
-    allowed = reach > 0
-    logits = np.zeros(allowed.shape, dtype=np.float32)
-    several = allowed.sum(axis=1) > 1  # about half the skin may follow one joint only: no model needed
-    if several.any():
-        logits[several] = (model or shipped_model())(features[several])
-    weights = _faded(masked_softmax(logits, allowed), reach, edge_joint, options.edge_fade)
+    spheres = _SphereParts(centers, radii, labels, joints, probabilities, options)
+    weights, reach, edge_joint = _by_blocks(lambda v: spheres.first_weights(v, model), vertices)
     if faces is None or not len(faces):
-        return _top(weights, options.max_influences)
+        return _by_blocks(lambda w: _top(w, options.max_influences), weights)
     average = _edge_average(len(vertices), faces)
     for _ in range(options.smoothing_rounds):
         weights = average @ weights
     # the fade again, not only its mask (the averaging carries a part back out)
-    weights = _top(_faded(weights, reach, edge_joint, options.edge_fade), options.max_influences)
+    weights = _by_blocks(lambda w, r, e: _top(_faded(w, r, e, options.edge_fade), options.max_influences),
+                         weights, reach, edge_joint)
     pieces = _welded_pieces(vertices, faces)
     loose = loose_vertices(vertices, faces, joints, options, pieces)
     if loose.any():  # within the loose vertices' own reach (a piece far out keeps its own)
         body, stray = np.flatnonzero(~loose), np.flatnonzero(loose)
         _, nearest = cKDTree(vertices[body]).query(vertices[stray], workers=-1)
-        taken = weights[body[nearest]] * fade[stray]
+        taken = weights[body[nearest]] * _by_blocks(spheres.vertex_features, vertices[stray])[2]  # their fade
         total = taken.sum(axis=1)
         weights[stray[total > 0]] = taken[total > 0] / total[total > 0, None]
     return rigid_pieces(vertices, limb_islands(vertices, faces, weights, joints, options), joints, pieces, options)
