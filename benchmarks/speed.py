@@ -1,12 +1,15 @@
 """Speed of the whole chain: `scanrig.rig()` on the test body subdivided to ~107k faces
-(every stage, in process, models loaded), and the `scanrig rig` command's wall time
-including start-up (Python, the libraries, the weights).
+(every stage, in process, models loaded), the `scanrig rig` command's wall time
+including start-up (Python, the libraries, the weights), and rig() once on the body
+subdivided to 1.7M faces with the process's peak memory (the speed issue's targets:
+0.7 s, 1.0 s, and 3 s within 2 GB).
 
-    python benchmarks/speed.py [--repeats 5]
+    python benchmarks/speed.py [--repeats 5] [--no-large]
 """
 import argparse
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -27,6 +30,7 @@ from bodies import body  # noqa: E402
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--no-large", action="store_true", help="skip the 1.7M-face scan")
     args = parser.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores")
     mesh = body(subdivisions=1)
@@ -55,6 +59,14 @@ def main():
                            check=True, capture_output=True)
             commands.append(time.perf_counter() - start)
         print(f"`scanrig rig` (json + glb), wall including start-up: median {np.median(commands):.2f} s")
+    if not args.no_large:
+        large = body(subdivisions=3)
+        start = time.perf_counter()
+        result = scanrig.rig((np.asarray(large.vertices) * 1000.0, np.asarray(large.faces)))
+        wall = time.perf_counter() - start
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20  # KiB on Linux
+        stages = ", ".join(f"{stage} {seconds:.2f}" for stage, seconds in result.timings.items())
+        print(f"{len(large.faces):,} faces: rig() {wall:.2f} s ({stages}); the process's peak memory {peak:.2f} GiB")
 
 
 if __name__ == "__main__":
