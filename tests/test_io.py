@@ -4,6 +4,7 @@ import os
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 from scanrig.io import ScanError, atomic_write, load_scan, write_points_ply
 from scanrig.limits import ScanLimits
@@ -322,6 +323,29 @@ def test_a_dropped_pole_gives_the_up_axis(body):
     cone = trimesh.creation.cone(radius=0.05, height=0.6, sections=16)
     cone.apply_translation([0.7, 0.3, 0.2])
     assert load_scan(trimesh.util.concatenate([body, cone])).pole_axis is None
+
+
+def test_a_rod_hanging_from_the_avatars_gear_is_not_a_pole(body):
+    """A baton hanging from a holster at the back of the hips, too far from the body to
+    touch it (so dropped with the debris) but touching the holster, gives no up: a
+    scanner's pole stands apart from every piece of the body."""
+    from conftest import random_rotation
+
+    v = body.vertices
+    hips = v[(v[:, 1] > 0.95) & (v[:, 1] < 1.0) & (np.abs(v[:, 0]) < 0.1)]
+    back = hips[hips[:, 2].argmin()]
+    holster = trimesh.creation.box(extents=[0.06, 0.14, 0.08]).subdivide().subdivide().subdivide()
+    holster.apply_translation(back + [0, -0.06, -0.04])
+    tilt = np.radians(25)
+    baton = trimesh.creation.cylinder(radius=0.015, height=0.5, sections=16)
+    baton.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2 + tilt, [1, 0, 0]))
+    baton.apply_translation(back + [0, -0.13, -0.085] + 0.25 * np.array([0, -np.cos(tilt), -np.sin(tilt)]))
+    gap_to_body = cKDTree(body.vertices).query(baton.vertices)[0].min()
+    assert cKDTree(holster.vertices).query(baton.vertices)[0].min() < 0.01 < 0.03 < gap_to_body
+    for seed in range(3):
+        scan = load_scan(_turned(trimesh.util.concatenate([body, holster, baton]), random_rotation(seed)))
+        assert len(scan.faces) == len(body.faces) + len(holster.faces)
+        assert scan.pole_axis is None
 
 
 def test_point_cloud_cleaning_drops_debris_and_nan(body):

@@ -522,7 +522,8 @@ def _body_pieces(points, weight, label, count, options: CleanOptions, normals=No
     if floor_up is not None:
         levels = Levels(floor_up, floor_area=float(total[floor].sum() / total[big].sum()))
     else:
-        levels = Levels(pole_axis=_pole_axis(label, total, size, keep, big, centred, weight, axes, spread, options))
+        levels = Levels(pole_axis=_pole_axis(points, label, total, size, keep, big, centred, weight, axes, spread,
+                                             options))
     return keep, big, levels
 
 
@@ -612,17 +613,26 @@ def _is_rod(piece, centred, weight, label, axes, spread, options: CleanOptions) 
     return bool(np.sqrt(np.average((radial - mean) ** 2, weights=w)) < options.rod_roundness * mean)
 
 
-def _pole_axis(label, total, size, keep, big, centred, weight, axes, spread, options: CleanOptions):
+def _pole_axis(points, label, total, size, keep, big, centred, weight, axes, spread, options: CleanOptions):
     """(3,) unit axis (no sign) of the longest straight rod (_is_rod) dropped as not
     the body's, at least pole_min_length of the body's size long and floor_min_area of
-    its area: a scanner's pole, which stands upright; or None. (Arguments as
-    _floor_up's.)"""
+    its area, that stands apart from every piece kept (beyond touch_gap): a scanner's
+    pole, which stands upright beside the body; or None. A rod hanging from the
+    avatar's gear (a baton in its holster) is not one. (Arguments as _floor_up's.)"""
     length = _lengths(spread)
     candidates = np.flatnonzero(~keep & (total >= options.floor_min_area * total[big].sum())
                                 & (length >= options.pole_min_length * size))
     rods = [k for k in candidates[np.argsort(-length[candidates])]
             if _is_rod(k, centred, weight, label, axes, spread, options)]
-    return axes[rods[0]][:, 2] if rods else None
+    if not rods:
+        return None
+    kept = points[keep[label]]
+    tree = cKDTree(kept[:: max(1, len(kept) // 200_000)])
+    for rod in rods:
+        gap, _ = tree.query(points[label == rod], distance_upper_bound=options.touch_gap * size)
+        if not np.isfinite(gap).any():
+            return axes[rod][:, 2]
+    return None
 
 
 def _clean_points(vertices, normals, options: CleanOptions):
