@@ -376,7 +376,7 @@ def _by_blocks(function, *arrays):
     the steps where each vertex's answer is its own, whose (block, 21) arrays then stay
     in the processor's cache (a million vertices at once ran 2.5 times slower each)."""
     blocks = [function(*(a[start:start + VERTEX_BLOCK] for a in arrays))
-              for start in range(0, len(arrays[0]), VERTEX_BLOCK)]
+              for start in range(0, max(len(arrays[0]), 1), VERTEX_BLOCK)]  # one block, if empty
     if not isinstance(blocks[0], tuple):
         return np.concatenate(blocks)
     return tuple(np.concatenate(parts) for parts in zip(*blocks))
