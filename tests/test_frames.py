@@ -127,18 +127,19 @@ def test_the_search_leaves_a_right_frame_alone(body, monkeypatch):
     assert angle_deg(right.up, [0, 1, 0]) < 1 and angle_deg(right.facing, [0, 0, 1]) < 1
 
 
-def test_the_search_tilts_a_frame_that_is_off_back(body, monkeypatch):
-    """The orientation stage answers an up 30 degrees off about the facing axis: the
-    search reads the frames tilted back and takes one nearer the truth. With the up
-    given it may only turn about it, so the tilt stays."""
+def test_a_frame_tilted_off_is_set_upright_by_the_skeleton(body, monkeypatch):
+    """The orientation stage answers an up 15 degrees off about the facing axis: the
+    skeleton found there gives the frame (the search's skeleton frame candidate, or
+    the skeleton frame after it), nearer the truth. With the up given it may only turn
+    about it, so the tilt stays."""
     import scanrig
     from scanrig.metrics import angle_deg
 
-    off = np.radians(30)
+    off = np.radians(15)
     wrong_up = np.array([np.sin(off), np.cos(off), 0.0])
     _orientation_says(monkeypatch, wrong_up, (0, 0, 1))
-    options = dict(skin=False, refine_facing=False, skeleton_frame=False, limb_ends=False)
+    options = dict(skin=False, refine_facing=False, limb_ends=False)
     searched = scanrig.rig(body, **options)
-    assert angle_deg(searched.up, [0, 1, 0]) < 15 and angle_deg(searched.facing, [0, 0, 1]) < 10
+    assert angle_deg(searched.up, [0, 1, 0]) < 7 and angle_deg(searched.facing, [0, 0, 1]) < 10
     given = scanrig.rig(body, up=wrong_up, **options)
     assert angle_deg(given.up, wrong_up) < 1e-6

@@ -6,8 +6,8 @@ way off gives joints that the extractor trusts less and the refinement moves mor
 limbs of unequal lengths, toes pointing back, knees bending forwards, a skeleton whose
 own frame (orient.skeleton_frame) disagrees, a frame the half-turn network doubts.
 `settle_frame` reads the cloud (`read`: segment, extract, refine) in the first frame
-and in the frames around the best so far (`candidates`: the half turns, tilts and
-turns, the skeleton's own frame), each frame once, and keeps the most plausible
+and in the frames around the best so far (`candidates`: the half turns, turns of 45
+deg about up, the skeleton's own frame), each frame once, and keeps the most plausible
 (`plausibility`: a logistic model of those signs, fitted by `scanrig train search` on
 the synthetic val rigs, weights/frame_search.json). It stops when the best is sure or
 its budget of readings is spent.
@@ -40,7 +40,7 @@ FRAME_STEP = 1e-4
 SIGNS = ("confidence", "refine_move", "asymmetry", "toes_ahead", "knees_back", "skeleton_tilt", "skeleton_turn",
          "half_turn", "expected_pck", "weakest_joint")
 KINDS = ("turned round", "upside down about left", "upside down about facing", "skeleton frame",
-         "turned left", "turned right", "tilted forwards", "tilted backwards", "tilted left", "tilted right")
+         "turned left", "turned right")
 
 
 @dataclasses.dataclass
@@ -48,7 +48,6 @@ class FrameSearchOptions:
     """How far the frame search looks. Its plausibility model and when it is sure come
     with the weights (weights/frame_search.json)."""
     budget: int = 16           # readings at most, the first one included
-    tilt_deg: float = 20.0     # the tilted candidates, about left and about facing
     turn_deg: float = 45.0     # the turned candidates, about up
 
 
@@ -233,12 +232,6 @@ def candidates(cloud, reading: Reading, options: FrameSearchOptions, given_up: b
         flipped = upside_down(cloud, up)
         frames["upside down about left"] = (flipped, -facing)
         frames["upside down about facing"] = (flipped, facing)
-        tilt = np.radians(options.tilt_deg)
-        for name, sign in (("tilted forwards", 1.0), ("tilted backwards", -1.0)):
-            frames[name] = (np.cos(tilt) * up + sign * np.sin(tilt) * facing,
-                            np.cos(tilt) * facing - sign * np.sin(tilt) * up)
-        for name, sign in (("tilted left", 1.0), ("tilted right", -1.0)):
-            frames[name] = (np.cos(tilt) * up + sign * np.sin(tilt) * left, facing)
     turned, tilt_deg, _ = skeleton_reading(reading.frame, reading.refined, given_up)
     if tilt_deg <= MAX_SKELETON_TILT_DEG:
         frames["skeleton frame"] = (turned.rotation[1], turned.rotation[2])
