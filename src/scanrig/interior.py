@@ -583,11 +583,12 @@ def _greedy_packing(tree, centers, radii, order, overlap, batch=128):
         near = tree.query_ball_point(centers[block], 2 * overlap * radii[block], return_sorted=False)
         counts = np.fromiter(map(len, near), np.int64, len(near))
         j = np.fromiter(itertools.chain.from_iterable(near), np.int64, int(counts.sum()))
-        i = np.repeat(block, counts)
+        owner = np.repeat(np.arange(len(block)), counts)  # the place in the block each ball's sphere has
+        i = block[owner]
         offset = centers[j] - centers[i]
         reach = overlap * (radii[i] + radii[j])
         hit = np.einsum("ij,ij->i", offset, offset) < reach * reach
-        ends = np.cumsum(np.bincount(np.repeat(np.arange(len(block)), counts)[hit], minlength=len(block))).tolist()
+        ends = np.cumsum(np.bincount(owner[hit], minlength=len(block))).tolist()
         j = j[hit]
         begin = 0
         for k, end in zip(block.tolist(), ends):

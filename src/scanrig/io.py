@@ -504,7 +504,7 @@ def _body_pieces(points, weight, label, count, options: CleanOptions, normals=No
     size = float(np.ptp(points[in_big], axis=0).max())  # the body's
     touching = np.zeros(count, bool)
     if len(small):
-        tree = cKDTree(points[in_big][:: max(1, in_big.sum() // 200_000)])
+        tree = _thinned_tree(points[in_big])
         in_small = np.isin(label, small)
         gap, _ = tree.query(points[in_small], distance_upper_bound=options.part_max_gap * size)
         nearest = np.full(count, np.inf)
@@ -525,6 +525,12 @@ def _body_pieces(points, weight, label, count, options: CleanOptions, normals=No
         levels = Levels(pole_axis=_pole_axis(points, label, total, size, keep, big, centred, weight, axes, spread,
                                              options))
     return keep, big, levels
+
+
+def _thinned_tree(points):
+    """A k-d tree of at most about 200,000 of the points, evenly taken: enough to tell
+    how near a piece comes to the body, on a scan of millions."""
+    return cKDTree(points[:: max(1, len(points) // 200_000)])
 
 
 def _floor_up(points, weight, label, total, size, keep, big, spread, mean, axes, options: CleanOptions, normals=None):
@@ -626,8 +632,7 @@ def _pole_axis(points, label, total, size, keep, big, centred, weight, axes, spr
             if _is_rod(k, centred, weight, label, axes, spread, options)]
     if not rods:
         return None
-    kept = points[keep[label]]
-    tree = cKDTree(kept[:: max(1, len(kept) // 200_000)])
+    tree = _thinned_tree(points[keep[label]])
     for rod in rods:
         gap, _ = tree.query(points[label == rod], distance_upper_bound=options.touch_gap * size)
         if not np.isfinite(gap).any():
