@@ -374,7 +374,8 @@ def vertex_features(vertices, centers, radii, labels, joints, probabilities=None
 def _by_blocks(function, *arrays):
     """function(*arrays) worked out VERTEX_BLOCK rows at a time, its answers joined: for
     the steps where each vertex's answer is its own, whose (block, 21) arrays then stay
-    in the processor's cache (a million vertices at once ran 2.5 times slower each)."""
+    in the processor's cache (on 854k vertices steps 0 to 3 took 4.6 s at once, 3.3 s
+    by blocks)."""
     blocks = [function(*(a[start:start + VERTEX_BLOCK] for a in arrays))
               for start in range(0, max(len(arrays[0]), 1), VERTEX_BLOCK)]  # one block, if empty
     if not isinstance(blocks[0], tuple):
