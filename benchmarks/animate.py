@@ -4,7 +4,7 @@ against limbs, and the Khronos glTF Validator.
 
     python benchmarks/animate.py [--data ../shared/data/realval] [--motions ../shared/data/motions]
                                  [--clips cmu_mb_02_01_walk,mh_pose_fight01,cmu_mb_05_06_dance_pirouettes]
-                                 [--blender] [--validate] [--limit N]
+                                 [--blender] [--validate] [--limit N] [--artist]
 
 Each realval mesh (as it is: upright, its own units) is rigged, then each clip (a walk,
 a MakeHuman pose, an acrobatic clip) baked onto it with `scanrig animate`. Per mesh and
@@ -20,7 +20,10 @@ With --blender the same figures come from the mesh and bones Blender evaluated a
 its default glTF import (tools/blender_check.py; Debian's `blender`), with the largest
 angle between a bone and its limb in Blender, any object Blender scaled or turned,
 and the action's frames against the scene's. --validate runs the glTF Validator
-(tools/gltf) on every rig and animation.
+(tools/gltf) on every rig and animation. --artist also skins two anny bodies (the
+data engine's, `pip install -e '.[synth]'`) at their true joints, with our weights
+and with anny's own artist-made ones, and measures the torn skin of both on the same
+clips: what linear blend skinning with an artist's weights gives.
 Targets (the animation issue): turns within 10 deg, no flips, at most 0.1 % of edges
 over 2x, bones within 5 deg of their limbs, 0 validator errors and warnings.
 """
@@ -134,6 +137,32 @@ def in_blender(report, clip):
             max(report["bone_limb_deg"].values()), moved, report["action_range"], report["frame_range"])
 
 
+ANNY_BODIES = {"slim man": dict(gender=0.1, age=0.6, muscle=0.5, weight=0.5, height=0.5, proportions=0.5),
+               "heavy woman": dict(gender=0.9, age=0.6, muscle=0.5, weight=0.8, height=0.5, proportions=0.5)}
+
+
+def artist(clips, folder):
+    """Rows (weights, body, clip, torn) for the anny bodies of ANNY_BODIES at their true
+    joints, skinned by us and by anny's artist-made weights."""
+    import dataclasses
+
+    from scanrig.synth.body import rest_body, rig_joints
+
+    rows = []
+    for name, phenotype in ANNY_BODIES.items():
+        body = rest_body(phenotype)
+        ours_rig = rig((body.vertices, body.faces)).with_joints(dict(zip(JOINT_NAMES, rig_joints(body.joints()))))
+        assert len(ours_rig.scan.vertices) == len(body.vertices)  # anny's mesh is clean: the loader keeps it
+        theirs = dataclasses.replace(ours_rig, weights=body.joint_weights())
+        for weights, skinned in (("ours", ours_rig), ("anny", theirs)):
+            path = skinned.save(Path(folder) / f"anny.{weights}.rig.glb")
+            for clip in clips:
+                out = Path(folder) / f"anny.{weights}.{clip.stem}.glb"
+                animate(path, clip, out)
+                rows.append((weights, name, clip.stem, torn(out)))
+    return rows
+
+
 def validate(path) -> tuple[int, int]:
     """(errors, warnings) of the Khronos glTF Validator (tools/gltf, after `npm ci` there)."""
     out = subprocess.run(["node", str(ROOT / "tools" / "gltf" / "validate.mjs"), str(path)], capture_output=True,
@@ -150,10 +179,12 @@ def main():
     parser.add_argument("--blender", action="store_true", help="also measure what Blender plays")
     parser.add_argument("--validate", action="store_true", help="also run the glTF Validator on every file")
     parser.add_argument("--limit", type=int, help="the first N meshes only")
+    parser.add_argument("--artist", action="store_true", help="also anny bodies with anny's own weights")
     args = parser.parse_args()
     clips = [Path(args.motions) / f"{c}.bvh" for c in args.clips.split(",")]
-    meshes = sorted(Path(args.data).glob("*/rest.ply"))[: args.limit]
-    if not meshes or not all(c.exists() for c in clips):
+    found = sorted(Path(args.data).glob("*/rest.ply"))
+    meshes = found[: args.limit]  # --limit 0 --artist: the anny bodies alone
+    if not found or not all(c.exists() for c in clips):
         raise SystemExit(f"benchmarks/animate.py: no */rest.ply in {args.data}, or a clip missing from {args.motions}")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
     print(f"data: {len(meshes)} meshes of {args.data} x {len(clips)} clips ({', '.join(c.stem for c in clips)})")
@@ -175,6 +206,7 @@ def main():
                     checks.append((out.name, *report[4:]))
                 if args.validate:
                     checks.append((out.name, *validate(out)))
+        artist_rows = artist(clips, folder) if args.artist else []
     print("\n| seen by | mesh | clip | chest deg | neck, head deg | flip deg | edges over 2x % |"
           "\n|---|---|---|---:|---:|---:|---:|")
     for by, name, clip, chest, head, flips, tear in rows:
@@ -187,6 +219,12 @@ def main():
             if len(part):
                 print(f"| {by} | {clip.stem} | {part[:, 0].max():.1f} | {part[:, 1].max():.1f} | "
                       f"{part[:, 2].max():.1f} | {100 * np.median(part[:, 3]):.3f} | {100 * part[:, 3].max():.3f} |")
+    if artist_rows:
+        print("\n| anny body | clip | edges over 2x %, our weights | anny's weights |\n|---|---|---:|---:|")
+        for name in ANNY_BODIES:
+            for clip in clips:
+                tears = {w: t for w, n, c, t in artist_rows if n == name and c == clip.stem}
+                print(f"| {name} | {clip.stem} | {100 * tears['ours']:.3f} | {100 * tears['anny']:.3f} |")
     if args.blender:
         blend = [c for c in checks if len(c) == 5]
         print(f"\nBlender: bones against limbs up to {max(c[1] for c in blend):.2f} deg; "

@@ -40,6 +40,27 @@ def test_weight_invariants(example):
     assert (on.sum(1) <= 1).all()
 
 
+def test_the_skin_is_smoothed_over_one_length_whatever_the_meshs_resolution(body):
+    """A seam between two joints' weights (at waist height) smoothed on the test body and
+    on it subdivided twice (16 times the faces) blends over the same height on both, a
+    few centimetres (averaging over the mesh's edges blended over 3.8 cm on the body and
+    0.9 cm on its subdivision); the weights still sum to 1."""
+    from scanrig.skin import SkinOptions, smoothed
+
+    vertices, faces = np.asarray(body.vertices), np.asarray(body.faces)
+    fine_vertices, fine_faces = trimesh.remesh.subdivide(*trimesh.remesh.subdivide(vertices, faces))
+    assert np.allclose(fine_vertices[:len(vertices)], vertices)  # subdivision keeps the vertices first
+    blends, widths = [], []
+    for v, f in ((vertices, faces), (fine_vertices, fine_faces)):
+        upper = (v[:, 1] > 1.0).astype(float)
+        weights = smoothed(v, f, np.stack([upper, 1 - upper], axis=1), SkinOptions().smoothing_m)
+        assert np.allclose(weights.sum(axis=1), 1.0)
+        blends.append(weights[:len(vertices), 0])
+        widths.append(np.ptp(vertices[(blends[-1] > 0.1) & (blends[-1] < 0.9), 1]))
+    assert 0.02 < widths[0] < 0.08 and widths[1] == pytest.approx(widths[0], rel=0.25)
+    assert np.percentile(np.abs(blends[0] - blends[1]), 99) < 0.1
+
+
 def _rest_local(document, node):
     from scipy.spatial.transform import Rotation
 

@@ -758,9 +758,9 @@ def test_skin_at_the_edge_of_every_reach_is_not_pushed_onto_the_joints_that_bare
 
 
 def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(sample, without_step_6):
-    """After the averaging over the mesh's edges the fade is applied again: in the outer
-    half of each part's fade band the part carries less weight than with the fade's
-    mask alone (which let the averaging bring a hand's weight back onto the hips).
+    """After the smoothing over the mesh the fade is applied again: in the outer half of
+    each part's fade band the part carries less weight than with the fade's mask alone
+    (which let the smoothing bring a hand's weight back onto the hips).
     (Step 6, which mends fingers, is left out here.)"""
     from scanrig import skin
     from scanrig.skeleton import bone_distances, bone_segments
@@ -771,10 +771,8 @@ def test_the_smoothing_does_not_carry_a_part_back_out_to_the_edge_of_its_reach(s
     options = skin.SkinOptions()
     masked = skin._faded(skin.masked_softmax(skin.shipped_model()(features), fade > 0), fade, edge_joint,
                          options.edge_fade)
-    average = skin._edge_average(len(vertices), faces)
-    for _ in range(options.smoothing_rounds):
-        masked = average @ masked
-    masked = skin._top(masked * (fade > 0), options.max_influences)
+    masked = skin._top(skin.smoothed(vertices, faces, masked, options.smoothing_m) * (fade > 0),
+                       options.max_influences)
     weights = skin_weights(vertices, faces, centers, radii, labels, joints)
     assert np.allclose(weights.sum(axis=1), 1.0, atol=1e-5) and ((weights > 0).sum(axis=1) <= 4).all()
     fixed = skin.plausible_labels(centers, radii, labels, joints)

@@ -48,9 +48,13 @@ at it: the upper arm follows l_shoulder, the thigh l_hip).
    the weights from where the vertex lies along and away from each bone and from the
    labels of its nearest spheres: it learns how wide each joint's blend is on real
    bodies (anny's artist-made weights), which no fixed falloff gets right.
-4. On meshes, two rounds of averaging over the mesh's edges smooth label seams, and
-   step 2's fade is applied again (the averaging would carry a part's weight back out
-   to the edge of its reach); then the 4 largest weights are kept and renormalised.
+4. On meshes, the weights are smoothed over the surface at smoothing_m (1 cm), the same
+   length on a coarse game mesh as on a scan of millions of faces (`smoothed`): the
+   model's weights jump where a vertex's nearest spheres or its own sphere change,
+   and a jump between neighbouring vertices stretches the edge between them when the
+   two joints turn apart (a walk's swinging arms tore the side of the chest). Then
+   step 2's fade is applied again (the smoothing would carry a part's weight back out
+   to the edge of its reach), and the 4 largest weights are kept and renormalised.
 5. A loose piece of a mesh, one that holds none of the skin nearest any bone (a shoe
    sole, a strap or a scrap of hair that the loader keeps beside the body), takes the
    weights of the body's skin nearest it, within its own reach: its own nearest sphere
@@ -74,6 +78,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
@@ -112,7 +117,7 @@ class SkinOptions:
     unlimited: tuple = ("hips", "chest")  # step 0: the parts that keep every label
     max_influences: int = 4          # step 4: joints kept per vertex
     nearest_spheres: int = 8         # step 2: the spheres a vertex's own is chosen among (and the model's labels)
-    smoothing_rounds: int = 2        # step 4: rounds of averaging over the mesh's edges
+    smoothing_m: float = 0.01        # step 4: the smoothing's length over the surface (metres)
     part_size_factor: float = 1.2    # step 0: a part's limit, this times its spheres' median size ...
     part_size_margin_m: float = 0.01  # ... plus this (metres)
     min_part_spheres: int = 4        # step 0: a part of fewer spheres gives them all up
@@ -474,10 +479,8 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model=None,
     weights, reach, edge_joint = _by_blocks(lambda v: spheres.first_weights(v, model), vertices)
     if faces is None or not len(faces):
         return _by_blocks(lambda w: _top(w, options.max_influences), weights)
-    average = _edge_average(len(vertices), faces)
-    for _ in range(options.smoothing_rounds):
-        weights = average @ weights
-    # the fade again, not only its mask (the averaging carries a part back out)
+    weights = smoothed(vertices, faces, weights, options.smoothing_m)
+    # the fade again, not only its mask (the smoothing carries a part back out)
     weights = _by_blocks(lambda w, r, e: _top(_faded(w, r, e, options.edge_fade), options.max_influences),
                          weights, reach, edge_joint)
     pieces = _welded_pieces(vertices, faces)
@@ -616,13 +619,40 @@ def _pieces(n, edges):
                                 directed=False)
 
 
-def _edge_average(n, faces) -> sp.csr_matrix:
-    """(n, n): each vertex's row averages itself and its edge neighbours."""
-    rows = np.concatenate([faces[:, [0, 1, 2]].ravel(), faces[:, [1, 2, 0]].ravel(), np.arange(n)])
-    cols = np.concatenate([faces[:, [1, 2, 0]].ravel(), faces[:, [0, 1, 2]].ravel(), np.arange(n)])
-    adjacency = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    adjacency.data[:] = 1.0  # duplicate edges count once
-    return sp.diags(1.0 / np.asarray(adjacency.sum(axis=1)).ravel()) @ adjacency
+def smoothed(vertices, faces, weights, length) -> np.ndarray:
+    """Step 4's smoothing: weights (v, k) of a mesh's vertices smoothed over its surface
+    at `length` (metres) whatever its resolution: the screened Poisson equation
+    (I + length^2 L) W' = W, L the Laplacian of the surface's graph with edges weighted
+    1/edge length^2. It is solved on clusters one length across (the vertices of one
+    cell of a grid that the mesh's edges join within it: on a coarse mesh each vertex is
+    its own), so the system stays small for a mesh of millions of faces, and brought
+    back to each vertex by a Gaussian over its own cluster and the clusters next to it.
+    Averaging over the mesh's edges instead smooths a fine mesh too little and a
+    coarse one too much."""
+    n = len(vertices)
+    edges = _mesh_edges(faces)
+    cell = np.floor((vertices - vertices.min(axis=0)) / length).astype(np.int64)
+    span = cell.max(axis=0) + 1
+    cell = (cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2]
+    within = cell[edges[:, 0]] == cell[edges[:, 1]]
+    count, cluster = _pieces(n, edges[within])
+    member = sp.csr_matrix((np.ones(n), (np.arange(n), cluster)), shape=(n, count))
+    size = np.bincount(cluster, minlength=count)[:, None]
+    centroid = (member.T @ vertices) / size
+    across = cluster[edges[~within]]
+    key = np.unique(np.minimum(across[:, 0], across[:, 1]) * count + np.maximum(across[:, 0], across[:, 1]))
+    first, second = key // count, key % count
+    gap = np.linalg.norm(centroid[first] - centroid[second], axis=1)
+    link = (length / np.maximum(gap, 0.5 * length)) ** 2  # clusters closer than half a cell: as if half
+    graph = sp.coo_matrix((np.r_[link, link], (np.r_[first, second], np.r_[second, first])), shape=(count, count))
+    graph = graph.tocsc()
+    system = sp.diags(1.0 + np.asarray(graph.sum(axis=1)).ravel()) - graph
+    smooth = scipy.sparse.linalg.splu(system.tocsc()).solve((member.T @ weights.astype(np.float64)) / size)
+    near = (member @ (graph != 0) + member).tocoo()
+    offset = (vertices[near.row] - centroid[near.col]).astype(np.float32)
+    kernel = np.exp(np.einsum("ij,ij->i", offset, offset) * np.float32(-0.5 / length ** 2))
+    back = sp.csr_matrix((kernel, (near.row, near.col)), shape=(n, count))
+    return (sp.diags(1.0 / np.asarray(back.sum(axis=1)).ravel()) @ back) @ smooth
 
 
 def _top(weights, count) -> np.ndarray:
