@@ -72,3 +72,17 @@ def same_position(points) -> np.ndarray:
     rank = np.empty(len(first), np.int64)
     rank[np.argsort(first)] = np.arange(len(first))
     return rank[group]
+
+
+def grid_cells(points, spacing):
+    """Grid voxel of each point, on a grid centred on the origin.
+
+    Returns cell : (n,) int, the voxel's index among the occupied ones, and
+    count : (c,) int, points per occupied voxel.
+    """
+    keys = np.floor(points / spacing).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, cell, count = np.unique(flat, return_inverse=True, return_counts=True)
+    return cell.ravel(), count

@@ -35,6 +35,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 from scipy.spatial import cKDTree
 
+from .geometry import grid_cells
 from .io import Scan, load_scan, triangle_areas
 
 MAX_WINDING_FACES = 60_000   # larger meshes are grid-clustered for the inside test...
@@ -342,26 +343,12 @@ def _hole_caps(vertices, faces):
     return centre, np.column_stack([b[keep], a[keep], n + loop[keep]]).astype(np.int64)
 
 
-def _grid_cells(points, spacing):
-    """Grid voxel of each point, on a grid centred on the origin.
-
-    Returns cell : (n,) int, the voxel's index among the occupied ones, and
-    count : (c,) int, points per occupied voxel.
-    """
-    keys = np.floor(points / spacing).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, cell, count = np.unique(flat, return_inverse=True, return_counts=True)
-    return cell.ravel(), count
-
-
 def _cluster_vertices(vertices, faces, spacing):
     """Vertex clustering on a grid: (vertices, faces) of the coarser triangle soup.
 
     Faces that collapse are dropped; the chain stays closed where the input was.
     """
-    cell, count = _grid_cells(vertices, spacing)
+    cell, count = grid_cells(vertices, spacing)
     means = np.stack([np.bincount(cell, vertices[:, i]) for i in range(3)], axis=1)
     means /= count[:, None]
     faces = cell[faces]
@@ -415,7 +402,7 @@ def _subtriangle_centroids(level):
 
 def _voxel_means(points, spacing, normals=None):
     """Average points (and normals) per grid voxel centred on the origin."""
-    cell, count = _grid_cells(points, spacing)
+    cell, count = grid_cells(points, spacing)
     means = np.stack([np.bincount(cell, points[:, i]) for i in range(3)], axis=1) / count[:, None]
     if normals is None:
         return means

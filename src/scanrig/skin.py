@@ -82,7 +82,7 @@ import scipy.sparse.linalg
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from .geometry import same_position
+from .geometry import grid_cells, same_position
 from .skeleton import JOINT_INDEX, N_JOINTS, PARENTS, bone_distances, bone_segments
 
 WEIGHTS = Path(__file__).parent / "weights" / "skin.onnx"
@@ -631,9 +631,7 @@ def smoothed(vertices, faces, weights, length) -> np.ndarray:
     coarse one too much."""
     n = len(vertices)
     edges = _mesh_edges(faces)
-    cell = np.floor((vertices - vertices.min(axis=0)) / length).astype(np.int64)
-    span = cell.max(axis=0) + 1
-    cell = (cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2]
+    cell, _ = grid_cells(vertices - vertices.min(axis=0), length)
     within = cell[edges[:, 0]] == cell[edges[:, 1]]
     count, cluster = _pieces(n, edges[within])
     member = sp.csr_matrix((np.ones(n), (np.arange(n), cluster)), shape=(n, count))
