@@ -56,6 +56,26 @@ def test_ply_point_normals_are_read(tmp_path, body):
     assert scan.is_point_cloud and np.allclose(scan.normals, [1, 0, 0])
 
 
+@pytest.mark.parametrize("with_normals", [False, True])
+def test_an_ascii_ply_point_cloud_loads(tmp_path, body, with_normals):
+    """As scanners' and MeshLab's exports write them (trimesh reads an ASCII PLY's
+    columns into a dict, a binary one's into a structured array)."""
+    points = np.asarray(body.vertices)
+    columns = np.hstack([points, np.tile([0.0, 1.0, 0.0], (len(points), 1))]) if with_normals else points
+    names = ("x", "y", "z", "nx", "ny", "nz")[:columns.shape[1]]
+    header = (f"ply\nformat ascii 1.0\nelement vertex {len(points)}\n"
+              + "".join(f"property float {n}\n" for n in names) + "end_header\n")
+    path = tmp_path / "ascii.ply"
+    with open(path, "w") as f:
+        f.write(header)
+        np.savetxt(f, columns, fmt="%.6f")
+    scan = load_scan(path)
+    assert scan.is_point_cloud and len(scan.vertices) == len(np.unique(points.round(6), axis=0))
+    assert (scan.normals is not None) == with_normals
+    if with_normals:
+        assert np.allclose(scan.normals, [0, 1, 0])
+
+
 def test_in_memory_inputs(body):
     assert len(load_scan(body).faces) == len(body.faces)
     assert len(load_scan((body.vertices, body.faces)).faces) == len(body.faces)

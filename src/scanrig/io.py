@@ -292,11 +292,15 @@ def _check_ply_header(path, limits):
 
 
 def _ply_normals(geometry):
-    """Per-vertex normals stored in a PLY's vertex element, if any."""
+    """Per-vertex normals stored in a PLY's vertex element, if any. trimesh keeps a
+    binary PLY's element as a structured array and an ASCII one's as a dict of columns."""
     raw = geometry.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
-    if raw is None or not all(k in raw.dtype.names for k in ("nx", "ny", "nz")):
+    if raw is None:
         return None
-    return np.column_stack([raw["nx"], raw["ny"], raw["nz"]]).astype(np.float64)
+    names = (raw.dtype.names or ()) if isinstance(raw, np.ndarray) else raw
+    if not all(k in names for k in ("nx", "ny", "nz")):
+        return None
+    return np.column_stack([np.ravel(raw[k]) for k in ("nx", "ny", "nz")]).astype(np.float64)
 
 
 # ---------------------------------------------------------------- cleaning
