@@ -56,6 +56,26 @@ def test_ply_point_normals_are_read(tmp_path, body):
     assert scan.is_point_cloud and np.allclose(scan.normals, [1, 0, 0])
 
 
+@pytest.mark.parametrize("columns", ["xyz", "xyz i", "xyz rgb", "xyz rgb01", "xyz n", "xyz n rgb", "xyz rgb n"])
+def test_xyz_columns_after_the_position(tmp_path, body, columns):
+    """An .xyz file's normals are the first three columns after the position that are
+    unit vectors; colours (0-255 or 0-1) and intensities are not normals."""
+    points = np.asarray(body.vertices)
+    rng = np.random.default_rng(0)
+    normals = rng.normal(size=points.shape)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    extra = {"i": rng.random((len(points), 1)), "rgb": rng.integers(0, 256, points.shape),
+             "rgb01": rng.random(points.shape), "n": normals}
+    table = np.hstack([points] + [extra[c] for c in columns.split()[1:]])
+    np.savetxt(tmp_path / "cloud.xyz", table, fmt="%.6f")
+    scan = load_scan(tmp_path / "cloud.xyz")
+    assert scan.is_point_cloud and len(scan.vertices) == len(np.unique(points.round(6), axis=0))
+    assert (scan.normals is not None) == ("n" in columns.split())
+    if scan.normals is not None:
+        _, row = cKDTree(points).query(scan.vertices)
+        assert np.allclose(scan.normals, normals[row], atol=1e-4)
+
+
 @pytest.mark.parametrize("with_normals", [False, True])
 def test_an_ascii_ply_point_cloud_loads(tmp_path, body, with_normals):
     """As scanners' and MeshLab's exports write them (trimesh reads an ASCII PLY's
@@ -128,6 +148,7 @@ def test_empty_file(tmp_path):
     ("bad.glb", b"glTF-garbage-garbage-garbage"),
     ("bad.npy", b"\x93NUMPY garbage"),
     ("bad.xyz", b"1 2\n3 4 5 6\nseven\n"),
+    ("short.xyz", b"1 2\n3 4\n"),
 ])
 def test_unreadable_files(tmp_path, name, content):
     (tmp_path / name).write_bytes(content)

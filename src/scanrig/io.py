@@ -120,7 +120,8 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     ----------
     source : path-like, trimesh.Trimesh, trimesh.PointCloud, (V, F) tuple or (n, 3|6) array
       a file (.obj .ply .stl .off .glb .gltf meshes; .ply .xyz .npy points, optionally
-      with normals as columns 3..5) or geometry already in memory
+      with normals: an .npy's columns 3..5, an .xyz's first unit-vector columns after
+      the position) or geometry already in memory
     units : 'auto', 'm', 'cm' or 'mm'
       'auto' picks the unit in which the body is 0.5 to 2.5 m tall
     limits : ScanLimits
@@ -263,13 +264,21 @@ def _from_point_array(array):
 
 
 def _read_xyz(path):
+    """An .xyz file's points (n, 3), with their normals as columns 3 to 5 if it holds
+    any: the first three columns after the position that are unit vectors on nearly
+    every line (exports also write colours, 0-255 or 0-1, and intensities)."""
     try:
         array = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
     except Exception:
-        raise ScanError("not a readable .xyz file (expected 3 or 6 numbers per line)") from None
-    if array.shape[1] not in (3, 6):
-        raise ScanError(f"an .xyz file needs 3 or 6 numbers per line, found {array.shape[1]}")
-    return array
+        raise ScanError("not a readable .xyz file (expected the same count of numbers, 3 or more, "
+                        "on every line)") from None
+    if array.shape[1] < 3:
+        raise ScanError(f"an .xyz file needs at least 3 numbers per line, found {array.shape[1]}")
+    for start in range(3, array.shape[1] - 2):
+        length = np.linalg.norm(array[:, start:start + 3], axis=1)
+        if np.mean(np.abs(length - 1.0) < 0.01) >= 0.99:
+            return np.hstack([array[:, :3], array[:, start:start + 3]])
+    return array[:, :3]
 
 
 def _check_ply_header(path, limits):
