@@ -83,6 +83,18 @@ def test_point_cloud_input(body, with_normals):
     assert 1800 <= len(cloud) <= 2600
 
 
+def test_a_surface_turned_inside_out_gives_the_same_cloud(body):
+    """A mesh wound inside out (a mirrored export) and points whose normals point into
+    the body are read the right way out."""
+    cloud = interior_cloud(load_scan(body), n_spheres=300)
+    inverted = interior_cloud((np.asarray(body.vertices), np.asarray(body.faces)[:, ::-1]), n_spheres=300)
+    assert np.allclose(inverted.centers, cloud.centers, atol=1e-9) and np.allclose(inverted.radii, cloud.radii, atol=1e-9)
+    points, face = trimesh.sample.sample_surface(body, 20000, seed=0)
+    outwards = interior_cloud(np.hstack([points, body.face_normals[face]]), n_spheres=300)
+    inwards = interior_cloud(np.hstack([points, -body.face_normals[face]]), n_spheres=300)
+    assert np.allclose(inwards.centers, outwards.centers, atol=1e-9)
+
+
 def test_takes_whatever_load_scan_takes(body, tmp_path):
     """A trimesh, (V, F) arrays, a point array or a path give the cloud of the loaded scan."""
     expected = interior_cloud(load_scan(body), n_spheres=300)

@@ -190,13 +190,17 @@ class _MeshSurface(_Surface):
             wn_vertices, wn_faces = _cluster_vertices(vertices, faces, WINDING_SPACING)
         else:
             wn_vertices, wn_faces = vertices, faces
+        corners = wn_vertices[wn_faces]
+        # the volume it encloses, by the divergence theorem (the frame's origin is the
+        # vertices' mean): negative for a mesh wound inside out, as a mirrored export is
+        if np.einsum("ij,ij->", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])) < 0:
+            wn_faces, corners = wn_faces[:, ::-1], corners[:, ::-1]
         self._close(wn_vertices, wn_faces)
         if len(vertices) <= MAX_DISTANCE_SAMPLES:
             samples = [vertices, _face_samples(vertices, faces, spacing=0.004, vertices_cover=True)]
         else:  # a dense mesh: its faces alone sample it finely enough
             samples = [_face_samples(vertices, faces, spacing=0.003)]
         samples = np.vstack(samples)
-        corners = wn_vertices[wn_faces]
         centres = corners.mean(axis=1)
         normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
@@ -272,6 +276,8 @@ class _PointSurface(_Surface):
         else:
             self.points, self.normals = _voxel_means(points, self.NORMAL_SPACING, normals @ self.rotation)
         self.areas = self._areas(self.points)
+        if np.einsum("i,ij,ij->", self.areas, self.points, self.normals) < 0:  # the volume, as for a mesh:
+            self.normals = -self.normals  # normals given pointing into the body
         inner, inwards = _layers(self._winding, self.points, self.normals)
         self.normals[inwards] *= -1
         if inner.any():  # the distances and the winding number from the outer layer alone
