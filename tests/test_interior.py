@@ -88,7 +88,8 @@ def test_a_surface_turned_inside_out_gives_the_same_cloud(body):
     the body are read the right way out."""
     cloud = interior_cloud(load_scan(body), n_spheres=300)
     inverted = interior_cloud((np.asarray(body.vertices), np.asarray(body.faces)[:, ::-1]), n_spheres=300)
-    assert np.allclose(inverted.centers, cloud.centers, atol=1e-9) and np.allclose(inverted.radii, cloud.radii, atol=1e-9)
+    assert np.allclose(inverted.centers, cloud.centers, atol=1e-9)
+    assert np.allclose(inverted.radii, cloud.radii, atol=1e-9)
     points, face = trimesh.sample.sample_surface(body, 20000, seed=0)
     outwards = interior_cloud(np.hstack([points, body.face_normals[face]]), n_spheres=300)
     inwards = interior_cloud(np.hstack([points, -body.face_normals[face]]), n_spheres=300)
