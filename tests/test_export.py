@@ -251,6 +251,19 @@ def test_animate_command_refuses_a_non_rig(tmp_path, capsys):
     assert not (tmp_path / "o.glb").exists()
 
 
+@pytest.mark.parametrize("content", [b"not a motion\n", (MOTIONS / "cmu_mb_02_01_walk.bvh").read_bytes()[:2000]])
+def test_animate_command_names_a_bad_clip(tmp_path, example, capsys, content):
+    """A file that is no BVH, or a BVH cut short: one line naming the clip, not the rig."""
+    from scanrig.cli import main
+
+    rig, clip = example.save(tmp_path / "scan.rig.glb"), tmp_path / "clip.bvh"
+    clip.write_bytes(content)
+    assert main(["animate", str(rig), str(clip), "-o", str(tmp_path / "o.glb")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"scanrig: error: {clip}: ") and err.count("\n") == 1 and str(rig) not in err
+    assert not (tmp_path / "o.glb").exists()
+
+
 def test_glb_keeps_texture_and_colours(tmp_path, body, validator):
     from PIL import Image
 

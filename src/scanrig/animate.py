@@ -202,13 +202,20 @@ def frame_step(motion, max_frames: int = 600) -> int:
 
 
 def animate(rig_path, motion_path, out_path, *, max_frames: int = 600):
-    """Bake a BVH clip onto a rigged GLB (see frame_step); returns (frames, seconds)."""
+    """Bake a BVH clip onto a rigged GLB (see frame_step); returns (frames, seconds).
+    A ValueError names the file at fault: the rig's or the clip's."""
     from .io import atomic_write
 
-    rig = load_rig_glb(rig_path)
-    motion = read_bvh(motion_path)
-    step = frame_step(motion, max_frames)
-    turns, clip, clip_rest = upright_clip(motion, step)
+    try:
+        rig = load_rig_glb(rig_path)
+    except ValueError as error:
+        raise ValueError(f"{rig_path}: {error}") from None
+    try:
+        motion = read_bvh(motion_path)
+        step = frame_step(motion, max_frames)
+        turns, clip, clip_rest = upright_clip(motion, step)
+    except ValueError as error:
+        raise ValueError(f"{motion_path}: {error}") from None
     rest = rig.upright_joints()
     # the clip's hips scaled to the rig's
     feet = min(rest[JOINT_INDEX["l_toe"], 1], rest[JOINT_INDEX["r_toe"], 1])

@@ -243,8 +243,11 @@ def _animate(args) -> int:
         frames, seconds = animate(args.rig, args.motion, args.out)
         if args.preview:
             write_preview_strip(args.out, Path(args.out).with_suffix(".png"))
-    except (ValueError, OSError) as error:
-        print(f"scanrig: error: {args.rig}: {error}", file=sys.stderr)
+    except ValueError as error:  # it names the file at fault
+        print(f"scanrig: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as error:
+        print(f"scanrig: error: {error.filename or args.out}: {error.strerror or error}", file=sys.stderr)
         return EXIT_USAGE
     print(f"{args.out}: {frames} frames, {seconds:.1f} s of {Path(args.motion).name}")
     return EXIT_OK
