@@ -276,8 +276,9 @@ class _PointSurface(_Surface):
         else:
             self.points, self.normals = _voxel_means(points, self.NORMAL_SPACING, normals @ self.rotation)
         self.areas = self._areas(self.points)
-        if np.einsum("i,ij,ij->", self.areas, self.points, self.normals) < 0:  # the volume, as for a mesh:
-            self.normals = -self.normals  # normals given pointing into the body
+        # the volume, as for a mesh: negative for normals given pointing into the body
+        if np.einsum("i,ij,ij->", self.areas, self.points, self.normals) < 0:
+            self.normals = -self.normals
         inner, inwards = _layers(self._winding, self.points, self.normals)
         self.normals[inwards] *= -1
         if inner.any():  # the distances and the winding number from the outer layer alone
