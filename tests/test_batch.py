@@ -35,11 +35,14 @@ def test_inputs_from_files_folders_and_globs(tmp_path):
     _scans(tmp_path / "a" / "deep", 2)
     _scans(tmp_path / "b", 1)
     (tmp_path / "b" / "notes.txt").write_text("not a scan")
+    (tmp_path / "a" / "deep" / "sizes.csv").write_text("a table, not a scan")  # a folder search passes it over
     (tmp_path / "b" / "scan00.rig.glb").write_text("our own output")
     found, missing = collect_inputs([str(tmp_path / "a"), str(tmp_path / "b" / "*.ply"),
                                      str(tmp_path / "nothing.ply"), str(tmp_path / "b" / "scan00.ply")])
     assert [str(rel) for _, rel in found] == ["deep/scan00", "deep/scan01", "scan00"]  # no duplicate
     assert missing == [(str(tmp_path / "nothing.ply"), "file not found")]
+    # a glob asks for text clouds by name
+    assert [str(rel) for _, rel in collect_inputs([str(tmp_path / "b" / "*.txt")])[0]] == ["notes"]
     # one output name for two scans: each gets its own
     jobs, _ = plan([str(tmp_path / "a" / "deep" / "scan00.ply"), str(tmp_path / "b" / "scan00.ply")],
                    tmp_path / "out", ("json",))

@@ -76,6 +76,24 @@ def test_xyz_columns_after_the_position(tmp_path, body, columns):
         assert np.allclose(scan.normals, normals[row], atol=1e-4)
 
 
+@pytest.mark.parametrize("suffix,header,delimiter", [
+    (".txt", "", " "), (".txt", "X Y Z Nx Ny Nz\n", " "), (".asc", "# CloudCompare\n", " "),
+    (".pts", "{n}\n", " "), (".csv", "x,y,z,nx,ny,nz\n", ","), (".csv", "", ","),
+])
+def test_text_point_clouds(tmp_path, body, suffix, header, delimiter):
+    """The text formats scanners and CloudCompare write: rows of numbers apart by spaces
+    or commas, after a line of names or a .pts file's count."""
+    points = np.asarray(body.vertices)
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    path = tmp_path / f"cloud{suffix}"
+    with open(path, "w") as f:
+        f.write(header.format(n=len(points)))
+        np.savetxt(f, np.hstack([points, normals]), fmt="%.6f", delimiter=delimiter)
+    scan = load_scan(path)
+    assert scan.is_point_cloud and len(scan.vertices) == len(np.unique(points.round(6), axis=0))
+    assert np.allclose(scan.normals, [0, 0, 1])
+
+
 @pytest.mark.parametrize("with_normals", [False, True])
 def test_an_ascii_ply_point_cloud_loads(tmp_path, body, with_normals):
     """As scanners' and MeshLab's exports write them (trimesh reads an ASCII PLY's

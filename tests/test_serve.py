@@ -134,6 +134,12 @@ def test_content_sniffing_accepts_real_files(tmp_path, body):
         assert check_content(path, suffix) is None, suffix
     (tmp_path / "points.xyz").write_text("0.1 0.2 0.3\n-1e-2 2 3\n")
     assert check_content(tmp_path / "points.xyz", ".xyz") is None
+    (tmp_path / "points.csv").write_text("x,y,z,r,g,b\n0.1,0.2,0.3,255,0,0\n-1e-2,2,3,0,0,255\n4,5,6,1,1,1\n")
+    assert check_content(tmp_path / "points.csv", ".csv") is None
+    (tmp_path / "points.pts").write_text("2\n0.1 0.2 0.3 -1200 90 90 90\n-1e-2 2 3 -1100 80 80 80\n")
+    assert check_content(tmp_path / "points.pts", ".pts") is None
+    (tmp_path / "notes.txt").write_text("a letter\nnot a scan\n1 2 3\nmore words\nand more\n")
+    assert check_content(tmp_path / "notes.txt", ".txt") == "the file's content is not a TXT file"
     np.save(tmp_path / "points.npy", np.zeros((10, 3)))
     assert check_content(tmp_path / "points.npy", ".npy") is None
 

@@ -27,9 +27,13 @@ from .limits import run_limited
 
 LOG_NAME = "batch.jsonl"
 SCAN_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES)))
+# a folder's .txt and .csv files are more often notes and tables beside the scans than
+# point clouds: a folder search passes them over (a glob or the file's own name takes them)
+NOT_SEARCHED = (".txt", ".csv")
 OUTPUT_MARKERS = (".rig.", ".interior.")   # our own outputs are never inputs
 NOTHING_FOUND = {"missing": "file not found", "glob": "no scan files match",
-                 "folder": "folder holds no scan files (" + " ".join(SCAN_SUFFIXES) + ")"}
+                 "folder": "folder holds no scan files (" + " ".join(sorted(set(SCAN_SUFFIXES) - set(NOT_SEARCHED)))
+                 + ")"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,7 +70,7 @@ def collect_inputs(patterns) -> tuple[list[tuple[str, PurePosixPath]], list[tupl
     found, missing, seen = [], [], set()
     for pattern in patterns:
         files, kind = storage.find(pattern)
-        scans = files if kind == "file" else [(n, r) for n, r in files if _is_scan(r.name)]
+        scans = files if kind == "file" else [(n, r) for n, r in files if _is_scan(r.name, kind == "folder")]
         if not scans:
             missing.append((pattern, NOTHING_FOUND[kind]))
         for name, relative in scans:
@@ -77,8 +81,9 @@ def collect_inputs(patterns) -> tuple[list[tuple[str, PurePosixPath]], list[tupl
     return found, missing
 
 
-def _is_scan(name: str) -> bool:
-    return (PurePosixPath(name).suffix.lower() in SCAN_SUFFIXES
+def _is_scan(name: str, in_folder: bool = False) -> bool:
+    suffix = PurePosixPath(name).suffix.lower()
+    return (suffix in SCAN_SUFFIXES and not (in_folder and suffix in NOT_SEARCHED)
             and not any(m in name for m in OUTPUT_MARKERS) and not name.startswith("."))
 
 

@@ -27,7 +27,10 @@ from .limits import ScanLimits
 from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
-POINT_SUFFIXES = (".ply", ".xyz", ".npy")
+# text point clouds: rows of numbers, as scanners and CloudCompare write them (.pts with
+# its count line, .csv with commas, a header line of names allowed)
+TEXT_POINT_SUFFIXES = (".xyz", ".txt", ".asc", ".pts", ".csv")
+POINT_SUFFIXES = (".ply", ".npy") + TEXT_POINT_SUFFIXES
 
 
 @dataclasses.dataclass
@@ -119,9 +122,9 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     Parameters
     ----------
     source : path-like, trimesh.Trimesh, trimesh.PointCloud, (V, F) tuple or (n, 3|6) array
-      a file (.obj .ply .stl .off .glb .gltf meshes; .ply .xyz .npy points, optionally
-      with normals: an .npy's columns 3..5, an .xyz's first unit-vector columns after
-      the position) or geometry already in memory
+      a file (.obj .ply .stl .off .glb .gltf meshes; .ply .npy points and text ones,
+      .xyz .txt .asc .pts .csv, optionally with normals: an .npy's columns 3..5, a text
+      file's first unit-vector columns after the position) or geometry already in memory
     units : 'auto', 'm', 'cm' or 'mm'
       'auto' picks the unit in which the body is 0.5 to 2.5 m tall
     limits : ScanLimits
@@ -207,8 +210,8 @@ def _read(source, limits):
         if array.ndim >= 1:  # counted before it is read
             limits.check_points(len(array))
         return (*_from_point_array(np.array(array)), None)
-    if suffix == ".xyz":
-        return (*_from_point_array(_read_xyz(path)), None)
+    if suffix in TEXT_POINT_SUFFIXES:
+        return (*_from_point_array(_read_text_points(path)), None)
     if suffix == ".ply":
         _check_ply_header(path, limits)
     try:
@@ -263,22 +266,38 @@ def _from_point_array(array):
     return array[:, :3], None, normals
 
 
-def _read_xyz(path):
-    """An .xyz file's points (n, 3), with their normals as columns 3 to 5 if it holds
-    any: the first three columns after the position that are unit vectors on nearly
-    every line (exports also write colours, 0-255 or 0-1, and intensities)."""
+def _read_text_points(path, header_lines: int = 5):
+    """A text point cloud's points (n, 3), with their normals as columns 3 to 5 if it
+    holds any: the first three columns after the position that are unit vectors on
+    nearly every line (exports also write colours, 0-255 or 0-1, and intensities).
+    Numbers apart by spaces or commas; lines before the first of 3 or more numbers (up to
+    header_lines: names, a .pts file's count) are skipped."""
+    with open(path, "rb") as file:
+        head = [file.readline().decode("latin-1") for _ in range(header_lines + 1)]
+    delimiter = "," if any("," in line for line in head) else None
+    skip = 0
+    while skip < header_lines and not _numbers(head[skip], delimiter):
+        skip += 1
     try:
-        array = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
+        array = np.loadtxt(path, dtype=np.float64, comments="#", delimiter=delimiter, skiprows=skip, ndmin=2)
     except Exception:
-        raise ScanError("not a readable .xyz file (expected the same count of numbers, 3 or more, "
+        raise ScanError("not a readable point cloud (expected the same count of numbers, 3 or more, "
                         "on every line)") from None
     if array.shape[1] < 3:
-        raise ScanError(f"an .xyz file needs at least 3 numbers per line, found {array.shape[1]}")
+        raise ScanError(f"a point cloud needs at least 3 numbers per line, found {array.shape[1]}")
     for start in range(3, array.shape[1] - 2):
         length = np.linalg.norm(array[:, start:start + 3], axis=1)
         if np.mean(np.abs(length - 1.0) < 0.01) >= 0.99:
             return np.hstack([array[:, :3], array[:, start:start + 3]])
     return array[:, :3]
+
+
+def _numbers(line: str, delimiter) -> bool:
+    """Whether a line holds 3 or more numbers (and nothing else)."""
+    try:
+        return len([float(word) for word in line.split(delimiter)]) >= 3
+    except ValueError:
+        return False
 
 
 def _check_ply_header(path, limits):

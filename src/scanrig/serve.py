@@ -95,8 +95,10 @@ def check_content(path: Path, suffix: str) -> str | None:
         tokens = {"v", "vn", "vt", "f", "o", "g", "s", "mtllib", "usemtl", "l", "vp", "#"}
         lines = [l.split()[0] for l in head.decode("latin-1").splitlines() if l.strip()][:-1] or words[:1]
         ok = text and bool(lines) and all(t in tokens or t.startswith("#") for t in lines)
-    else:  # .xyz: rows of numbers
-        ok = text and bool(words) and all(re.fullmatch(r"[-+0-9.eE]+", w) for w in words[:-1] or words)
+    else:  # a text point cloud: rows of 3 or more numbers (spaces or commas), after up to 5 header lines
+        rows = [line.strip() for line in head.decode("latin-1").splitlines()[:-1] if line.strip()] or words[:1]
+        numeric = [bool(re.fullmatch(r"[-+0-9.eE]+([\s,]+[-+0-9.eE]+){2,},?", row)) for row in rows]
+        ok = text and any(numeric[:6]) and all(numeric[numeric.index(True):])
     return None if ok else f"the file's content is not {'an' if kind[0] in 'AEIOS' else 'a'} {kind} file"
 
 
