@@ -168,6 +168,7 @@ def test_empty_file(tmp_path):
     ("bad.xyz", b"1 2\n3 4 5 6\nseven\n"),
     ("short.xyz", b"1 2\n3 4\n"),
 ])
+@pytest.mark.filterwarnings("error")  # the one line of the error, no library's warning
 def test_unreadable_files(tmp_path, name, content):
     (tmp_path / name).write_bytes(content)
     with pytest.raises(ScanError) as info:

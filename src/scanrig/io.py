@@ -275,16 +275,14 @@ def _read_text_points(path, header_lines: int = 5):
     with open(path, "rb") as file:
         head = [file.readline().decode("latin-1") for _ in range(header_lines + 1)]
     delimiter = "," if any("," in line for line in head) else None
-    skip = 0
-    while skip < header_lines and not _numbers(head[skip], delimiter):
-        skip += 1
+    skip = next((i for i, line in enumerate(head) if _numbers(line, delimiter)), None)
+    if skip is None:
+        raise ScanError("no line of 3 or more numbers at its start: not a point cloud")
     try:
         array = np.loadtxt(path, dtype=np.float64, comments="#", delimiter=delimiter, skiprows=skip, ndmin=2)
     except Exception:
         raise ScanError("not a readable point cloud (expected the same count of numbers, 3 or more, "
                         "on every line)") from None
-    if array.shape[1] < 3:
-        raise ScanError(f"a point cloud needs at least 3 numbers per line, found {array.shape[1]}")
     for start in range(3, array.shape[1] - 2):
         length = np.linalg.norm(array[:, start:start + 3], axis=1)
         if np.mean(np.abs(length - 1.0) < 0.01) >= 0.99:
