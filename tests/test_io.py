@@ -183,8 +183,19 @@ def test_text_that_is_not_a_mesh(tmp_path):
 
 
 def test_too_few_points():
-    with pytest.raises(ScanError, match="only 10 points"):
+    with pytest.raises(ScanError, match="only 10 points; "):
         load_scan(np.random.default_rng(0).random((10, 3)))
+    # what the cleaning leaves is counted against what was given (here duplicates go)
+    with pytest.raises(ScanError, match=r"only 50 points left of 150 once cleaned; "):
+        load_scan(np.tile(np.random.default_rng(0).random((50, 3)), (3, 1)))
+
+
+def test_a_gltf_without_its_buffer_says_so(tmp_path, body):
+    body.export(tmp_path / "scan.gltf")
+    for buffer in tmp_path.glob("*.bin"):
+        buffer.unlink()
+    with pytest.raises(ScanError, match=r"not a readable GLTF mesh \(a file it refers to is missing: "):
+        load_scan(tmp_path / "scan.gltf")
 
 
 def test_collinear_and_planar():

@@ -147,6 +147,7 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     else:
         limits.check_faces(len(faces))
     _check_shape(vertices[np.isfinite(vertices).all(axis=1)])
+    given = len(vertices)
     if faces is None:
         vertices, normals, levels = _clean_points(vertices, normals, cleaning)
     else:
@@ -154,7 +155,8 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     if len(vertices) == 0:
         raise ScanError("the scan contains no usable geometry")
     if len(vertices) < cleaning.min_points:
-        raise ScanError(f"only {len(vertices)} points; a scan needs at least {cleaning.min_points}")
+        left = f" left of {given} once cleaned" if len(vertices) < given else ""
+        raise ScanError(f"only {len(vertices)} points{left}; a scan needs at least {cleaning.min_points}")
     units = _resolve_units(vertices, units)
     return Scan(vertices=vertices, faces=faces, units=units, normals=normals, source=name, original=original,
                 floor_up=levels.floor_up, pole_axis=levels.pole_axis, floor_area=levels.floor_area)
@@ -218,6 +220,8 @@ def _read(source, limits):
         loaded = trimesh.load(path, process=False, force=None)
     except Exception as error:
         reason = str(error).splitlines()[0][:120] if str(error) else type(error).__name__
+        if isinstance(error, FileNotFoundError):  # a .gltf's buffer or texture beside it
+            reason = f"a file it refers to is missing: {reason}"
         raise ScanError(f"not a readable {suffix[1:].upper()} mesh ({reason})") from None
     if isinstance(loaded, trimesh.Scene):
         # a glTF scene: bake every node's transform into one mesh
