@@ -35,6 +35,16 @@ def test_errors_are_one_line_and_exit_2(tmp_path, body, capsys):
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def test_an_out_folder_that_is_a_file_exits_2(tmp_path, body, capsys):
+    good, taken = tmp_path / "good.ply", tmp_path / "taken"
+    body.export(good)
+    taken.write_text("a file where the folder should be")
+    for arguments in (["rig"], ["batch", "--quiet"]):
+        assert main(arguments + [str(good), "--out", str(taken)]) == 2
+        assert capsys.readouterr().err == f"scanrig: error: --out {taken}: a file, not a folder\n"
+    assert taken.read_text() == "a file where the folder should be"
+
+
 def test_bad_arguments_exit_2(capsys):
     result = subprocess.run([sys.executable, "-m", "scanrig", "interior", "x.obj", "--units", "km"],
                             capture_output=True, text=True)

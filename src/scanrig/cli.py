@@ -70,11 +70,15 @@ SKELETON_HELP = ("where the joints go: scanrig (the training skeleton, the defau
 
 def _rig_request(args):
     """(formats, RigOptions, ExportOptions) from the options `rig` and `batch` share, or
-    None after one error line for a bad --format, --up or --skeleton."""
+    None after one error line for a bad --out, --format, --up or --skeleton."""
+    from . import storage
     from .conventions import resolve
     from .export import ExportOptions
     from .pipeline import RigOptions, parse_up
 
+    if args.out and not storage.is_url(args.out) and Path(args.out).exists() and not Path(args.out).is_dir():
+        print(f"scanrig: error: --out {args.out}: a file, not a folder", file=sys.stderr)
+        return None
     formats = [f.strip() for f in args.format.split(",") if f.strip()]
     if not formats or any(f not in RIG_FORMATS for f in formats):
         print(f"scanrig: error: --format {args.format}: choose from {', '.join(RIG_FORMATS)}", file=sys.stderr)
