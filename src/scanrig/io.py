@@ -30,6 +30,7 @@ MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 # text point clouds: rows of numbers, as scanners and CloudCompare write them (.pts with
 # its count line, .csv with commas, a header line of names allowed)
 TEXT_POINT_SUFFIXES = (".xyz", ".txt", ".asc", ".pts", ".csv")
+TEXT_HEADER_LINES = 5  # lines (names, a count) a text point cloud may start with
 POINT_SUFFIXES = (".ply", ".npy") + TEXT_POINT_SUFFIXES
 
 
@@ -270,7 +271,7 @@ def _from_point_array(array):
     return array[:, :3], None, normals
 
 
-def _read_text_points(path, header_lines: int = 5):
+def _read_text_points(path, header_lines: int = TEXT_HEADER_LINES):
     """A text point cloud's points (n, 3), with their normals as columns 3 to 5 if it
     holds any: the first three columns after the position that are unit vectors on
     nearly every line (exports also write colours, 0-255 or 0-1, and intensities).
@@ -279,7 +280,7 @@ def _read_text_points(path, header_lines: int = 5):
     with open(path, "rb") as file:
         head = [file.readline().decode("latin-1") for _ in range(header_lines + 1)]
     delimiter = "," if any("," in line for line in head) else None
-    skip = next((i for i, line in enumerate(head) if _numbers(line, delimiter)), None)
+    skip = next((i for i, line in enumerate(head) if number_row(line, delimiter)), None)
     if skip is None:
         raise ScanError("no line of 3 or more numbers at its start: not a point cloud")
     try:
@@ -294,8 +295,9 @@ def _read_text_points(path, header_lines: int = 5):
     return array[:, :3]
 
 
-def _numbers(line: str, delimiter) -> bool:
-    """Whether a line holds 3 or more numbers (and nothing else)."""
+def number_row(line: str, delimiter=None) -> bool:
+    """Whether a line holds 3 or more numbers (and nothing else), apart by the delimiter
+    (None: whitespace): a row of a text point cloud."""
     try:
         return len([float(word) for word in line.split(delimiter)]) >= 3
     except ValueError:

@@ -37,7 +37,7 @@ import numpy as np
 
 from .cluster import limit_threads
 from .conventions import DEFAULT, shipped
-from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError, atomic_write, load_scan
+from .io import MESH_SUFFIXES, POINT_SUFFIXES, TEXT_HEADER_LINES, ScanError, atomic_write, load_scan, number_row
 from .limits import Cancelled, ScanLimits, die_with_parent, format_bytes, run_limited
 
 WEB = Path(__file__).parent / "web"
@@ -95,10 +95,10 @@ def check_content(path: Path, suffix: str) -> str | None:
         tokens = {"v", "vn", "vt", "f", "o", "g", "s", "mtllib", "usemtl", "l", "vp", "#"}
         lines = [l.split()[0] for l in head.decode("latin-1").splitlines() if l.strip()][:-1] or words[:1]
         ok = text and bool(lines) and all(t in tokens or t.startswith("#") for t in lines)
-    else:  # a text point cloud: rows of 3 or more numbers (spaces or commas), after up to 5 header lines
+    else:  # a text point cloud: rows of numbers after its header lines, as load_scan reads them
         rows = [line.strip() for line in head.decode("latin-1").splitlines()[:-1] if line.strip()] or words[:1]
-        numeric = [bool(re.fullmatch(r"[-+0-9.eE]+([\s,]+[-+0-9.eE]+){2,},?", row)) for row in rows]
-        ok = text and any(numeric[:6]) and all(numeric[numeric.index(True):])
+        numeric = [number_row(row, "," if "," in row else None) for row in rows]
+        ok = text and any(numeric[:TEXT_HEADER_LINES + 1]) and all(numeric[numeric.index(True):])
     return None if ok else f"the file's content is not {'an' if kind[0] in 'AEIOS' else 'a'} {kind} file"
 
 
