@@ -78,8 +78,8 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg
 from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
 from .geometry import grid_cells, same_position
@@ -645,7 +645,7 @@ def smoothed(vertices, faces, weights, length) -> np.ndarray:
     graph = sp.coo_matrix((np.r_[link, link], (np.r_[first, second], np.r_[second, first])), shape=(count, count))
     graph = graph.tocsc()
     system = sp.diags(1.0 + np.asarray(graph.sum(axis=1)).ravel()) - graph
-    smooth = scipy.sparse.linalg.splu(system.tocsc()).solve((member.T @ weights.astype(np.float64)) / size)
+    smooth = splu(system.tocsc()).solve((member.T @ weights.astype(np.float64)) / size)
     near = (member @ (graph != 0) + member).tocoo()
     offset = (vertices[near.row] - centroid[near.col]).astype(np.float32)
     kernel = np.exp(np.einsum("ij,ij->i", offset, offset) * np.float32(-0.5 / length ** 2))
