@@ -198,6 +198,83 @@ def test_a_gltf_without_its_buffer_says_so(tmp_path, body):
         load_scan(tmp_path / "scan.gltf")
 
 
+def _textured(body):
+    from PIL import Image
+
+    v = np.asarray(body.vertices)
+    uv = 0.25 + 0.5 * (v[:, :2] - v[:, :2].min(0)) / np.ptp(v[:, :2], axis=0)
+    image = Image.fromarray((np.random.default_rng(0).uniform(0, 255, (16, 16, 3))).astype(np.uint8))
+    return trimesh.Trimesh(v, body.faces, visual=trimesh.visual.TextureVisuals(uv=uv, image=image), process=False)
+
+
+def _quantized(plain, path):
+    """The GLB `plain` as gltfpack and gltf-transform write one (KHR_mesh_quantization):
+    positions as int16 standing for -1..1, undone by the node's scale and translation;
+    UVs as uint16 standing for 0..1, undone by the texture's KHR_texture_transform."""
+    import pygltflib
+
+    document = pygltflib.GLTF2().load(str(plain))
+    blob = bytearray(document.binary_blob())
+    attributes = document.meshes[0].primitives[0].attributes
+
+    def requantize(index, dtype, low, span):
+        accessor = document.accessors[index]
+        view = document.bufferViews[accessor.bufferView]
+        width = {"VEC2": 2, "VEC3": 3}[accessor.type]
+        start = (view.byteOffset or 0) + (accessor.byteOffset or 0)
+        values = np.frombuffer(bytes(blob), "<f4", accessor.count * width, start).reshape(-1, width)
+        top = np.iinfo(dtype).max
+        quantized = np.round((values - low) / span * top).astype(dtype)
+        blob.extend(b"\0" * (-len(blob) % 4))
+        document.bufferViews.append(pygltflib.BufferView(buffer=0, byteOffset=len(blob), byteLength=quantized.nbytes))
+        blob.extend(quantized.tobytes())
+        accessor.bufferView, accessor.byteOffset, accessor.normalized = len(document.bufferViews) - 1, 0, True
+        accessor.componentType = {np.int16: pygltflib.SHORT, np.uint16: pygltflib.UNSIGNED_SHORT}[dtype]
+        accessor.min, accessor.max = quantized.min(0).tolist(), quantized.max(0).tolist()
+        return values
+
+    positions = np.asarray(document.accessors[attributes.POSITION].max) + document.accessors[attributes.POSITION].min
+    centre = positions / 2
+    span = float(np.max(np.asarray(document.accessors[attributes.POSITION].max) - centre))
+    requantize(attributes.POSITION, np.int16, centre, span)
+    node = next(n for n in document.nodes if n.mesh is not None)
+    node.matrix, node.translation, node.scale = None, centre.tolist(), [span] * 3
+    uv = np.asarray(document.accessors[attributes.TEXCOORD_0].min, float)
+    uv_span = float(np.max(np.asarray(document.accessors[attributes.TEXCOORD_0].max) - uv))
+    requantize(attributes.TEXCOORD_0, np.uint16, uv, uv_span)
+    texture = document.materials[0].pbrMetallicRoughness.baseColorTexture
+    texture.extensions = {"KHR_texture_transform": {"offset": uv.tolist(), "scale": [uv_span, uv_span]}}
+    document.extensionsUsed = ["KHR_mesh_quantization", "KHR_texture_transform"]
+    document.extensionsRequired = ["KHR_mesh_quantization"]
+    document.buffers[0].byteLength = len(blob)
+    document.set_binary_blob(bytes(blob))
+    document.save(str(path))
+
+
+def test_quantized_and_compressed_gltf_load_as_the_plain_file(tmp_path, body):
+    import pygltflib
+
+    textured = _textured(body)
+    textured.export(tmp_path / "plain.glb")
+    plain = load_scan(tmp_path / "plain.glb")
+    _quantized(tmp_path / "plain.glb", tmp_path / "quantized.glb")
+    quantized = load_scan(tmp_path / "quantized.glb")
+    assert np.allclose(quantized.vertices, plain.vertices, atol=1e-4)  # 2 m over 65,535 steps
+    assert np.allclose(quantized.original.visual.uv, plain.original.visual.uv, atol=1e-4)
+    # Draco (decoded by DracoPy) within its default 14 bits
+    textured.export(tmp_path / "draco.glb", extension_draco=True)
+    assert "KHR_draco_mesh_compression" in pygltflib.GLTF2().load(str(tmp_path / "draco.glb")).extensionsRequired
+    draco = load_scan(tmp_path / "draco.glb")
+    assert len(draco.faces) == len(plain.faces)
+    assert cKDTree(plain.vertices).query(draco.vertices)[0].max() < 1e-3
+    # meshopt has no reader here: refused by name
+    document = pygltflib.GLTF2().load(str(tmp_path / "plain.glb"))
+    document.extensionsUsed = document.extensionsRequired = ["EXT_meshopt_compression"]
+    document.save(str(tmp_path / "meshopt.glb"))
+    with pytest.raises(ScanError, match=r"meshopt-compressed \(EXT_meshopt_compression\), which scanrig cannot read"):
+        load_scan(tmp_path / "meshopt.glb")
+
+
 def test_collinear_and_planar():
     t = np.linspace(0, 1.7, 500)
     with pytest.raises(ScanError, match="on a line"):

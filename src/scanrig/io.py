@@ -218,7 +218,12 @@ def _read(source, limits):
     if suffix == ".ply":
         _check_ply_header(path, limits)
     try:
-        loaded = trimesh.load(path, process=False, force=None)
+        if suffix in (".glb", ".gltf"):
+            loaded = _read_gltf(path)
+        else:
+            loaded = trimesh.load(path, process=False, force=None)
+    except ScanError:
+        raise
     except Exception as error:
         reason = str(error).splitlines()[0][:120] if str(error) else type(error).__name__
         if isinstance(error, FileNotFoundError):  # a .gltf's buffer or texture beside it
@@ -241,6 +246,97 @@ def _read(source, limits):
     if isinstance(loaded, trimesh.PointCloud):
         return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded), None
     raise ScanError("the file holds no mesh or point cloud")
+
+
+# glTF extensions that leave trimesh without the geometry (no fallback is written with them)
+GLTF_UNREADABLE = {"EXT_meshopt_compression": "meshopt", "KHR_meshopt_compression": "meshopt"}
+# a normalized integer component's largest value, which stands for 1 (the glTF spec, 3.11)
+_NORMALIZED_MAX = {5120: 127, 5121: 255, 5122: 32767, 5123: 65535}
+_COMPONENT_DTYPE = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32,
+                    5126: np.float32}
+_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
+
+
+def _read_gltf(path):
+    """A .glb or .gltf as trimesh reads it, with what trimesh misses mended first, as
+    gltfpack and gltf-transform write them: integers that stand for -1..1 or 0..1
+    (KHR_mesh_quantization's positions, normals and UVs; trimesh reads them as raw
+    integers) and a base colour texture's KHR_texture_transform (the UVs' offset, turn
+    and scale) are written into float accessors. Draco trimesh decodes with DracoPy;
+    meshopt compression is refused by name."""
+    import io as bytes_io
+
+    import pygltflib
+
+    document = pygltflib.GLTF2().load(str(path))
+    for extension, name in GLTF_UNREADABLE.items():
+        if extension in (document.extensionsRequired or []):
+            raise ScanError(f"its geometry is {name}-compressed ({extension}), which scanrig cannot read; "
+                            "export it without (gltf-transform copy, or gltfpack without -c)")
+    mended = {i: None for i, a in enumerate(document.accessors)
+              if a.normalized and a.sparse is None and a.bufferView is not None and a.componentType in _NORMALIZED_MAX}
+    for mesh in document.meshes:
+        for primitive in mesh.primitives:
+            transform = _texture_transform(document, primitive)
+            if transform is not None:
+                mended[getattr(primitive.attributes, f"TEXCOORD_{transform[1]}")] = transform[0]
+    mended.pop(None, None)
+    if not mended:
+        return trimesh.load(path, process=False, force=None)
+    # every buffer (a .gltf's files or data URIs, a .glb's chunk) in one binary blob, the floats after them
+    blob, starts = bytearray(), []
+    for buffer in document.buffers:
+        data = document.get_data_from_buffer_uri(buffer.uri)
+        if data is None:
+            raise ScanError(f"not a readable {path.suffix[1:].upper()} mesh (a buffer it refers to is missing)")
+        blob.extend(b"\0" * (-len(blob) % 4))
+        starts.append(len(blob))
+        blob.extend(data)
+    for view in document.bufferViews:
+        view.byteOffset, view.buffer = starts[view.buffer] + (view.byteOffset or 0), 0
+    for index, matrix in mended.items():
+        accessor = document.accessors[index]
+        view = document.bufferViews[accessor.bufferView]
+        dtype = np.dtype(_COMPONENT_DTYPE[accessor.componentType]).newbyteorder("<")
+        width = _COMPONENTS[accessor.type]
+        values = np.ndarray((accessor.count, width), dtype, buffer=bytes(blob), offset=view.byteOffset
+                            + (accessor.byteOffset or 0), strides=(view.byteStride or dtype.itemsize * width,
+                                                                   dtype.itemsize)).astype(np.float64)
+        if accessor.normalized:
+            values = np.maximum(values / _NORMALIZED_MAX[accessor.componentType], -1.0)
+        if matrix is not None:
+            values = values @ matrix[:, :2].T + matrix[:, 2]
+        floats = values.astype("<f4")
+        blob.extend(b"\0" * (-len(blob) % 4))
+        document.bufferViews.append(pygltflib.BufferView(buffer=0, byteOffset=len(blob), byteLength=floats.nbytes,
+                                                         target=view.target))
+        blob.extend(floats.tobytes())
+        accessor.bufferView, accessor.byteOffset = len(document.bufferViews) - 1, 0
+        accessor.componentType, accessor.normalized = pygltflib.FLOAT, False
+        accessor.min, accessor.max = floats.min(axis=0).tolist(), floats.max(axis=0).tolist()
+    document.buffers = [pygltflib.Buffer(byteLength=len(blob))]
+    document.set_binary_blob(bytes(blob))
+    if any(image.uri and not image.uri.startswith("data:") for image in document.images):
+        document.convert_images(pygltflib.ImageFormat.DATAURI)  # the files beside a .gltf
+    return trimesh.load(bytes_io.BytesIO(b"".join(document.save_to_bytes())), file_type="glb", process=False,
+                        force=None)
+
+
+def _texture_transform(document, primitive):
+    """(the 2x3 matrix of its base colour texture's KHR_texture_transform, the UV set it
+    applies to) for a primitive, taken off the material; None when it has none."""
+    if primitive.material is None:
+        return None
+    pbr = document.materials[primitive.material].pbrMetallicRoughness
+    texture = pbr.baseColorTexture if pbr is not None else None
+    transform = (texture.extensions or {}).pop("KHR_texture_transform", None) if texture is not None else None
+    if transform is None:
+        return None
+    (dx, dy), (sx, sy) = transform.get("offset", (0.0, 0.0)), transform.get("scale", (1.0, 1.0))
+    c, s = np.cos(transform.get("rotation", 0.0)), np.sin(transform.get("rotation", 0.0))
+    # translation x rotation x scale, the extension's order
+    matrix = np.array([[c * sx, s * sy, dx], [-s * sx, c * sy, dy]])
+    return matrix, transform.get("texCoord", texture.texCoord or 0)
 
 
 def _from_trimesh(mesh):
