@@ -128,6 +128,24 @@ def test_a_floor_in_the_scan_gives_the_rig_its_up():
     assert angle_deg(scanrig.rig(scan, skin=False, level_up=False).up, rotation[:, 1]) > 0.1
 
 
+def test_a_table_the_body_lies_on_does_not_give_the_up():
+    """A body lying on its side on a table, its spread arms as tall as half its length:
+    the loader drops the table as a floor, whose normal lies across the networks' up,
+    so the networks' up stands and the joints are the body's alone (not read upright
+    along the table's normal: 0.6 m off)."""
+    body = trimesh.load(Path(__file__).parent / "data" / "anny_body.ply", process=False)
+    lying = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # up along +x, left along -y
+    vertices = body.vertices @ lying.T
+    table = trimesh.creation.box(extents=[2.2, 0.02, 1.0])
+    table.apply_translation([vertices[:, 0].mean(), vertices[:, 1].min() - 0.011, vertices[:, 2].mean()])
+    scan = trimesh.util.concatenate([trimesh.Trimesh(vertices, body.faces, process=False), table])
+    assert scanrig.load_scan(scan).floor_up @ [0, 1, 0] > 0.99
+    rig = scanrig.rig(scan, skin=False)
+    assert rig.up_from == "networks"
+    alone = scanrig.rig(body, skin=False).joints @ lying.T
+    assert np.linalg.norm(rig.joints - alone, axis=1).max() < 0.03
+
+
 def test_a_brim_over_the_head_is_not_taken_for_the_floor():
     """A small thin piece just over the head (a hat's brim, 2 % of the body's area)
     passes the loader's floor test with the body hanging under it; the networks' up,

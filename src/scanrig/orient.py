@@ -49,9 +49,9 @@ SKELETON_WEIGHTS = Path(__file__).parent / "weights" / "skeleton_frame.onnx"
 # 10: a realval child avatar left 47 deg off (its pole dropped), one val scan 49 deg
 # off put right, nothing else on val or realval changed; 90 changed only scans wrong
 # either way
-# a floor gives the up when its normal is within FLOOR_MAX_DEG of the networks' up or
-# it is at least FLOOR_SURE_AREA of the body's area, a scanner's pole when its axis is
-# within POLE_MAX_DEG of the networks' up (level_up)
+# a floor gives the up when its normal is within FLOOR_MAX_DEG of the networks' up, or
+# of their up's axis when it is at least FLOOR_SURE_AREA of the body's area; a
+# scanner's pole when its axis is within POLE_MAX_DEG of the networks' up (level_up)
 FLOOR_MAX_DEG = 60.0
 FLOOR_SURE_AREA = 0.03
 POLE_MAX_DEG = 30.0
@@ -450,9 +450,11 @@ def estimate_orientation(cloud, *, up=None, model: OrientationModel | None = Non
 def level_up(scan, cloud, model: OrientationModel | None = None):
     """The up that the level things the loader dropped give (io.Levels) and which
     ("floor" or "pole"), or (None, None): a floor's normal, when within FLOOR_MAX_DEG
-    of the networks' up or too big to be anything else (FLOOR_SURE_AREA of the body's
-    area); else a scanner's pole's axis, which stands upright, signed as the networks'
-    up when within POLE_MAX_DEG of it.
+    of the networks' up, or of their up's axis when the floor is too big to be
+    anything else (FLOOR_SURE_AREA of the body's area: the networks may read a
+    handstand upside down); a big floor across their up is a table the body lies on.
+    Else a scanner's pole's axis, which stands upright, signed as the networks' up
+    when within POLE_MAX_DEG of it.
 
     Both are exact where the networks are a few degrees off: on the 300 synthetic
     test and val scans the loader found 132 floors and 26 poles, all within 0.02 deg
@@ -460,13 +462,13 @@ def level_up(scan, cloud, model: OrientationModel | None = None):
     (an acrobatic pose). The check keeps off what only looks like a floor: on realval
     (200 damaged cases) two thin pieces of gear, a hard hat's brim and a strap (1.4 and
     0.4 % of the body's area), passed for floors with the body upside down on them."""
-    if scan.floor_up is not None and scan.floor_area >= FLOOR_SURE_AREA:
-        return scan.floor_up, "floor"
     if scan.floor_up is None and scan.pole_axis is None:
         return None, None
     guess = estimate_orientation(cloud, model=model).up
     if scan.floor_up is not None:
-        if scan.floor_up @ guess >= np.cos(np.radians(FLOOR_MAX_DEG)):
+        cos = float(scan.floor_up @ guess)
+        if cos >= np.cos(np.radians(FLOOR_MAX_DEG)) or (
+                scan.floor_area >= FLOOR_SURE_AREA and abs(cos) >= np.cos(np.radians(FLOOR_MAX_DEG))):
             return scan.floor_up, "floor"
         return None, None
     cos = float(scan.pole_axis @ guess)
