@@ -48,6 +48,41 @@ def test_point_cloud_formats(tmp_path, body):
         assert scan.is_point_cloud and len(scan.vertices) == len(np.unique(points, axis=0))
 
 
+@pytest.mark.parametrize("encoding", ["ascii", "binary", "binary_compressed"])
+def test_scanner_point_clouds(tmp_path, body, encoding):
+    """PCL's .pcd in its three encodings, with normals or without and with the NaN
+    points of a depth camera's organised cloud, and LiDAR's .las and .laz (georeferenced:
+    a 500 km offset at 0.1 mm steps) load as the points they hold."""
+    import laspy
+    import pypcd4
+
+    points, faces = trimesh.sample.sample_surface(body, 3000, seed=1)
+    normals = body.face_normals[faces]
+    fields = ("x", "y", "z", "normal_x", "normal_y", "normal_z")
+    pypcd4.PointCloud.from_points(np.hstack([points, normals]).astype(np.float32), fields,
+                                  (np.float32,) * 6).save(tmp_path / "n.pcd", encoding=pypcd4.Encoding(encoding))
+    scan = load_scan(tmp_path / "n.pcd")
+    assert scan.is_point_cloud and cKDTree(points).query(scan.vertices)[0].max() < 1e-6
+    assert np.allclose(np.abs(np.einsum("ij,ij->i", scan.normals, normals[cKDTree(points).query(scan.vertices)[1]])),
+                       1, atol=1e-4)
+    organised = np.vstack([points, np.full((500, 3), np.nan)]).astype(np.float32)
+    pypcd4.PointCloud.from_xyz_points(organised).save(tmp_path / "o.pcd", encoding=pypcd4.Encoding(encoding))
+    scan = load_scan(tmp_path / "o.pcd")
+    assert scan.normals is None and np.isfinite(scan.vertices).all()
+    assert cKDTree(points).query(scan.vertices)[0].max() < 1e-6
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales, header.offsets = [1e-4] * 3, [5e5, 4e6, 0.0]
+    for suffix in (".las", ".laz"):
+        las = laspy.LasData(header)
+        las.x, las.y, las.z = (points + header.offsets).T
+        las.write(tmp_path / f"p{suffix}")
+        scan = load_scan(tmp_path / f"p{suffix}")
+        assert scan.units == "m" and cKDTree(points + header.offsets).query(scan.vertices)[0].max() < 1e-4
+    (tmp_path / "bad.pcd").write_text("VERSION 0.7\nFIELDS x y z\nDATA ascii\n")
+    with pytest.raises(ScanError, match=r"^not a readable PCD point cloud \("):
+        load_scan(tmp_path / "bad.pcd")
+
+
 def test_ply_point_normals_are_read(tmp_path, body):
     points = np.asarray(body.vertices)
     write_points_ply(tmp_path / "n.ply", points, nx=np.ones(len(points)), ny=np.zeros(len(points)),

@@ -142,6 +142,18 @@ def test_content_sniffing_accepts_real_files(tmp_path, body):
     assert check_content(tmp_path / "notes.txt", ".txt") == "the file's content is not a TXT file"
     np.save(tmp_path / "points.npy", np.zeros((10, 3)))
     assert check_content(tmp_path / "points.npy", ".npy") is None
+    import laspy
+    import pypcd4
+
+    for encoding in ("ascii", "binary"):
+        pypcd4.PointCloud.from_xyz_points(np.zeros((10, 3), np.float32)).save(
+            tmp_path / "points.pcd", encoding=pypcd4.Encoding(encoding))
+        assert check_content(tmp_path / "points.pcd", ".pcd") is None, encoding
+    las = laspy.LasData(laspy.LasHeader(point_format=3, version="1.2"))
+    las.x = las.y = las.z = np.zeros(10)
+    las.write(tmp_path / "points.las")
+    assert check_content(tmp_path / "points.las", ".las") is None
+    assert check_content(tmp_path / "points.npy", ".las") == "the file's content is not a LAS file"
 
 
 def test_names_and_ids_are_never_paths(server, rigged):

@@ -31,7 +31,9 @@ MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 # its count line, .csv with commas, a header line of names allowed)
 TEXT_POINT_SUFFIXES = (".xyz", ".txt", ".asc", ".pts", ".csv")
 TEXT_HEADER_LINES = 5  # lines (names, a count) a text point cloud may start with
-POINT_SUFFIXES = (".ply", ".npy") + TEXT_POINT_SUFFIXES
+# scanners' binary point clouds: PCL's (depth cameras, LiDAR apps) and ASPRS LAS (LiDAR)
+SCANNER_POINT_SUFFIXES = (".pcd", ".las", ".laz")
+POINT_SUFFIXES = (".ply", ".npy") + TEXT_POINT_SUFFIXES + SCANNER_POINT_SUFFIXES
 
 
 @dataclasses.dataclass
@@ -123,9 +125,10 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     Parameters
     ----------
     source : path-like, trimesh.Trimesh, trimesh.PointCloud, (V, F) tuple or (n, 3|6) array
-      a file (.obj .ply .stl .off .glb .gltf meshes; .ply .npy points and text ones,
-      .xyz .txt .asc .pts .csv, optionally with normals: an .npy's columns 3..5, a text
-      file's first unit-vector columns after the position) or geometry already in memory
+      a file (.obj .ply .stl .off .glb .gltf meshes; .ply .npy .pcd .las .laz points and
+      text ones, .xyz .txt .asc .pts .csv, optionally with normals: an .npy's columns
+      3..5, a .pcd's, a text file's first unit-vector columns after the position) or
+      geometry already in memory
     units : 'auto', 'm', 'cm' or 'mm'
       'auto' picks the unit in which the body is 0.5 to 2.5 m tall
     limits : ScanLimits
@@ -215,6 +218,8 @@ def _read(source, limits):
         return (*_from_point_array(np.array(array)), None)
     if suffix in TEXT_POINT_SUFFIXES:
         return (*_from_point_array(_read_text_points(path)), None)
+    if suffix in SCANNER_POINT_SUFFIXES:
+        return (*_from_point_array(_read_scanner_points(path)), None)
     if suffix == ".ply":
         _check_ply_header(path, limits)
     try:
@@ -389,6 +394,29 @@ def _read_text_points(path, header_lines: int = TEXT_HEADER_LINES):
         if np.mean(np.abs(length - 1.0) < 0.01) >= 0.99:
             return np.hstack([array[:, :3], array[:, start:start + 3]])
     return array[:, :3]
+
+
+def _read_scanner_points(path):
+    """A .pcd's (pypcd4: ascii, binary or compressed) or a .las/.laz's (laspy) points
+    (n, 3), with a .pcd's normals (normal_x, _y, _z) as columns 3 to 5 if it has them.
+    The points a depth camera's organised cloud leaves empty (NaN) are dropped."""
+    try:
+        if path.suffix.lower() == ".pcd":
+            import pypcd4
+
+            cloud = pypcd4.PointCloud.from_path(path)
+            fields = ("x", "y", "z") + (("normal_x", "normal_y", "normal_z")
+                                        if {"normal_x", "normal_y", "normal_z"} <= set(cloud.fields) else ())
+            array = np.asarray(cloud.numpy(fields), np.float64)
+        else:
+            import laspy
+
+            points = laspy.read(path)
+            array = np.column_stack([points.x, points.y, points.z]).astype(np.float64)
+    except Exception as error:
+        reason = str(error).splitlines()[0][:120] if str(error) else type(error).__name__
+        raise ScanError(f"not a readable {path.suffix[1:].upper()} point cloud ({reason})") from None
+    return array[np.isfinite(array[:, :3]).all(axis=1)]
 
 
 def number_row(line: str, delimiter=None) -> bool:

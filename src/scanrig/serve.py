@@ -86,6 +86,11 @@ def check_content(path: Path, suffix: str) -> str | None:
         ok = text and head.lstrip().startswith(b"{")
     elif suffix == ".npy":
         ok = head.startswith(b"\x93NUMPY")
+    elif suffix == ".pcd":
+        ok = text or b"\nDATA " in head  # its header is text, binary data may follow
+        ok = ok and any(line.split()[:1] == ["VERSION"] for line in head.decode("latin-1").splitlines())
+    elif suffix in (".las", ".laz"):
+        ok = head[:4] == b"LASF"
     elif suffix == ".stl":
         triangles = int.from_bytes(head[80:84], "little") if size >= 84 else -1
         ok = (text and head.lstrip().lower().startswith(b"solid")) or size == 84 + 50 * triangles
