@@ -51,9 +51,11 @@ def test_point_cloud_formats(tmp_path, body):
 @pytest.mark.parametrize("encoding", ["ascii", "binary", "binary_compressed"])
 def test_scanner_point_clouds(tmp_path, body, encoding):
     """PCL's .pcd in its three encodings, with normals or without and with the NaN
-    points of a depth camera's organised cloud, and LiDAR's .las and .laz (georeferenced:
-    a 500 km offset at 0.1 mm steps) load as the points they hold."""
+    points of a depth camera's organised cloud, LiDAR's .las and .laz (georeferenced:
+    a 500 km offset at 0.1 mm steps) and an .e57 of two stations load as the points
+    they hold."""
     import laspy
+    import pye57
     import pypcd4
 
     points, faces = trimesh.sample.sample_surface(body, 3000, seed=1)
@@ -78,6 +80,16 @@ def test_scanner_point_clouds(tmp_path, body, encoding):
         las.write(tmp_path / f"p{suffix}")
         scan = load_scan(tmp_path / f"p{suffix}")
         assert scan.units == "m" and cKDTree(points + header.offsets).query(scan.vertices)[0].max() < 1e-4
+    # E57: two stations, the second placed by its pose (a half turn about z and a shift)
+    e57 = pye57.E57(str(tmp_path / "p.e57"), mode="w")
+    half = len(points) // 2
+    e57.write_scan_raw(dict(zip(("cartesianX", "cartesianY", "cartesianZ"), points[:half].T)))
+    station = (points[half:] - [1.0, 0.0, 0.0]) * [-1, -1, 1]
+    e57.write_scan_raw(dict(zip(("cartesianX", "cartesianY", "cartesianZ"), station.T)),
+                       rotation=np.array([0.0, 0.0, 0.0, 1.0]), translation=np.array([1.0, 0.0, 0.0]))
+    e57.close()
+    scan = load_scan(tmp_path / "p.e57")
+    assert len(scan.vertices) == len(points) and cKDTree(points).query(scan.vertices)[0].max() < 1e-6
     (tmp_path / "bad.pcd").write_text("VERSION 0.7\nFIELDS x y z\nDATA ascii\n")
     with pytest.raises(ScanError, match=r"^not a readable PCD point cloud \("):
         load_scan(tmp_path / "bad.pcd")

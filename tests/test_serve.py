@@ -143,6 +143,7 @@ def test_content_sniffing_accepts_real_files(tmp_path, body):
     np.save(tmp_path / "points.npy", np.zeros((10, 3)))
     assert check_content(tmp_path / "points.npy", ".npy") is None
     import laspy
+    import pye57
     import pypcd4
 
     for encoding in ("ascii", "binary"):
@@ -154,6 +155,10 @@ def test_content_sniffing_accepts_real_files(tmp_path, body):
     las.write(tmp_path / "points.las")
     assert check_content(tmp_path / "points.las", ".las") is None
     assert check_content(tmp_path / "points.npy", ".las") == "the file's content is not a LAS file"
+    e57 = pye57.E57(str(tmp_path / "points.e57"), mode="w")
+    e57.write_scan_raw({"cartesianX": np.zeros(10), "cartesianY": np.zeros(10), "cartesianZ": np.zeros(10)})
+    e57.close()
+    assert check_content(tmp_path / "points.e57", ".e57") is None
 
 
 def test_names_and_ids_are_never_paths(server, rigged):

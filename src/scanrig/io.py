@@ -31,8 +31,9 @@ MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 # its count line, .csv with commas, a header line of names allowed)
 TEXT_POINT_SUFFIXES = (".xyz", ".txt", ".asc", ".pts", ".csv")
 TEXT_HEADER_LINES = 5  # lines (names, a count) a text point cloud may start with
-# scanners' binary point clouds: PCL's (depth cameras, LiDAR apps) and ASPRS LAS (LiDAR)
-SCANNER_POINT_SUFFIXES = (".pcd", ".las", ".laz")
+# scanners' binary point clouds: PCL's (depth cameras, LiDAR apps), ASPRS LAS (LiDAR)
+# and ASTM E57 (terrestrial scanners, photogrammetry)
+SCANNER_POINT_SUFFIXES = (".pcd", ".las", ".laz", ".e57")
 POINT_SUFFIXES = (".ply", ".npy") + TEXT_POINT_SUFFIXES + SCANNER_POINT_SUFFIXES
 
 
@@ -125,8 +126,8 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     Parameters
     ----------
     source : path-like, trimesh.Trimesh, trimesh.PointCloud, (V, F) tuple or (n, 3|6) array
-      a file (.obj .ply .stl .off .glb .gltf meshes; .ply .npy .pcd .las .laz points and
-      text ones, .xyz .txt .asc .pts .csv, optionally with normals: an .npy's columns
+      a file (.obj .ply .stl .off .glb .gltf meshes; .ply .npy .pcd .las .laz .e57 points
+      and text ones, .xyz .txt .asc .pts .csv, optionally with normals: an .npy's columns
       3..5, a .pcd's, a text file's first unit-vector columns after the position) or
       geometry already in memory
     units : 'auto', 'm', 'cm' or 'mm'
@@ -397,9 +398,11 @@ def _read_text_points(path, header_lines: int = TEXT_HEADER_LINES):
 
 
 def _read_scanner_points(path):
-    """A .pcd's (pypcd4: ascii, binary or compressed) or a .las/.laz's (laspy) points
-    (n, 3), with a .pcd's normals (normal_x, _y, _z) as columns 3 to 5 if it has them.
-    The points a depth camera's organised cloud leaves empty (NaN) are dropped."""
+    """A .pcd's (pypcd4: ascii, binary or compressed), a .las/.laz's (laspy) or an
+    .e57's (pye57: every station's scan, placed by its pose, its invalid points left
+    out) points (n, 3), with a .pcd's normals (normal_x, _y, _z) as columns 3 to 5 if
+    it has them. The points a depth camera's organised cloud leaves empty (NaN) are
+    dropped."""
     try:
         if path.suffix.lower() == ".pcd":
             import pypcd4
@@ -408,6 +411,13 @@ def _read_scanner_points(path):
             fields = ("x", "y", "z") + (("normal_x", "normal_y", "normal_z")
                                         if {"normal_x", "normal_y", "normal_z"} <= set(cloud.fields) else ())
             array = np.asarray(cloud.numpy(fields), np.float64)
+        elif path.suffix.lower() == ".e57":
+            import pye57
+
+            e57 = pye57.E57(str(path))
+            scans = [e57.read_scan(i, transform=True, ignore_missing_fields=True) for i in range(e57.scan_count)]
+            array = np.vstack([np.zeros((0, 3))] + [np.column_stack([scan["cartesianX"], scan["cartesianY"],
+                                                                   scan["cartesianZ"]]) for scan in scans])
         else:
             import laspy
 

@@ -91,6 +91,8 @@ def check_content(path: Path, suffix: str) -> str | None:
         ok = ok and any(line.split()[:1] == ["VERSION"] for line in head.decode("latin-1").splitlines())
     elif suffix in (".las", ".laz"):
         ok = head[:4] == b"LASF"
+    elif suffix == ".e57":
+        ok = head[:8] == b"ASTM-E57"
     elif suffix == ".stl":
         triangles = int.from_bytes(head[80:84], "little") if size >= 84 else -1
         ok = (text and head.lstrip().lower().startswith(b"solid")) or size == 84 + 50 * triangles
