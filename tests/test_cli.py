@@ -51,3 +51,16 @@ def test_bad_arguments_exit_2(capsys):
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1 and "invalid choice" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_rig_gives_scans_of_one_name_their_own_outputs(tmp_path, body, capsys):
+    """scan.ply and scan.obj into one folder each get their own files (the batch's
+    short hash of the input's name); a scan named twice is rigged once."""
+    for suffix in (".ply", ".obj"):
+        body.export(tmp_path / f"scan{suffix}")
+    ply, obj = str(tmp_path / "scan.ply"), str(tmp_path / "scan.obj")
+    assert main(["rig", ply, obj, ply, "--format", "json", "--out", str(tmp_path / "out")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2
+    written = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert len(written) == 2 and all(name.startswith("scan-") and name.endswith(".rig.json") for name in written)

@@ -88,20 +88,24 @@ def _is_scan(name: str, in_folder: bool = False) -> bool:
 
 
 def plan(patterns, out, formats, preview=False, export=ExportOptions()) -> tuple[list[Job], list[tuple[str, str]]]:
-    """The jobs for these inputs, and the patterns that name nothing. Two scans with
-    one output name get a short hash of their name added, so neither overwrites the
-    other."""
+    """The jobs for these inputs, and the patterns that name nothing (two scans with
+    one output name: see `apart`)."""
     found, missing = collect_inputs(patterns)
-    counts = {}
-    for _, relative in found:
-        counts[relative] = counts.get(relative, 0) + 1
-    jobs = []
-    for name, relative in found:
-        if counts[relative] > 1:
-            digest = hashlib.sha1(name.encode()).hexdigest()[:6]
-            relative = relative.with_name(f"{relative.name}-{digest}")
-        jobs.append(Job(name, storage.join(str(out), relative), tuple(formats), preview, export))
+    stems = apart([name for name, _ in found], [str(relative) for _, relative in found])
+    jobs = [Job(name, storage.join(str(out), stem), tuple(formats), preview, export)
+            for (name, _), stem in zip(found, stems)]
     return jobs, missing
+
+
+def apart(names, stems) -> list[str]:
+    """The output stems of the scans `names`, a short hash of the scan's name added to
+    each stem that more than one of them shares (scan.ply and scan.obj, or two folders'
+    scan.ply, into one folder), so that neither overwrites the other."""
+    counts = {}
+    for stem in stems:
+        counts[stem] = counts.get(stem, 0) + 1
+    return [f"{stem}-{hashlib.sha1(name.encode()).hexdigest()[:6]}" if counts[stem] > 1 else stem
+            for name, stem in zip(names, stems)]
 
 
 def rig_files(source: str, outputs: list[str], options, export=ExportOptions()) -> dict:

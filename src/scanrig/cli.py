@@ -100,23 +100,24 @@ def _rig_request(args):
 
 def _rig(args) -> int:
     from . import storage
-    from .batch import rig_files
+    from .batch import apart, rig_files
 
     request = _rig_request(args)
     if request is None:
         return EXIT_USAGE
     formats, options, export = request
+    inputs = list(dict.fromkeys(args.inputs))  # a scan named twice is rigged once
+    stems = dict(zip(inputs, apart(inputs, [storage.join(args.out or storage.parent(name), storage.stem(name))
+                                            for name in inputs])))
 
     def one(name):
-        folder = args.out or storage.parent(name)
-        outputs = [storage.join(folder, f"{storage.stem(name)}.rig.{f}") for f in formats]
-        outputs += [storage.join(folder, f"{storage.stem(name)}.rig.png")] if args.preview else []
+        outputs = [f"{stems[name]}.rig.{f}" for f in formats] + ([f"{stems[name]}.rig.png"] if args.preview else [])
         rigged = rig_files(name, outputs, options, export)
         low = rigged["low_confidence"]
         return (f"21 joints (units {rigged['units']}{', low confidence: ' + ' '.join(low) if low else ''}) -> "
                 f"{', '.join(outputs)}")
 
-    return _each_input(args.inputs, one)
+    return _each_input(inputs, one)
 
 
 def _batch(args) -> int:
