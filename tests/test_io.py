@@ -1,5 +1,6 @@
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,6 +10,8 @@ from scipy.spatial import cKDTree
 from scanrig.io import ScanError, atomic_write, load_scan, write_points_ply
 from scanrig.limits import ScanLimits
 from scanrig.units import detect_units
+
+DATA = Path(__file__).parent / "data"
 
 
 # ---------------------------------------------------------------- formats
@@ -32,6 +35,21 @@ def test_gltf_scene_is_flattened_with_node_transforms(tmp_path, body):
     scene.export(path)
     scan = load_scan(path)
     assert np.allclose(scan.vertices.min(axis=0), body.bounds[0] + [10, 0, 0], atol=1e-4)
+
+
+def test_fbx_and_collada_load_with_their_node_transforms(tmp_path):
+    """An .fbx and a .dae that Blender wrote (tests/data: an icosphere of 0.5 m
+    radius, its object scaled 2x and moved 10 m along x) load welded, the transform
+    applied, in the units each file holds (Blender writes FBX in centimetres)."""
+    for suffix, units, scale in ((".fbx", "cm", 100.0), (".dae", "m", 1.0)):
+        scan = load_scan(DATA / f"sphere_moved{suffix}")
+        assert scan.units == units and len(scan.faces) == 320 and len(scan.vertices) == 162
+        centre = scan.vertices.mean(axis=0)
+        assert np.allclose(centre, [10.0 * scale, 0, 0], atol=1e-3 * scale)
+        assert np.allclose(np.linalg.norm(scan.vertices - centre, axis=1), scale, atol=1e-3 * scale)
+    (tmp_path / "bad.fbx").write_bytes(b"Kaydara FBX Binary  \0garbage")
+    with pytest.raises(ScanError, match=r"^not a readable FBX mesh \("):
+        load_scan(tmp_path / "bad.fbx")
 
 
 def test_point_cloud_formats(tmp_path, body):

@@ -159,6 +159,10 @@ def test_content_sniffing_accepts_real_files(tmp_path, body):
     e57.write_scan_raw({"cartesianX": np.zeros(10), "cartesianY": np.zeros(10), "cartesianZ": np.zeros(10)})
     e57.close()
     assert check_content(tmp_path / "points.e57", ".e57") is None
+    data = Path(__file__).parent / "data"
+    assert check_content(data / "sphere_moved.fbx", ".fbx") is None
+    assert check_content(data / "sphere_moved.dae", ".dae") is None
+    assert check_content(data / "sphere_moved.dae", ".fbx") == "the file's content is not a FBX file"
 
 
 def test_names_and_ids_are_never_paths(server, rigged):

@@ -26,7 +26,9 @@ from .geometry import same_position, unit
 from .limits import ScanLimits
 from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
 
-MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+# Autodesk FBX (game and DCC exports) and COLLADA read by assimp, the others by trimesh
+ASSIMP_SUFFIXES = (".fbx", ".dae")
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf") + ASSIMP_SUFFIXES
 # text point clouds: rows of numbers, as scanners and CloudCompare write them (.pts with
 # its count line, .csv with commas, a header line of names allowed)
 TEXT_POINT_SUFFIXES = (".xyz", ".txt", ".asc", ".pts", ".csv")
@@ -126,7 +128,7 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     Parameters
     ----------
     source : path-like, trimesh.Trimesh, trimesh.PointCloud, (V, F) tuple or (n, 3|6) array
-      a file (.obj .ply .stl .off .glb .gltf meshes; .ply .npy .pcd .las .laz .e57 points
+      a file (.obj .ply .stl .off .glb .gltf .fbx .dae meshes; .ply .npy .pcd .las .laz .e57 points
       and text ones, .xyz .txt .asc .pts .csv, optionally with normals: an .npy's columns
       3..5, a .pcd's, a text file's first unit-vector columns after the position) or
       geometry already in memory
@@ -226,6 +228,8 @@ def _read(source, limits):
     try:
         if suffix in (".glb", ".gltf"):
             loaded = _read_gltf(path)
+        elif suffix in ASSIMP_SUFFIXES:
+            loaded = _read_assimp(path)
         else:
             loaded = trimesh.load(path, process=False, force=None)
     except ScanError:
@@ -326,6 +330,26 @@ def _read_gltf(path):
         document.convert_images(pygltflib.ImageFormat.DATAURI)  # the files beside a .gltf
     return trimesh.load(bytes_io.BytesIO(b"".join(document.save_to_bytes())), file_type="glb", process=False,
                         force=None)
+
+
+def _read_assimp(path):
+    """An .fbx's or .dae's meshes (assimp_py), every node's transform applied, as one
+    trimesh.Trimesh (its textures are not read)."""
+    import assimp_py
+
+    scene = assimp_py.import_file(str(path), assimp_py.Process_Triangulate | assimp_py.Process_PreTransformVertices)
+    vertices, faces, count = [], [], 0
+    for mesh in scene.meshes:
+        corners = np.frombuffer(mesh.vertices, np.float32).reshape(-1, 3)
+        triangles = np.frombuffer(mesh.indices, np.uint32)
+        if len(triangles) % 3:
+            continue  # points or lines only
+        vertices.append(corners)
+        faces.append(triangles.reshape(-1, 3).astype(np.int64) + count)
+        count += len(corners)
+    if not vertices:
+        raise ScanError("the file holds no mesh or point cloud")
+    return trimesh.Trimesh(np.vstack(vertices).astype(np.float64), np.vstack(faces), process=False)
 
 
 def _texture_transform(document, primitive):

@@ -93,6 +93,10 @@ def check_content(path: Path, suffix: str) -> str | None:
         ok = head[:4] == b"LASF"
     elif suffix == ".e57":
         ok = head[:8] == b"ASTM-E57"
+    elif suffix == ".fbx":
+        ok = head.startswith(b"Kaydara FBX Binary") or (text and b"FBXHeaderExtension" in head)
+    elif suffix == ".dae":
+        ok = text and b"<COLLADA" in head
     elif suffix == ".stl":
         triangles = int.from_bytes(head[80:84], "little") if size >= 84 else -1
         ok = (text and head.lstrip().lower().startswith(b"solid")) or size == 84 + 50 * triangles
