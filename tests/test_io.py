@@ -52,6 +52,44 @@ def test_fbx_and_collada_load_with_their_node_transforms(tmp_path):
         load_scan(tmp_path / "bad.fbx")
 
 
+def _usd_mesh(stage, path, vertices, sides, corners, purpose=None):
+    from pxr import UsdGeom, Vt
+
+    mesh = UsdGeom.Mesh.Define(stage, path)
+    mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(np.asarray(vertices, np.float32)))
+    mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(np.asarray(sides, np.int32)))
+    mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(np.asarray(corners, np.int32)))
+    if purpose:
+        mesh.GetPurposeAttr().Set(purpose)
+
+
+def test_usd_stages_load_their_meshes_placed(tmp_path, body):
+    """A .usdz as Apple's tools package one (a centimetre stage, the body under a moved
+    and scaled transform, a guide mesh beside it left out) loads as the body; a
+    quad and a pentagon are cut into fans of triangles."""
+    from pxr import Gf, Usd, UsdGeom, UsdUtils
+
+    from scanrig.io import _read_usd
+
+    stage = Usd.Stage.CreateNew(str(tmp_path / "body.usdc"))
+    UsdGeom.SetStageMetersPerUnit(stage, 0.01)
+    root = UsdGeom.Xform.Define(stage, "/scan")
+    root.AddTranslateOp().Set(Gf.Vec3d(5.0, 0.0, 0.0))
+    root.AddScaleOp().Set(Gf.Vec3f(100.0, 100.0, 100.0))
+    _usd_mesh(stage, "/scan/body", body.vertices, np.full(len(body.faces), 3), body.faces.ravel())
+    _usd_mesh(stage, "/scan/guide", body.vertices + 3.0, np.full(len(body.faces), 3), body.faces.ravel(), "guide")
+    stage.GetRootLayer().Save()
+    assert UsdUtils.CreateNewUsdzPackage(str(tmp_path / "body.usdc"), str(tmp_path / "body.usdz"))
+    scan = load_scan(tmp_path / "body.usdz")
+    assert scan.units == "cm" and len(scan.faces) == len(body.faces)
+    assert np.allclose(scan.vertices.min(axis=0), body.vertices.min(axis=0) * 100 + [5, 0, 0], atol=1e-3)
+    stage = Usd.Stage.CreateNew(str(tmp_path / "polygons.usda"))
+    _usd_mesh(stage, "/polygons", np.random.default_rng(0).random((9, 3)), [4, 5], [0, 1, 2, 3, 4, 5, 6, 7, 8])
+    stage.GetRootLayer().Save()
+    assert _read_usd(tmp_path / "polygons.usda").faces.tolist() == [[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7],
+                                                                    [4, 7, 8]]
+
+
 def test_point_cloud_formats(tmp_path, body):
     points = body.sample(3000, seed=1) if hasattr(body, "sample") else body.vertices
     points = np.asarray(points)

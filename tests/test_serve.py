@@ -163,6 +163,9 @@ def test_content_sniffing_accepts_real_files(tmp_path, body):
     assert check_content(data / "sphere_moved.fbx", ".fbx") is None
     assert check_content(data / "sphere_moved.dae", ".dae") is None
     assert check_content(data / "sphere_moved.dae", ".fbx") == "the file's content is not a FBX file"
+    (tmp_path / "scan.usda").write_text('#usda 1.0\ndef Mesh "scan" {}\n')
+    assert check_content(tmp_path / "scan.usda", ".usda") is None
+    assert check_content(tmp_path / "scan.usda", ".usdz") == "the file's content is not a USDZ file"
 
 
 def test_names_and_ids_are_never_paths(server, rigged):

@@ -26,9 +26,11 @@ from .geometry import same_position, unit
 from .limits import ScanLimits
 from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
 
-# Autodesk FBX (game and DCC exports) and COLLADA read by assimp, the others by trimesh
+# Autodesk FBX (game and DCC exports) and COLLADA read by assimp; Pixar's USD (Apple's
+# Object Capture and iPhone scanning apps write .usdz) by usd-core, an extra; the others by trimesh
 ASSIMP_SUFFIXES = (".fbx", ".dae")
-MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf") + ASSIMP_SUFFIXES
+USD_SUFFIXES = (".usdz", ".usd", ".usdc", ".usda")
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf") + ASSIMP_SUFFIXES + USD_SUFFIXES
 # text point clouds: rows of numbers, as scanners and CloudCompare write them (.pts with
 # its count line, .csv with commas, a header line of names allowed)
 TEXT_POINT_SUFFIXES = (".xyz", ".txt", ".asc", ".pts", ".csv")
@@ -128,7 +130,7 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     Parameters
     ----------
     source : path-like, trimesh.Trimesh, trimesh.PointCloud, (V, F) tuple or (n, 3|6) array
-      a file (.obj .ply .stl .off .glb .gltf .fbx .dae meshes; .ply .npy .pcd .las .laz .e57 points
+      a file (.obj .ply .stl .off .glb .gltf .fbx .dae .usdz .usd meshes; .ply .npy .pcd .las .laz .e57 points
       and text ones, .xyz .txt .asc .pts .csv, optionally with normals: an .npy's columns
       3..5, a .pcd's, a text file's first unit-vector columns after the position) or
       geometry already in memory
@@ -230,6 +232,8 @@ def _read(source, limits):
             loaded = _read_gltf(path)
         elif suffix in ASSIMP_SUFFIXES:
             loaded = _read_assimp(path)
+        elif suffix in USD_SUFFIXES:
+            loaded = _read_usd(path)
         else:
             loaded = trimesh.load(path, process=False, force=None)
     except ScanError:
@@ -350,6 +354,41 @@ def _read_assimp(path):
     if not vertices:
         raise ScanError("the file holds no mesh or point cloud")
     return trimesh.Trimesh(np.vstack(vertices).astype(np.float64), np.vstack(faces), process=False)
+
+
+def _read_usd(path):
+    """A USD stage's meshes (usd-core), each placed by its world transform and its
+    polygons cut into triangles (fans), as one trimesh.Trimesh; guides and proxies are
+    left out, textures not read."""
+    try:
+        from pxr import Usd, UsdGeom
+    except ImportError:
+        raise ScanError(f"reading {path.suffix} needs usd-core: pip install 'scanrig[usd]'") from None
+    stage = Usd.Stage.Open(str(path))
+    if stage is None:
+        raise ScanError(f"not a readable {path.suffix[1:].upper()} stage")
+    time = Usd.TimeCode.Default()
+    vertices, faces, count = [], [], 0
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdGeom.Mesh) or UsdGeom.Imageable(prim).ComputePurpose() in (UsdGeom.Tokens.guide,
+                                                                                       UsdGeom.Tokens.proxy):
+            continue
+        mesh = UsdGeom.Mesh(prim)
+        points = np.asarray(mesh.GetPointsAttr().Get(time) or [], np.float64).reshape(-1, 3)
+        sides = np.asarray(mesh.GetFaceVertexCountsAttr().Get(time) or [], np.int64)
+        corners = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(time) or [], np.int64)
+        if not len(points) or sides.sum() != len(corners):
+            continue
+        matrix = np.asarray(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time))  # acts on row vectors
+        triangles = np.maximum(sides - 2, 0)
+        first = np.repeat(np.cumsum(sides) - sides, triangles)  # each fan's first corner
+        step = np.arange(len(first)) - np.repeat(np.cumsum(triangles) - triangles, triangles) + 1
+        vertices.append(points @ matrix[:3, :3] + matrix[3, :3])
+        faces.append(np.column_stack([corners[first], corners[first + step], corners[first + step + 1]]) + count)
+        count += len(points)
+    if not vertices:
+        raise ScanError("the file holds no mesh or point cloud")
+    return trimesh.Trimesh(np.vstack(vertices), np.vstack(faces), process=False)
 
 
 def _texture_transform(document, primitive):

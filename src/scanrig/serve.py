@@ -97,6 +97,8 @@ def check_content(path: Path, suffix: str) -> str | None:
         ok = head.startswith(b"Kaydara FBX Binary") or (text and b"FBXHeaderExtension" in head)
     elif suffix == ".dae":
         ok = text and b"<COLLADA" in head
+    elif suffix in (".usdz", ".usd", ".usdc", ".usda"):  # a zip package, crate (binary) or text layer
+        ok = head[:4] == b"PK\x03\x04" if suffix == ".usdz" else head.startswith((b"PXR-USDC", b"#usda"))
     elif suffix == ".stl":
         triangles = int.from_bytes(head[80:84], "little") if size >= 84 else -1
         ok = (text and head.lstrip().lower().startswith(b"solid")) or size == 84 + 50 * triangles
