@@ -90,6 +90,15 @@ def test_usd_stages_load_their_meshes_placed(tmp_path, body):
                                                                     [4, 7, 8]]
 
 
+def test_usd_without_usd_core_says_what_to_install(tmp_path, monkeypatch):
+    import sys
+
+    (tmp_path / "scan.usdz").write_bytes(b"PK\x03\x04 a package")
+    monkeypatch.setitem(sys.modules, "pxr", None)  # as if usd-core were not installed
+    with pytest.raises(ScanError, match=r"^reading \.usdz needs usd-core: pip install 'scanrig\[usd\]'$"):
+        load_scan(tmp_path / "scan.usdz")
+
+
 def test_point_cloud_formats(tmp_path, body):
     points = body.sample(3000, seed=1) if hasattr(body, "sample") else body.vertices
     points = np.asarray(points)
