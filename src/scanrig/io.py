@@ -27,7 +27,8 @@ from .limits import ScanLimits
 from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
 
 # Autodesk FBX (game and DCC exports) and COLLADA read by assimp; Pixar's USD (Apple's
-# Object Capture and iPhone scanning apps write .usdz) by usd-core, an extra; the others by trimesh
+# Object Capture and iPhone scanning apps write .usdz) by usd-core, an extra; the others
+# by trimesh
 ASSIMP_SUFFIXES = (".fbx", ".dae")
 USD_SUFFIXES = (".usdz", ".usd", ".usdc", ".usda")
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf") + ASSIMP_SUFFIXES + USD_SUFFIXES
@@ -130,10 +131,9 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     Parameters
     ----------
     source : path-like, trimesh.Trimesh, trimesh.PointCloud, (V, F) tuple or (n, 3|6) array
-      a file (.obj .ply .stl .off .glb .gltf .fbx .dae .usdz .usd meshes; .ply .npy .pcd .las .laz .e57 points
-      and text ones, .xyz .txt .asc .pts .csv, optionally with normals: an .npy's columns
-      3..5, a .pcd's, a text file's first unit-vector columns after the position) or
-      geometry already in memory
+      a file (MESH_SUFFIXES meshes, POINT_SUFFIXES points; a .ply either) optionally
+      with normals (an .npy's columns 3..5, a .pcd's, a text file's first unit-vector
+      columns after the position), or geometry already in memory
     units : 'auto', 'm', 'cm' or 'mm'
       'auto' picks the unit in which the body is 0.5 to 2.5 m tall
     limits : ScanLimits
