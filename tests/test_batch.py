@@ -36,6 +36,7 @@ def test_inputs_from_files_folders_and_globs(tmp_path):
     _scans(tmp_path / "b", 1)
     (tmp_path / "b" / "notes.txt").write_text("not a scan")
     (tmp_path / "a" / "deep" / "sizes.csv").write_text("a table, not a scan")  # a folder search passes it over
+    (tmp_path / "a" / "deep" / "looks.usda").write_text("#usda 1.0\n")  # an asset's layer, passed over too
     (tmp_path / "b" / "scan00.rig.glb").write_text("our own output")
     found, missing = collect_inputs([str(tmp_path / "a"), str(tmp_path / "b" / "*.ply"),
                                      str(tmp_path / "nothing.ply"), str(tmp_path / "b" / "scan00.ply")])
