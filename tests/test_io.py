@@ -279,13 +279,22 @@ def test_empty_file(tmp_path):
     ("bad.npy", b"\x93NUMPY garbage"),
     ("bad.xyz", b"1 2\n3 4 5 6\nseven\n"),
     ("short.xyz", b"1 2\n3 4\n"),
+    ("bad.fbx", b"Kaydara FBX Binary  \0garbage"),
+    ("bad.dae", b'<?xml version="1.0"?><COLLADA>garbage'),
+    ("bad.usdz", b"PK\x03\x04garbage"),
+    ("bad.usda", b"#usda 1.0\n(garbage"),
+    ("bad.pcd", b"VERSION 0.7\nFIELDS x y\nSIZE 4 4\nTYPE F F\nCOUNT 1 1\nWIDTH 1\nPOINTS 1\nDATA ascii\n1 2\n"),
+    ("bad.las", b"LASF garbage garbage"),
+    ("bad.e57", b"ASTM-E57 garbage garbage"),
 ])
 @pytest.mark.filterwarnings("error")  # the one line of the error, no library's warning
-def test_unreadable_files(tmp_path, name, content):
+def test_unreadable_files(tmp_path, name, content, capfd):
     (tmp_path / name).write_bytes(content)
     with pytest.raises(ScanError) as info:
         load_scan(tmp_path / name)
-    assert "\n" not in str(info.value)
+    message = str(info.value)
+    assert "\n" not in message and not message.endswith("()"), message
+    assert not capfd.readouterr().err  # nor a reader's own diagnostics
 
 
 def test_text_that_is_not_a_mesh(tmp_path):

@@ -239,7 +239,7 @@ def _read(source, limits):
     except ScanError:
         raise
     except Exception as error:
-        reason = str(error).splitlines()[0][:120] if str(error) else type(error).__name__
+        reason = _reason(error)
         if isinstance(error, FileNotFoundError):  # a .gltf's buffer or texture beside it
             reason = f"a file it refers to is missing: {reason}"
         raise ScanError(f"not a readable {suffix[1:].upper()} mesh ({reason})") from None
@@ -364,9 +364,12 @@ def _read_usd(path):
         from pxr import Usd, UsdGeom
     except ImportError:
         raise ScanError(f"reading {path.suffix} needs usd-core: pip install 'scanrig[usd]'") from None
-    stage = Usd.Stage.Open(str(path))
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Exception:  # usd-core's own message names its C++ source, not the file's fault
+        stage = None
     if stage is None:
-        raise ScanError(f"not a readable {path.suffix[1:].upper()} stage")
+        raise ScanError(f"not a readable {path.suffix[1:].upper()} file (usd-core cannot open it as a stage)")
     time = Usd.TimeCode.Default()
     vertices, faces, count = [], [], 0
     for prim in stage.Traverse():
@@ -406,6 +409,12 @@ def _texture_transform(document, primitive):
     # translation x rotation x scale, the extension's order
     matrix = np.array([[c * sx, s * sy, dx], [-s * sx, c * sy, dy]])
     return matrix, transform.get("texCoord", texture.texCoord or 0)
+
+
+def _reason(error) -> str:
+    """A reader's exception as the end of a one-line refusal: its first line that says
+    something (cut to 120 characters), else its type."""
+    return next((line.strip()[:120] for line in str(error).splitlines() if line.strip()), type(error).__name__)
 
 
 def _from_trimesh(mesh):
@@ -487,7 +496,7 @@ def _read_scanner_points(path):
             points = laspy.read(path)
             array = np.column_stack([points.x, points.y, points.z]).astype(np.float64)
     except Exception as error:
-        reason = str(error).splitlines()[0][:120] if str(error) else type(error).__name__
+        reason = _reason(error)
         raise ScanError(f"not a readable {path.suffix[1:].upper()} point cloud ({reason})") from None
     return array[np.isfinite(array[:, :3]).all(axis=1)]
 
