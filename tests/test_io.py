@@ -418,16 +418,29 @@ def test_size_limit(tmp_path, body):
         load_scan(tmp_path / "big.ply", limits=ScanLimits(max_faces=1000))
 
 
-@pytest.mark.parametrize("suffix", [".ply", ".npy", ".xyz"])
+@pytest.mark.parametrize("suffix", [".ply", ".npy", ".xyz", ".laz", ".e57"])
 def test_point_and_byte_limits(tmp_path, body, suffix):
-    """A point cloud over max_points is refused (a PLY's and an .npy's from their
-    headers), and any file over max_bytes before it is read."""
+    """A point cloud over max_points is refused (a PLY's, an .npy's, a LAS's and an
+    E57's from their headers), and any file over max_bytes before it is read."""
     points = np.asarray(body.vertices)
     path = tmp_path / f"cloud{suffix}"
     if suffix == ".ply":
         write_points_ply(path, points)
     elif suffix == ".npy":
         np.save(path, points)
+    elif suffix == ".laz":
+        import laspy
+
+        las = laspy.LasData(laspy.LasHeader(point_format=3, version="1.2"))
+        las.header.scales = [1e-5] * 3
+        las.x, las.y, las.z = points.T
+        las.write(path)
+    elif suffix == ".e57":
+        import pye57
+
+        e57 = pye57.E57(str(path), mode="w")
+        e57.write_scan_raw(dict(zip(("cartesianX", "cartesianY", "cartesianZ"), points.T)))
+        e57.close()
     else:
         np.savetxt(path, points)
     count = f"{len(points):,} points is over the limit of 1,000"

@@ -224,7 +224,7 @@ def _read(source, limits):
     if suffix in TEXT_POINT_SUFFIXES:
         return (*_from_point_array(_read_text_points(path)), None)
     if suffix in SCANNER_POINT_SUFFIXES:
-        return (*_from_point_array(_read_scanner_points(path)), None)
+        return (*_from_point_array(_read_scanner_points(path, limits)), None)
     if suffix == ".ply":
         _check_ply_header(path, limits)
     try:
@@ -469,35 +469,41 @@ def _read_text_points(path, header_lines: int = TEXT_HEADER_LINES):
     return array[:, :3]
 
 
-def _read_scanner_points(path):
+def _read_scanner_points(path, limits):
     """A .pcd's (pypcd4: ascii, binary or compressed), a .las/.laz's (laspy) or an
     .e57's (pye57: every station's scan, placed by its pose, its invalid points left
     out) points (n, 3), with a .pcd's normals (normal_x, _y, _z) as columns 3 to 5 if
     it has them. The points a depth camera's organised cloud leaves empty (NaN) are
-    dropped."""
+    dropped. A LAS's or E57's count is checked against `limits` before they are read
+    (a .laz holds ten times its size)."""
+    suffix = path.suffix.lower()
     try:
-        if path.suffix.lower() == ".pcd":
+        if suffix == ".pcd":
             import pypcd4
 
             cloud = pypcd4.PointCloud.from_path(path)
             fields = ("x", "y", "z") + (("normal_x", "normal_y", "normal_z")
                                         if {"normal_x", "normal_y", "normal_z"} <= set(cloud.fields) else ())
             array = np.asarray(cloud.numpy(fields), np.float64)
-        elif path.suffix.lower() == ".e57":
+        elif suffix == ".e57":
             import pye57
 
             e57 = pye57.E57(str(path))
+            limits.check_points(sum(e57.get_header(i).point_count for i in range(e57.scan_count)))
             scans = [e57.read_scan(i, transform=True, ignore_missing_fields=True) for i in range(e57.scan_count)]
             array = np.vstack([np.zeros((0, 3))] + [np.column_stack([scan["cartesianX"], scan["cartesianY"],
                                                                    scan["cartesianZ"]]) for scan in scans])
         else:
             import laspy
 
-            points = laspy.read(path)
+            with laspy.open(path) as reader:
+                limits.check_points(reader.header.point_count)
+                points = reader.read()
             array = np.column_stack([points.x, points.y, points.z]).astype(np.float64)
+    except ScanError:
+        raise
     except Exception as error:
-        reason = _reason(error)
-        raise ScanError(f"not a readable {path.suffix[1:].upper()} point cloud ({reason})") from None
+        raise ScanError(f"not a readable {suffix[1:].upper()} point cloud ({_reason(error)})") from None
     return array[np.isfinite(array[:, :3]).all(axis=1)]
 
 
