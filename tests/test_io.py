@@ -26,12 +26,13 @@ def test_every_mesh_format_loads(tmp_path, body, suffix):
     assert np.allclose(np.ptp(scan.vertices, axis=0), body.extents, atol=1e-5)
 
 
-def test_gltf_scene_is_flattened_with_node_transforms(tmp_path, body):
+@pytest.mark.parametrize("suffix", [".gltf", ".3mf"])
+def test_scenes_are_flattened_with_node_transforms(tmp_path, body, suffix):
     scene = trimesh.Scene()
     moved = np.eye(4)
     moved[:3, 3] = [10.0, 0, 0]
     scene.add_geometry(body, transform=moved)
-    path = tmp_path / "scene.gltf"
+    path = tmp_path / f"scene{suffix}"
     scene.export(path)
     scan = load_scan(path)
     assert np.allclose(scan.vertices.min(axis=0), body.bounds[0] + [10, 0, 0], atol=1e-4)
@@ -279,6 +280,7 @@ def test_empty_file(tmp_path):
     ("bad.npy", b"\x93NUMPY garbage"),
     ("bad.xyz", b"1 2\n3 4 5 6\nseven\n"),
     ("short.xyz", b"1 2\n3 4\n"),
+    ("bad.3mf", b"PK\x03\x04garbage"),
     ("bad.fbx", b"Kaydara FBX Binary  \0garbage"),
     ("bad.dae", b'<?xml version="1.0"?><COLLADA>garbage'),
     ("bad.usdz", b"PK\x03\x04garbage"),

@@ -128,7 +128,7 @@ def test_upload_limits_and_content_checks(server):
 
 
 def test_content_sniffing_accepts_real_files(tmp_path, body):
-    for suffix in (".ply", ".obj", ".stl", ".off", ".glb"):
+    for suffix in (".ply", ".obj", ".stl", ".off", ".glb", ".3mf"):
         path = tmp_path / f"body{suffix}"
         body.export(path)
         assert check_content(path, suffix) is None, suffix

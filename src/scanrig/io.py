@@ -31,7 +31,8 @@ from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
 # by trimesh
 ASSIMP_SUFFIXES = (".fbx", ".dae")
 USD_SUFFIXES = (".usdz", ".usd", ".usdc", ".usda")
-MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf") + ASSIMP_SUFFIXES + USD_SUFFIXES
+# .3mf: 3D printing's (slicers, printable scans)
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf", ".3mf") + ASSIMP_SUFFIXES + USD_SUFFIXES
 # text point clouds: rows of numbers, as scanners and CloudCompare write them (.pts with
 # its count line, .csv with commas, a header line of names allowed)
 TEXT_POINT_SUFFIXES = (".xyz", ".txt", ".asc", ".pts", ".csv")

@@ -93,6 +93,8 @@ def check_content(path: Path, suffix: str) -> str | None:
         ok = head[:4] == b"LASF"
     elif suffix == ".e57":
         ok = head[:8] == b"ASTM-E57"
+    elif suffix == ".3mf":  # a zip package
+        ok = head[:4] == b"PK\x03\x04"
     elif suffix == ".fbx":
         ok = head.startswith(b"Kaydara FBX Binary") or (text and b"FBXHeaderExtension" in head)
     elif suffix == ".dae":
