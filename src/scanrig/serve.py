@@ -88,7 +88,7 @@ def check_content(path: Path, suffix: str) -> str | None:
         ok = head.startswith(b"\x93NUMPY")
     elif suffix == ".pcd":
         ok = text or b"\nDATA " in head  # its header is text, binary data may follow
-        ok = ok and any(line.split()[:1] == ["VERSION"] for line in head.decode("latin-1").splitlines())
+        ok = ok and any(line.split()[:1] == ["FIELDS"] for line in head.decode("latin-1").splitlines())
     elif suffix in (".las", ".laz"):
         ok = head[:4] == b"LASF"
     elif suffix == ".e57":
