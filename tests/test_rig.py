@@ -131,8 +131,8 @@ def test_a_floor_in_the_scan_gives_the_rig_its_up():
 def test_a_table_the_body_lies_on_does_not_give_the_up():
     """A body lying on its side on a table, its spread arms as tall as half its length:
     the loader drops the table as a floor, whose normal lies across the networks' up,
-    so the networks' up stands and the joints are the body's alone (not read upright
-    along the table's normal: 0.6 m off)."""
+    so the networks' up stands and the joints are the body's alone (read upright
+    along the table's normal, the example scan's were 0.6 m off)."""
     body = trimesh.load(Path(__file__).parent / "data" / "anny_body.ply", process=False)
     lying = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # up along +x, left along -y
     vertices = body.vertices @ lying.T
