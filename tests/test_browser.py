@@ -99,7 +99,10 @@ def test_upload_view_correct_animate_download(server_url, browser, validator, tm
     _wait(lambda: len(skeleton.options) >= 3, timeout=30)
     assert [o.text for o in skeleton.options][:1] == ["scanrig"]
     skeleton.select_by_value("biped")
-    browser.find_element("id", "file").send_keys(str(EXAMPLE))
+    picker = browser.find_element("id", "file")  # it offers what the loader reads
+    _wait(lambda: ".fbx" in (picker.get_attribute("accept") or "").split(","), timeout=30)
+    assert "E57" in browser.find_element("id", "formats").text
+    picker.send_keys(str(EXAMPLE))
     _wait(lambda: _state(browser) in ("done", "failed"))
     message = browser.find_element("id", "message").text
     assert _state(browser) == "done", message

@@ -188,6 +188,14 @@ def test_a_scan_that_cannot_be_rigged_fails_in_the_page(server, ball, tmp_path):
     assert server.get(f"/api/jobs/{status['id']}/files/glb").status_code == 404
 
 
+def test_the_page_offers_what_the_loader_reads(server):
+    from scanrig.io import MESH_SUFFIXES, POINT_SUFFIXES
+
+    formats = server.get("/api/formats").json()
+    assert formats == {"meshes": list(MESH_SUFFIXES), "points": list(POINT_SUFFIXES)}
+    assert ".fbx" in formats["meshes"] and ".e57" in formats["points"]
+
+
 def test_a_job_rigs_in_the_skeleton_asked_for(server):
     listed = server.get("/api/skeletons").json()["skeletons"]
     assert listed[0] == "scanrig" and {"biped", "makehuman"} <= set(listed)

@@ -37,7 +37,8 @@ import numpy as np
 
 from .cluster import limit_threads
 from .conventions import DEFAULT, shipped
-from .io import MESH_SUFFIXES, POINT_SUFFIXES, TEXT_HEADER_LINES, ScanError, atomic_write, load_scan, number_row
+from .io import (MESH_SUFFIXES, POINT_SUFFIXES, TEXT_HEADER_LINES, USD_SUFFIXES, ScanError, atomic_write, load_scan,
+                 number_row)
 from .limits import Cancelled, ScanLimits, die_with_parent, format_bytes, run_limited
 
 WEB = Path(__file__).parent / "web"
@@ -99,7 +100,7 @@ def check_content(path: Path, suffix: str) -> str | None:
         ok = head.startswith(b"Kaydara FBX Binary") or (text and b"FBXHeaderExtension" in head)
     elif suffix == ".dae":
         ok = text and b"<COLLADA" in head
-    elif suffix in (".usdz", ".usd", ".usdc", ".usda"):  # a zip package, crate (binary) or text layer
+    elif suffix in USD_SUFFIXES:  # a zip package, crate (binary) or text layer
         ok = head[:4] == b"PK\x03\x04" if suffix == ".usdz" else head.startswith((b"PXR-USDC", b"#usda"))
     elif suffix == ".stl":
         triangles = int.from_bytes(head[80:84], "little") if size >= 84 else -1
@@ -501,6 +502,10 @@ def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1,
     @app.get("/api/skeletons")
     async def list_skeletons():
         return {"skeletons": shipped()}
+
+    @app.get("/api/formats")
+    async def list_formats():  # what the page's file picker offers: what load_scan reads
+        return {"meshes": list(MESH_SUFFIXES), "points": list(POINT_SUFFIXES)}
 
     @app.post("/api/jobs", status_code=201)
     async def upload(request: Request, name: str = "", skeleton: str = DEFAULT):

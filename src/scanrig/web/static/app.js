@@ -338,6 +338,14 @@ async function listSkeletons() {
 }
 listSkeletons();
 
+async function listFormats() {
+  const { meshes, points } = await (await fetch('/api/formats')).json();
+  $('file').accept = [...new Set([...meshes, ...points])].join(',');
+  const names = (suffixes) => suffixes.map((s) => s.slice(1).toUpperCase()).join(', ');
+  $('formats').textContent = `${names(meshes)} meshes; ${names(points)} point clouds; any orientation and units`;
+}
+listFormats();
+
 $('play').addEventListener('click', async () => {
   say('Retargeting the motion…');
   const response = await fetch(`/api/jobs/${job.id}/animation?motion=${encodeURIComponent($('motion').value)}`,
