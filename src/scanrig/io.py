@@ -267,8 +267,7 @@ def _read(source, limits):
 GLTF_UNREADABLE = {"EXT_meshopt_compression": "meshopt", "KHR_meshopt_compression": "meshopt"}
 # a normalized integer component's largest value, which stands for 1 (the glTF spec, 3.11)
 _NORMALIZED_MAX = {5120: 127, 5121: 255, 5122: 32767, 5123: 65535}
-_COMPONENT_DTYPE = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32,
-                    5126: np.float32}
+_COMPONENT_DTYPE = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5126: np.float32}
 _COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
 
 
@@ -309,12 +308,13 @@ def _read_gltf(path):
         blob.extend(data)
     for view in document.bufferViews:
         view.byteOffset, view.buffer = starts[view.buffer] + (view.byteOffset or 0), 0
+    given = bytes(blob)
     for index, matrix in mended.items():
         accessor = document.accessors[index]
         view = document.bufferViews[accessor.bufferView]
         dtype = np.dtype(_COMPONENT_DTYPE[accessor.componentType]).newbyteorder("<")
         width = _COMPONENTS[accessor.type]
-        values = np.ndarray((accessor.count, width), dtype, buffer=bytes(blob), offset=view.byteOffset
+        values = np.ndarray((accessor.count, width), dtype, buffer=given, offset=view.byteOffset
                             + (accessor.byteOffset or 0), strides=(view.byteStride or dtype.itemsize * width,
                                                                    dtype.itemsize)).astype(np.float64)
         if accessor.normalized:
@@ -343,18 +343,12 @@ def _read_assimp(path):
     import assimp_py
 
     scene = assimp_py.import_file(str(path), assimp_py.Process_Triangulate | assimp_py.Process_PreTransformVertices)
-    vertices, faces, count = [], [], 0
-    for mesh in scene.meshes:
-        corners = np.frombuffer(mesh.vertices, np.float32).reshape(-1, 3)
-        triangles = np.frombuffer(mesh.indices, np.uint32)
-        if len(triangles) % 3:
-            continue  # points or lines only
-        vertices.append(corners)
-        faces.append(triangles.reshape(-1, 3).astype(np.int64) + count)
-        count += len(corners)
-    if not vertices:
+    meshes = [trimesh.Trimesh(np.frombuffer(mesh.vertices, np.float32).reshape(-1, 3).astype(np.float64),
+                              np.frombuffer(mesh.indices, np.uint32).reshape(-1, 3).astype(np.int64), process=False)
+              for mesh in scene.meshes if mesh.num_indices and mesh.num_indices % 3 == 0]  # not points or lines
+    if not meshes:
         raise ScanError("the file holds no mesh or point cloud")
-    return trimesh.Trimesh(np.vstack(vertices).astype(np.float64), np.vstack(faces), process=False)
+    return trimesh.util.concatenate(meshes)
 
 
 def _read_usd(path):
@@ -372,7 +366,7 @@ def _read_usd(path):
     if stage is None:
         raise ScanError(f"not a readable {path.suffix[1:].upper()} file (usd-core cannot open it as a stage)")
     time = Usd.TimeCode.Default()
-    vertices, faces, count = [], [], 0
+    meshes = []
     for prim in stage.Traverse():
         if not prim.IsA(UsdGeom.Mesh) or UsdGeom.Imageable(prim).ComputePurpose() in (UsdGeom.Tokens.guide,
                                                                                        UsdGeom.Tokens.proxy):
@@ -387,12 +381,11 @@ def _read_usd(path):
         triangles = np.maximum(sides - 2, 0)
         first = np.repeat(np.cumsum(sides) - sides, triangles)  # each fan's first corner
         step = np.arange(len(first)) - np.repeat(np.cumsum(triangles) - triangles, triangles) + 1
-        vertices.append(points @ matrix[:3, :3] + matrix[3, :3])
-        faces.append(np.column_stack([corners[first], corners[first + step], corners[first + step + 1]]) + count)
-        count += len(points)
-    if not vertices:
+        fans = np.column_stack([corners[first], corners[first + step], corners[first + step + 1]])
+        meshes.append(trimesh.Trimesh(points @ matrix[:3, :3] + matrix[3, :3], fans, process=False))
+    if not meshes:
         raise ScanError("the file holds no mesh or point cloud")
-    return trimesh.Trimesh(np.vstack(vertices), np.vstack(faces), process=False)
+    return trimesh.util.concatenate(meshes)
 
 
 def _texture_transform(document, primitive):

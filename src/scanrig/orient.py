@@ -466,9 +466,8 @@ def level_up(scan, cloud, model: OrientationModel | None = None):
         return None, None
     guess = estimate_orientation(cloud, model=model).up
     if scan.floor_up is not None:
-        cos = float(scan.floor_up @ guess)
-        if cos >= np.cos(np.radians(FLOOR_MAX_DEG)) or (
-                scan.floor_area >= FLOOR_SURE_AREA and abs(cos) >= np.cos(np.radians(FLOOR_MAX_DEG))):
+        cos, near = float(scan.floor_up @ guess), np.cos(np.radians(FLOOR_MAX_DEG))
+        if cos >= near or (scan.floor_area >= FLOOR_SURE_AREA and -cos >= near):
             return scan.floor_up, "floor"
         return None, None
     cos = float(scan.pole_axis @ guess)
