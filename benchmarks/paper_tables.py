@@ -21,7 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 from scanrig.eval import evaluate, load_cases, summarise, variants  # noqa: E402
-from scanrig.report import (CONVENTIONS, ROBUSTNESS, figures, headline_table, per_joint_table,  # noqa: E402
+from scanrig.report import (CONVENTIONS, POSED, ROBUSTNESS, figures, headline_table, per_joint_table,  # noqa: E402
                             section, stage_table, worst_gallery)
 
 REALVAL = ROOT.parent / "shared" / "data" / "realval"
@@ -94,7 +94,7 @@ def main():
     out.parent.mkdir(parents=True, exist_ok=True)
     # the sections benchmarks/robustness.py and benchmarks/skeletons.py write
     old = out.read_text() if out.exists() else ""
-    kept = "\n".join(section(old, heading) for heading in (ROBUSTNESS, CONVENTIONS) if section(old, heading))
+    kept = "\n".join(section(old, heading) for heading in (ROBUSTNESS, POSED, CONVENTIONS) if section(old, heading))
     out.write_text("\n".join(text) + ("\n" + kept if kept else ""))
     (out.parent / "results.json").write_text(json.dumps(headline, indent=1))
     print(f"-> {out}")

@@ -1,7 +1,7 @@
 """The robustness matrix: every realval mesh, turned, as every kind of input users bring.
 
     python benchmarks/robustness.py [--data ../shared/data/realval] [--rotations 3] [--seed 0]
-                                    [--kinds mesh,cracked,...] [--out data/robustness]
+                                    [--kinds mesh,cracked,...] [--posed] [--out data/robustness]
                                     [--report docs/RESULTS.md]
 
 Each mesh (metres, upright) becomes each input kind of the data engine
@@ -9,7 +9,10 @@ Each mesh (metres, upright) becomes each input kind of the data engine
 decimated, subdivided, an inner layer, floor and debris, surface points without and
 with normals, a virtual scanner of 8, 4 and 1 views), seeded per mesh, turn and kind;
 then it is turned by a seeded uniform SO(3) rotation, put in random units and moved,
-and rigged as `scanrig.rig` does (joints only: no skin). Each case is appended to
+and rigged as `scanrig.rig` does (joints only: no skin). With --posed each mesh is
+first put in a pose the data engine draws (`synth.sample.draw_pose`: a frame of the
+motion clips or a named, blended or noisy pose; one per mesh and turn, the same for
+every kind), skinned by our skin stage at its true joints. Each case is appended to
 OUT/cases.jsonl as it ends, so a stopped run goes on where it stopped. Prints one row
 per kind: PCK@5cm, precision@5cm, CD-J2J, left/right swaps, scans with a joint over 20 cm
 off, refusals (with the commonest reason), mean joint confidence and its expected
@@ -34,9 +37,12 @@ from scanrig.confidence import NEAR_M, calibration_error  # noqa: E402
 from scanrig.eval import Case, score  # noqa: E402
 from scanrig.geometry import random_rotation  # noqa: E402
 from scanrig.pipeline import RigOptions, check_cloud, rig_cloud  # noqa: E402
-from scanrig.report import ROBUSTNESS, with_section  # noqa: E402
-from scanrig.skeleton import JOINT_NAMES  # noqa: E402
+from scanrig.report import POSED, ROBUSTNESS, with_section  # noqa: E402
+from scanrig.skeleton import JOINT_NAMES, part_labels  # noqa: E402
+from scanrig.skin import skin_weights  # noqa: E402
 from scanrig.synth.damage import INPUT_KINDS, input_kind  # noqa: E402
+from scanrig.synth.pose import blend_skin, bvh_poses, limbs_collide, pose_joints  # noqa: E402
+from scanrig.synth.sample import DEFAULTS, MOTIONS, draw_pose  # noqa: E402
 from scanrig.units import UNIT_SCALE  # noqa: E402
 
 
@@ -50,6 +56,28 @@ def subjects(folder: Path):
         joints21 = json.loads(truth.read_text())["joints21"]
         yield (subject.name, np.asarray(mesh.vertices, float), np.asarray(mesh.faces),
                np.array([joints21[n] for n in JOINT_NAMES], float))
+
+
+def true_skin(vertices, faces, joints):
+    """A mesh's skin at its true joints (metres, upright), from our skin stage: each
+    vertex's four joints (v, 4) and their weights (v, 4)."""
+    cloud = scanrig.interior_cloud(scanrig.load_scan((vertices, faces), units="m"))
+    weights = skin_weights(vertices, faces, cloud.centers, cloud.radii, part_labels(cloud.centers, joints), joints)
+    index = np.argsort(-weights, axis=1)[:, :4]
+    return index, np.take_along_axis(weights, index, axis=1)
+
+
+def posed(vertices, joints, skin, rng, clips):
+    """The mesh and its joints in a pose the data engine draws (redrawn while a limb
+    goes through the body, as it does), feet on y = 0, and the pose's name."""
+    for _ in range(20):
+        pose = draw_pose(rng, DEFAULTS, clips)
+        moved_joints, rotation = pose_joints(joints, pose)
+        if not limbs_collide(moved_joints):
+            break
+    moved = blend_skin(vertices, *skin, joints, moved_joints, rotation)
+    ground = np.array([0.0, moved[:, 1].min(), 0.0])
+    return moved - ground, moved_joints - ground, pose.name
 
 
 def run_case(name, vertices, faces, joints, kind, rng):
@@ -112,6 +140,7 @@ def main():
     parser.add_argument("--rotations", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--kinds", default=",".join(INPUT_KINDS))
+    parser.add_argument("--posed", action="store_true", help="each mesh in a pose first (see above)")
     parser.add_argument("--out", default=str(ROOT / "data" / "robustness"))
     parser.add_argument("--report", help="a Markdown file (docs/RESULTS.md) whose robustness section to write")
     args = parser.parse_args()
@@ -123,18 +152,26 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     log = out / "cases.jsonl"
     records = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
-    records = [r for r in records if r["seed"] == args.seed]
+    records = [r for r in records if r["seed"] == args.seed and r.get("posed", False) == args.posed]
     done = {r["key"] for r in records}
     scanrig.pipeline.load_models()
+    clips = bvh_poses(MOTIONS) if args.posed else []
     with open(log, "a") as file:
-        for s, (name, vertices, faces, joints) in enumerate(subjects(Path(args.data))):
+        for s, (name, rest, faces, rest_joints) in enumerate(subjects(Path(args.data))):
+            skin = None
             for turn in range(args.rotations):
+                vertices, joints, pose = rest, rest_joints, None
                 for kind in kinds:
                     key = f"{name}/{kind}/{turn}"
                     if key in done:
                         continue
+                    if args.posed and pose is None:  # seeded per mesh and turn: the same pose for every kind
+                        skin = skin or true_skin(rest, faces, rest_joints)
+                        vertices, joints, pose = posed(rest, rest_joints, skin,
+                                                       np.random.default_rng([args.seed, s, turn, 1000]), clips)
                     rng = np.random.default_rng([args.seed, s, turn, list(INPUT_KINDS).index(kind)])
                     record = {"key": key, "kind": kind, "subject": name, "turn": turn, "seed": args.seed,
+                              **({"posed": True, "pose": pose} if args.posed else {}),
                               **run_case(name, vertices, faces, joints, kind, rng)}
                     records.append(record)
                     file.write(json.dumps(record) + "\n")
@@ -147,12 +184,14 @@ def main():
     if args.report:
         report = Path(args.report)
         subjects_run = len({r["subject"] for r in records})
-        body = (f"`python benchmarks/robustness.py --rotations {args.rotations} --seed {args.seed}`: "
-                f"{subjects_run} realval meshes x {args.rotations} seeded SO(3) turns x each input kind "
+        posing = (" --posed", " in a pose drawn per mesh and turn (the data engine's mix),") if args.posed else ("", "")
+        body = (f"`python benchmarks/robustness.py --rotations {args.rotations} --seed {args.seed}{posing[0]}`: "
+                f"{subjects_run} realval meshes{posing[1]} x {args.rotations} seeded SO(3) turns x each input kind "
                 "(`synth.damage.INPUT_KINDS`), random units and shift, joints only. Coverage: "
                 "InteriorCloud.coverage, the least over the kind's cases (refused under "
                 "pipeline.MIN_COVERAGE).\n\n" + table)
-        report.write_text(with_section(report.read_text() if report.exists() else "", ROBUSTNESS, body))
+        heading = POSED if args.posed else ROBUSTNESS
+        report.write_text(with_section(report.read_text() if report.exists() else "", heading, body))
 
 
 if __name__ == "__main__":

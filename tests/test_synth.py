@@ -13,7 +13,8 @@ from scanrig.synth import damage  # noqa: E402
 from scanrig.skin import plausible_labels, skin_weights  # noqa: E402
 from scanrig.synth.body import rest_body, rig_joints, sample_phenotype  # noqa: E402
 from scanrig.synth.dataset import DatasetError, load_sample, sample_path, synthesize  # noqa: E402
-from scanrig.synth.pose import NAMED_POSES, Pose, _directions, _flatten, limbs_collide, pose_body  # noqa: E402
+from scanrig.synth.pose import (DRIVEN, NAMED_POSES, Pose, _directions, _flatten, blend_skin,  # noqa: E402
+                                limbs_collide, pose_body, pose_joints)
 from scanrig.synth.sample import DEFAULTS, MOTIONS, clean_body, dense_weights, make_sample  # noqa: E402
 from scanrig.units import UNIT_SCALE  # noqa: E402
 
@@ -80,7 +81,28 @@ def test_named_poses_keep_bone_lengths_and_limbs_apart(name, posed):
         if parent >= 0:
             assert np.linalg.norm(joints[child] - joints[parent]) == pytest.approx(
                 np.linalg.norm(rest[child] - rest[parent]), abs=1e-9)
-    assert not limbs_collide(body, joints)
+    assert not limbs_collide(joints)
+
+
+def test_a_skeleton_and_a_mesh_skinned_to_it_take_a_pose(posed):
+    """pose_joints (what posed realval meshes are made with) points every driven bone of
+    the 21-joint skeleton at its target, as pose_body does anny's; blend_skin moves a
+    vertex that follows one joint rigidly with it and one split between two by the mean."""
+    rest = posed[0].joints()
+    pose = Pose("reaching", _directions(_flatten(NAMED_POSES["reaching"])))
+    joints, rotation = pose_joints(rest, pose)
+    for joint, direction in pose.directions.items():
+        child = JOINT_INDEX[DRIVEN[joint]]
+        bone = joints[child] - joints[JOINT_INDEX[joint]]
+        assert bone / np.linalg.norm(bone) == pytest.approx(direction, abs=1e-9)
+        assert np.linalg.norm(bone) == pytest.approx(np.linalg.norm(rest[child] - rest[JOINT_INDEX[joint]]), abs=1e-9)
+    hand, elbow = JOINT_INDEX["l_hand"], JOINT_INDEX["l_elbow"]
+    vertices = rest[[hand, elbow]] + [[0.0, -0.05, 0.02], [0.03, 0.0, 0.0]]
+    index, weight = np.array([[hand, elbow], [elbow, hand]]), np.array([[1.0, 0.0], [0.5, 0.5]])
+    moved = blend_skin(vertices, index, weight, rest, joints, rotation)
+    assert moved[0] == pytest.approx(joints[hand] + rotation[hand] @ [0.0, -0.05, 0.02], abs=1e-12)
+    halves = [joints[k] + rotation[k] @ (vertices[1] - rest[k]) for k in (elbow, hand)]
+    assert moved[1] == pytest.approx(np.mean(halves, axis=0), abs=1e-12)
 
 
 def test_knees_and_elbows_bend_one_way(posed):

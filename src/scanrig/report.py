@@ -149,6 +149,7 @@ def write_report(path, records: dict, summaries: dict, run: dict, title: str = "
 # the sections of docs/RESULTS.md that benchmarks/robustness.py and benchmarks/skeletons.py
 # write (paper_tables.py keeps them)
 ROBUSTNESS = "## Robustness matrix: realval as every kind of input"
+POSED = "## Robustness matrix on posed bodies: realval in the data engine's poses"
 CONVENTIONS = "## Skeleton conventions: realval in its own skeletons, leave one subject out"
 
 

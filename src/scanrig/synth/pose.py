@@ -18,7 +18,7 @@ from ..geometry import orthogonal as _orthogonal
 from ..geometry import rotate as _rotate
 from ..geometry import rotation_between as _align
 from ..geometry import unit as _unit
-from ..skeleton import JOINT_INDEX
+from ..skeleton import JOINT_INDEX, PARENTS
 from .body import JOINT_BONES, RestBody
 
 # the bones a pose drives: joint -> the joint its bone points at
@@ -185,16 +185,30 @@ def pose_body(body: RestBody, pose: Pose):
     Returns vertices (v, 3) float, bone_heads (b, 3) float (every anny bone, posed) and
     rotations (b, 3, 3) float (each bone's world rotation).
     """
-    heads = body.bone_heads
-    parents = body.bone_parents
     names = body.bone_names
-    driven = {body.bone_names.index(JOINT_BONES[j]): body.bone_names.index(JOINT_BONES[c])
-              for j, c in DRIVEN.items()}
-    target = {body.bone_names.index(JOINT_BONES[j]): d for j, d in pose.directions.items()}
-    rotation = np.tile(np.eye(3), (len(names), 1, 1))
-    posed = heads.copy()
-    for b in range(len(names)):  # anny lists parents before children
-        p = parents[b]
+    driven = {names.index(JOINT_BONES[j]): names.index(JOINT_BONES[c]) for j, c in DRIVEN.items()}
+    target = {names.index(JOINT_BONES[j]): d for j, d in pose.directions.items()}
+    posed, rotation = _turn_bones(body.bone_heads, body.bone_parents, driven, target)
+    vertices = blend_skin(body.vertices, body.weight_index, body.weight_value, body.bone_heads, posed, rotation)
+    return vertices, posed, rotation
+
+
+def pose_joints(joints: np.ndarray, pose: Pose):
+    """The 21-joint skeleton (21, 3) in a pose: its posed joints (21, 3) and each
+    joint's world rotation (21, 3, 3), as pose_body turns an anny body's bones (for a
+    mesh skinned to these joints: blend_skin)."""
+    driven = {JOINT_INDEX[j]: JOINT_INDEX[c] for j, c in DRIVEN.items()}
+    target = {JOINT_INDEX[j]: d for j, d in pose.directions.items()}
+    return _turn_bones(joints, PARENTS, driven, target)
+
+
+def _turn_bones(heads, parents, driven, target):
+    """Each bone, parents first, turned from where its parent put it by the smallest
+    rotation that points it (heads[b] -> heads[driven[b]]) at target[b]: the posed
+    heads and the bones' world rotations."""
+    rotation = np.tile(np.eye(3), (len(heads), 1, 1))
+    posed = np.array(heads, dtype=float)
+    for b, p in enumerate(parents):  # parents before children
         if p < 0:
             continue
         rotation[b] = rotation[p]
@@ -202,15 +216,19 @@ def pose_body(body: RestBody, pose: Pose):
         if b in target:
             current = rotation[p] @ (heads[driven[b]] - heads[b])
             rotation[b] = _align(current, target[b]) @ rotation[p]
-    # linear blend skinning: v' = sum_b w_b (R_b (v - h_b) + h'_b)
-    index, weight = body.weight_index, body.weight_value
-    local = body.vertices[:, None, :] - heads[index]                      # (v, k, 3)
+    return posed, rotation
+
+
+def blend_skin(vertices, index, weight, heads, posed, rotation) -> np.ndarray:
+    """Linear blend skinning, v' = sum_b w_b (R_b (v - h_b) + h'_b): vertices (v, 3),
+    their bones index (v, k) with weights (v, k), the bones' rest heads, posed heads and
+    world rotations."""
+    local = vertices[:, None, :] - heads[index]  # (v, k, 3)
     moved = np.einsum("vkij,vkj->vki", rotation[index], local) + posed[index]
-    vertices = np.einsum("vk,vki->vi", weight, moved) / weight.sum(axis=1, keepdims=True)
-    return vertices, posed, rotation
+    return np.einsum("vk,vki->vi", weight, moved) / weight.sum(axis=1, keepdims=True)
 
 
-def limbs_collide(body: RestBody, joints: np.ndarray) -> bool:
+def limbs_collide(joints: np.ndarray) -> bool:
     """Whether a posed skeleton puts a limb through the body (a cheap skeleton test).
 
     Elbows, hands, knees and ankles must stay clear of the trunk's core, and the shins

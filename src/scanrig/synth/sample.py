@@ -22,7 +22,7 @@ from ..skeleton import part_labels
 from ..units import UNIT_SCALE
 from .body import rest_body, rig_joints, sample_phenotype
 from .damage import damage_scan, input_kind
-from .pose import bvh_poses, limbs_collide, mocap_pose, pose_body, sample_procedural_pose
+from .pose import Pose, bvh_poses, limbs_collide, mocap_pose, pose_body, sample_procedural_pose
 
 # 2: spine and chest by rig_joints; 3: the loader keeps touching pieces, drops floors
 # up to 8 % thick; 4: it keeps pieces as big as a hand that a hole cut loose nearby
@@ -42,6 +42,15 @@ def _clips(folder: str):
     return bvh_poses(Path(folder)) if Path(folder).is_dir() else []
 
 
+def draw_pose(rng: np.random.Generator, params: dict, clips) -> Pose:
+    """A pose of the data engine's mix: a frame of one of the clips (bvh_poses) with
+    probability params["mocap_share"], else a procedural one."""
+    if clips and rng.random() < params["mocap_share"]:
+        name, frames = clips[rng.integers(len(clips))]
+        return mocap_pose(name, frames[rng.integers(len(frames))], rng)
+    return sample_procedural_pose(rng)
+
+
 def clean_body(rng: np.random.Generator, params: dict, motions=MOTIONS):
     """The undamaged posed body of a sample, upright, feet at y = 0 (the first draws
     of its generator): (rest body, posed vertices (v, 3), joints (21, 3), pose)."""
@@ -50,14 +59,10 @@ def clean_body(rng: np.random.Generator, params: dict, motions=MOTIONS):
     if params.get("clips"):  # a dataset posed from some clips only (not a default: old manifests stay valid)
         clips = [clip for clip in clips if clip[0] in params["clips"]]
     for _ in range(20):  # resample the pose until no limb goes through the body
-        if clips and rng.random() < params["mocap_share"]:
-            name, frames = clips[rng.integers(len(clips))]
-            pose = mocap_pose(name, frames[rng.integers(len(frames))], rng)
-        else:
-            pose = sample_procedural_pose(rng)
+        pose = draw_pose(rng, params, clips)
         vertices, heads, _ = pose_body(body, pose)
         joints = body.joints(heads)
-        if not limbs_collide(body, joints):
+        if not limbs_collide(joints):
             break
     ground = vertices[:, 1].min()
     vertices[:, 1] -= ground
