@@ -95,6 +95,32 @@ def test_a_missing_toe_is_placed_off_its_own_ankle_as_the_other_foot_is():
     assert np.linalg.norm(joints[j["r_toe"]] - truth[j["r_toe"]]) < 0.03
 
 
+def test_a_hand_goes_to_the_cluster_its_bone_reaches_through_the_body():
+    """A hand's label in two clusters: most of its weight on the belly, 30 cm in front
+    of the elbow through the air, and less at the end of the forearm. The hand goes to
+    the forearm's end; weighed alone (bone_inside off), to the belly."""
+    truth, points, radii, labels, attention = _labelled_cloud()
+    hand, elbow = JOINT_INDEX["l_hand"], JOINT_INDEX["l_elbow"]
+    keep = labels != hand
+    points, radii, labels, attention = points[keep], radii[keep], labels[keep], attention[keep]
+    at_hand = truth[elbow] + [0.25, 0, 0]
+    belly = truth[elbow] + [0, 0, 0.3]
+    rng = np.random.default_rng(2)
+    forearm = truth[elbow] + np.linspace(0, 1, 26)[:, None] * (at_hand - truth[elbow])
+    added = [(forearm, 0.02, 0.1),                                   # the forearm's inside, unscored
+             (at_hand + rng.normal(0, 0.005, (10, 3)), 0.01, 0.9),  # the hand
+             (belly + rng.normal(0, 0.005, (40, 3)), 0.01, 0.9)]    # the belly, four times its weight
+    for where, radius, score in added:
+        points = np.vstack([points, where])
+        radii = np.append(radii, np.full(len(where), radius))
+        labels = np.append(labels, np.full(len(where), hand))
+        attention = np.append(attention, np.full(len(where), score))
+    joints, _ = extract_joints(points, radii, labels, attention)
+    assert np.linalg.norm(joints[hand] - at_hand) < 0.02
+    weighed, _ = extract_joints(points, radii, labels, attention, options=JointOptions(bone_inside=False))
+    assert np.linalg.norm(weighed[hand] - belly) < 0.02
+
+
 def test_dbscan_matches_scikit_learn_with_one_sample():
     pytest = __import__("pytest")
     cluster = pytest.importorskip("sklearn.cluster")

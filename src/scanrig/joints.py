@@ -20,6 +20,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .io import ScanError
+from .limbs import END_JOINTS, OFF_LIMB_OUTSIDE, outside_share
 from .skeleton import CHILDREN, JOINT_NAMES, MIRROR, N_JOINTS, PARENTS
 
 
@@ -36,6 +37,7 @@ class JointOptions:
     use_attention: bool = True     # weight by the attention score
     use_sdf: bool = True           # weight by |SDF|
     use_dbscan: bool = True
+    bone_inside: bool = True       # an end joint's cluster: one whose bone runs through the body (_main_cluster)
 
 
 MISSING_CONFIDENCE = 0.05  # a joint no point was labelled with, placed from its neighbours
@@ -53,7 +55,8 @@ def extract_joints(points, radii, labels, attention, votes=None, options: JointO
     eps = options.vote_eps_m if use_votes else options.eps_m
     joints = np.full((N_JOINTS, 3), np.nan)
     confidence = np.zeros(N_JOINTS)
-    for k in range(N_JOINTS):
+    tree = None  # of the points, for the bones' inside test
+    for k in range(N_JOINTS):  # parents before their children
         mine = np.flatnonzero(labels == k)
         if len(mine) == 0:
             continue
@@ -63,9 +66,11 @@ def extract_joints(points, radii, labels, attention, votes=None, options: JointO
             keep = mine[np.argsort(-attention[mine])[:options.min_points]]
         if options.use_dbscan and len(keep) >= 3:
             cluster = dbscan(where[keep], eps)
-            # the main cluster is the one that carries most of the weight
             weight = _weights(radii[keep], attention[keep], options)
-            keep = keep[cluster == np.bincount(cluster, weights=weight).argmax()]
+            parent = joints[PARENTS[k]] if k in END_JOINTS and options.bone_inside else None
+            if tree is None and parent is not None:
+                tree = cKDTree(points)
+            keep = keep[cluster == _main_cluster(cluster, weight, where[keep], parent, tree, radii)]
         weight = _weights(radii[keep], attention[keep], options)
         joints[k] = weight @ where[keep] / weight.sum()
         # confident: enough points, and the network put them near the joint
@@ -77,6 +82,23 @@ def extract_joints(points, radii, labels, attention, votes=None, options: JointO
     _fill_missing(joints, missing)
     confidence[missing] = MISSING_CONFIDENCE
     return joints, confidence
+
+
+def _main_cluster(cluster, weight, where, parent, tree, radii) -> int:
+    """The cluster a joint is placed at: the one that carries most of the weight, unless
+    the bone to it from its parent's place (parent: (3,), or None / nan where there is
+    none) runs mostly outside the body (limbs.outside_share over OFF_LIMB_OUTSIDE) while
+    another's does not: a hand's label spread over the belly of a body whose arm hangs
+    beside it, away from the hand at the end of the arm, which keeps a cluster too."""
+    mass = np.bincount(cluster, weights=weight)
+    order = np.argsort(-mass)
+    if len(order) == 1 or parent is None or np.isnan(parent[0]):
+        return int(order[0])
+    for c in order:
+        mine = cluster == c
+        if outside_share(tree, radii, parent, weight[mine] @ where[mine] / mass[c]) <= OFF_LIMB_OUTSIDE:
+            return int(c)
+    return int(order[0])
 
 
 def dbscan(points, eps: float) -> np.ndarray:

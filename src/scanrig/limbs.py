@@ -18,6 +18,12 @@ elbow too, and faces the second test. A hand on the chest fails the first test o
 limb goes to the far end of the limb, the sphere farthest from the parent among those
 reached from the grandparent through the parent, within twice the parent's bone, and
 the refinement network takes it from there to the joint, as it does for every joint.
+Before any of this, where a hand's label falls in clusters apart, joints.extract_joints
+places the hand at the heaviest cluster whose bone from the elbow is not more than
+OFF_LIMB_OUTSIDE outside the body (JointOptions.bone_inside): on realval's meshes in
+the data engine's poses (benchmarks/robustness.py --posed) that mends 3 of 7 scans with
+a joint over 20 cm; applied to every joint it mended 4 but moved shoulders and knees
+wrongly on others.
 
 "Inside the body" is the spheres' graph: two spheres are joined when their centres
 are within GRAPH_REACH x (r_i + r_j): the packing keeps accepted spheres at least
