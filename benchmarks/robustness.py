@@ -156,6 +156,8 @@ def main():
     done = {r["key"] for r in records}
     scanrig.pipeline.load_models()
     clips = bvh_poses(MOTIONS) if args.posed else []
+    if args.posed and not clips:  # else every pose would be procedural, other than the data engine's mix
+        parser.error(f"no motion clips in {MOTIONS}")
     with open(log, "a") as file:
         for s, (name, rest, faces, rest_joints) in enumerate(subjects(Path(args.data))):
             skin = None
