@@ -342,6 +342,8 @@ class Jobs:
         pools = [pool for pool in (self.rig_pool, self.edit_pool) if pool is not None]
         # the pools' processes (Python 3.14 has terminate_workers(); 3.11 has no public handle)
         processes = [process for pool in pools for process in list((pool._processes or {}).values())]
+        # and the threads that reap them, which shutdown() forgets
+        reapers = [thread for pool in pools if (thread := getattr(pool, "_executor_manager_thread", None))]
         for pool in pools:
             pool.shutdown(wait=False, cancel_futures=True)
         deadline = time.monotonic() + grace_s
@@ -353,10 +355,8 @@ class Jobs:
             if process.is_alive():  # SIGTERM can land while a spawned worker still starts up
                 process.kill()
                 process.join(5.0)
-        for pool in pools:  # the pool's own thread reaps its workers too: let it finish
-            thread = getattr(pool, "_executor_manager_thread", None)
-            if thread is not None:
-                thread.join(5.0)
+        for thread in reapers:  # it waits on the workers too: until it is done, a dead one can look alive
+            thread.join(5.0)
 
     def path(self, job_id: str) -> Path:
         """The job's folder; KeyError for an id that is malformed or unknown."""
