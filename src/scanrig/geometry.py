@@ -62,7 +62,7 @@ def same_position(points) -> np.ndarray:
     """(n,) int: each point's position among the distinct ones, numbered in the order
     of their first copies (so that it does not depend on where the points sit)."""
     order = np.lexsort((points[:, 2], points[:, 1], points[:, 0]))
-    ordered = points[order]
+    ordered = np.take(points, order, axis=0)
     new = np.ones(len(order), bool)
     new[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
     group = np.empty(len(order), np.int64)

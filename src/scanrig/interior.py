@@ -375,7 +375,7 @@ def _face_samples(vertices, faces, spacing, return_faces=False, vertices_cover=F
     """
     if len(faces) == 0:
         return (np.zeros((0, 3)), np.zeros(0, np.int64)) if return_faces else np.zeros((0, 3))
-    v0, v1, v2 = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    v0, v1, v2 = (np.take(vertices, faces[:, i], axis=0) for i in range(3))
     e1, e2 = v1 - v0, v2 - v0
     expected = triangle_areas(e1, e2) / spacing ** 2
     longest = np.sqrt(np.maximum.reduce([(e1 ** 2).sum(1), (e2 ** 2).sum(1), ((v2 - v1) ** 2).sum(1)]))
@@ -579,7 +579,7 @@ def _greedy_packing(tree, centers, radii, order, overlap, batch=128):
         j = np.fromiter(itertools.chain.from_iterable(near), np.int64, int(counts.sum()))
         owner = np.repeat(np.arange(len(block)), counts)  # the place in the block each ball's sphere has
         i = block[owner]
-        offset = centers[j] - centers[i]
+        offset = np.take(centers, j, axis=0) - np.take(centers, i, axis=0)
         reach = overlap * (radii[i] + radii[j])
         hit = np.einsum("ij,ij->i", offset, offset) < reach * reach
         ends = np.cumsum(np.bincount(owner[hit], minlength=len(block))).tolist()

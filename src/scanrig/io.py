@@ -605,7 +605,7 @@ def _zip_cracks(vertices, faces, width):
     boundary = np.unique(np.concatenate([keys[count == 1] // n, keys[count == 1] % n]))
     if not len(boundary):
         return vertices, faces
-    length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    length = np.linalg.norm(np.take(vertices, edges[:, 0], axis=0) - np.take(vertices, edges[:, 1], axis=0), axis=1)
     shortest = np.full(n, np.inf)
     np.minimum.at(shortest, edges[:, 0], length)
     np.minimum.at(shortest, edges[:, 1], length)
@@ -643,8 +643,8 @@ def _zip_cracks(vertices, faces, width):
 
 def _face_areas(vertices, faces):
     """(m,) float: triangle areas."""
-    v0 = vertices[faces[:, 0]]
-    return triangle_areas(vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0)
+    v0, v1, v2 = (np.take(vertices, faces[:, i], axis=0) for i in range(3))
+    return triangle_areas(v1 - v0, v2 - v0)
 
 
 def triangle_areas(e1, e2):

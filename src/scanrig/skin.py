@@ -74,6 +74,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +84,7 @@ from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
 from .geometry import grid_cells, same_position
+from .runtime import threads
 from .skeleton import JOINT_INDEX, N_JOINTS, PARENTS, bone_distances, bone_segments
 
 WEIGHTS = Path(__file__).parent / "weights" / "skin.onnx"
@@ -381,8 +383,14 @@ def _by_blocks(function, *arrays):
     the steps where each vertex's answer is its own, whose (block, 21) arrays then stay
     in the processor's cache (on 854k vertices steps 0 to 3 took 4.6 s at once, 3.3 s
     by blocks)."""
-    blocks = [function(*(a[start:start + VERTEX_BLOCK] for a in arrays))
-              for start in range(0, max(len(arrays[0]), 1), VERTEX_BLOCK)]  # one block, if empty
+    starts = range(0, max(len(arrays[0]), 1), VERTEX_BLOCK)  # one block, if empty
+    work = [tuple(a[start:start + VERTEX_BLOCK] for a in arrays) for start in starts]
+    workers = min(len(work), threads())
+    if workers > 1:  # numpy leaves the GIL in each block's big steps: the blocks share the cores
+        with ThreadPoolExecutor(workers) as pool:
+            blocks = list(pool.map(lambda block: function(*block), work))
+    else:
+        blocks = [function(*block) for block in work]
     if not isinstance(blocks[0], tuple):
         return np.concatenate(blocks)
     return tuple(np.concatenate(parts) for parts in zip(*blocks))
@@ -536,7 +544,7 @@ def limb_islands(vertices, faces, weights, joints, options: SkinOptions | None =
         if not mine.any() or not len(sources):
             continue
         if graph is None:
-            step = vertices[edges[:, 0]] - vertices[edges[:, 1]]
+            step = np.take(vertices, edges[:, 0], axis=0) - np.take(vertices, edges[:, 1], axis=0)
             length = np.sqrt(np.einsum("ij,ij->i", step, step)) + 1e-12
             graph = sp.coo_matrix((length, (edges[:, 0], edges[:, 1])), shape=(len(vertices),) * 2).tocsr()
         distance, _, origin = dijkstra(graph, directed=False, indices=sources, min_only=True, limit=r,
@@ -599,10 +607,10 @@ def rigid_pieces(vertices, weights, joints, pieces, options: SkinOptions | None 
 def _welded_pieces(vertices, faces):
     """The mesh's pieces, connected over edges with the vertices at one position joined
     (a mesh as given is cut at its UV seams): their number and each vertex's piece."""
-    count, piece = _pieces(len(vertices), _mesh_edges(faces))
+    count, piece = _pieces(len(vertices), faces[:, [0, 1, 1, 2]].reshape(-1, 2))  # two edges join a face
     if count > 1:
         same = same_position(vertices)
-        count, piece = _pieces(same.max() + 1, _mesh_edges(same[faces]))
+        count, piece = _pieces(same.max() + 1, same[faces][:, [0, 1, 1, 2]].reshape(-1, 2))
         piece = piece[same]
     return count, piece
 
@@ -615,8 +623,8 @@ def _mesh_edges(faces) -> np.ndarray:
 def _pieces(n, edges):
     """The number of connected pieces of a graph of n vertices and these edges, and each
     vertex's piece."""
-    return connected_components(sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)),
-                                directed=False)
+    graph = sp.csr_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)
 
 
 def smoothed(vertices, faces, weights, length) -> np.ndarray:
@@ -637,7 +645,7 @@ def smoothed(vertices, faces, weights, length) -> np.ndarray:
     member = sp.csr_matrix((np.ones(n), (np.arange(n), cluster)), shape=(n, count))
     size = np.bincount(cluster, minlength=count)[:, None]
     centroid = (member.T @ vertices) / size
-    across = cluster[edges[~within]]
+    across = cluster[edges[~within]].astype(np.int64)  # the pairs' keys reach count^2
     key = np.unique(np.minimum(across[:, 0], across[:, 1]) * count + np.maximum(across[:, 0], across[:, 1]))
     first, second = key // count, key % count
     gap = np.linalg.norm(centroid[first] - centroid[second], axis=1)
@@ -645,12 +653,16 @@ def smoothed(vertices, faces, weights, length) -> np.ndarray:
     graph = sp.coo_matrix((np.r_[link, link], (np.r_[first, second], np.r_[second, first])), shape=(count, count))
     graph = graph.tocsc()
     system = sp.diags(1.0 + np.asarray(graph.sum(axis=1)).ravel()) - graph
-    smooth = splu(system.tocsc()).solve((member.T @ weights.astype(np.float64)) / size)
-    near = (member @ (graph != 0) + member).tocoo()
-    offset = (vertices[near.row] - centroid[near.col]).astype(np.float32)
+    # symmetric: an ordering of A + A^T and diagonal pivots factor it in about 3/4 of the time
+    lu = splu(system.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    smooth = lu.solve((member.T @ weights.astype(np.float64)) / size)
+    near = (member @ (graph != 0) + member).tocsr()  # each vertex's cluster and the clusters next to it
+    row = np.repeat(np.arange(n), np.diff(near.indptr))
+    offset = (np.take(vertices.astype(np.float32), row, axis=0)
+              - np.take(centroid.astype(np.float32), near.indices, axis=0))
     kernel = np.exp(np.einsum("ij,ij->i", offset, offset) * np.float32(-0.5 / length ** 2))
-    back = sp.csr_matrix((kernel, (near.row, near.col)), shape=(n, count))
-    return (sp.diags(1.0 / np.asarray(back.sum(axis=1)).ravel()) @ back) @ smooth
+    back = sp.csr_matrix((kernel, near.indices, near.indptr), shape=(n, count))
+    return (back @ smooth) / np.asarray(back.sum(axis=1))
 
 
 def _top(weights, count) -> np.ndarray:
