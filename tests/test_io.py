@@ -657,3 +657,21 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert target.stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+@pytest.mark.parametrize("with_nan", [False, True])  # a repeated NaN takes the lexical sort's way
+def test_copies_of_a_point_are_one_position_and_the_rest_are_not(with_nan):
+    """same_position groups exact copies only (0.0 and -0.0 alike; a NaN is never a
+    copy), numbered by first copy."""
+    from scanrig.geometry import same_position
+
+    rng = np.random.default_rng(0)
+    points = rng.random((20_000, 3))
+    points[:10, 0] = np.nextafter(points[10:20, 0], 2.0)  # next to other points, not copies
+    extra = [[0.0, -0.0, 2.0], [-0.0, 0.0, 2.0]] + ([[np.nan, 0, 0], [np.nan, 0, 0]] if with_nan else [])
+    points = np.vstack([points, points[rng.integers(0, 20_000, 5_000)], extra])
+    index = same_position(points)
+    rows = [tuple(np.where(np.isnan(p), -1 - i, p)) for i, p in enumerate(points)]  # each NaN row apart
+    firsts = {}
+    expected = np.array([firsts.setdefault(r, len(firsts)) for r in rows])
+    assert np.array_equal(index, expected)

@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .bvh import Motion, read_bvh, read_bvh_transforms
-from .geometry import rotation_between, unit
+from .geometry import face_edges, rotation_between, unit
 from .skeleton import CHILDREN, JOINT_INDEX, JOINT_NAMES, PARENTS
 
 MOTIONS = Path(__file__).parent / "motions"
@@ -187,7 +187,7 @@ def rest_edges(rig: RigFile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     document = rig.document
     primitive = document.meshes[0].primitives[0]
     faces = accessor_array(document, primitive.indices).reshape(-1, 3).astype(np.int64)
-    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
+    edges = np.unique(np.sort(face_edges(faces), axis=1), axis=0)
     rest = accessor_array(document, primitive.attributes.POSITION).astype(np.float64) @ rig.to_upright[:3, :3].T
     joints = accessor_array(document, primitive.attributes.JOINTS_0).astype(np.int64)
     weights = accessor_array(document, primitive.attributes.WEIGHTS_0)

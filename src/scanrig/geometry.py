@@ -61,17 +61,32 @@ def volume_centroid(centers, radii) -> np.ndarray:
 def same_position(points) -> np.ndarray:
     """(n,) int: each point's position among the distinct ones, numbered in the order
     of their first copies (so that it does not depend on where the points sit)."""
-    order = np.lexsort((points[:, 2], points[:, 1], points[:, 0]))
+    # sorted by a hash of the coordinates' bits (-0.0 made 0.0), copies fall together at
+    # a quarter of a lexical sort's cost; where two distinct points share a hash (or a
+    # NaN is repeated), the lexical sort decides instead
+    points = np.ascontiguousarray(points, dtype=np.float64) + 0.0
+    bits = points.view(np.uint64).reshape(-1, 3)
+    key = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15) ^ bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F) ^ bits[:, 2]
+    order = np.argsort(key, kind="stable")
     ordered = np.take(points, order, axis=0)
     new = np.ones(len(order), bool)
     new[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
+    if (new[1:] & (key[order[1:]] == key[order[:-1]])).any():
+        order = np.lexsort((points[:, 2], points[:, 1], points[:, 0]))
+        ordered = np.take(points, order, axis=0)
+        new[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
     group = np.empty(len(order), np.int64)
     group[order] = np.cumsum(new) - 1
-    first = np.full(new.sum(), len(order), np.int64)
-    np.minimum.at(first, group, np.arange(len(order)))
+    first = order[new]  # both sorts are stable: a group's first place holds its first copy
     rank = np.empty(len(first), np.int64)
     rank[np.argsort(first)] = np.arange(len(first))
     return rank[group]
+
+
+def face_edges(faces) -> np.ndarray:
+    """(3f, 2): every face's edge (0, 1), then every face's (1, 2), then (2, 0); the
+    first 2f alone join each face's corners."""
+    return np.concatenate([np.take(faces, pair, axis=1) for pair in ((0, 1), (1, 2), (2, 0))])
 
 
 def grid_cells(points, spacing):

@@ -35,7 +35,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 from scipy.spatial import cKDTree
 
-from .geometry import grid_cells
+from .geometry import face_edges, grid_cells
 from .io import Scan, load_scan, triangle_areas
 
 MAX_WINDING_FACES = 60_000   # larger meshes are grid-clustered for the inside test...
@@ -321,7 +321,7 @@ def _hole_caps(vertices, faces):
     vstack([vertices, cap_vertices]).
     """
     n = len(vertices)
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = face_edges(faces)
     low, high = edges.min(axis=1), edges.max(axis=1)
     sign = np.where(edges[:, 0] < edges[:, 1], 1, -1)
     keys, inverse = np.unique(low * n + high, return_inverse=True)

@@ -22,7 +22,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from .errors import ScanError
-from .geometry import same_position, unit
+from .geometry import face_edges, same_position, unit
 from .limits import ScanLimits
 from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
 
@@ -563,10 +563,15 @@ def _clean_mesh(vertices, faces, options: CleanOptions):
     keep = area > 1e-14 * extent ** 2
     faces, area = faces[keep], area[keep]
     # duplicates: the same three vertices in any order
-    ordered = np.sort(faces, axis=1)
-    order = np.lexsort((ordered[:, 2], ordered[:, 1], ordered[:, 0]))
+    ordered = np.sort(faces, axis=1).astype(np.int64, copy=False)
+    n = len(vertices)
+    if n < 2 ** 21:  # one key per face, n^3 < 2^63: sorted as the lexical sort would, in a third of its time
+        order = np.argsort((ordered[:, 0] * n + ordered[:, 1]) * n + ordered[:, 2], kind="stable")
+    else:
+        order = np.lexsort((ordered[:, 2], ordered[:, 1], ordered[:, 0]))
+    ranked = np.take(ordered, order, axis=0)
     repeat = np.zeros(len(faces), bool)
-    repeat[order[1:]] = (ordered[order[1:]] == ordered[order[:-1]]).all(axis=1)
+    repeat[order[1:]] = (ranked[1:] == ranked[:-1]).all(axis=1)
     faces, area = faces[~repeat], area[~repeat]
     if len(faces) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64), Levels()
@@ -599,8 +604,8 @@ def _zip_cracks(vertices, faces, width):
     would join two corners of one face (near copies of distinct vertices chained
     together) is left open."""
     n = len(vertices)
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    edges = np.column_stack([edges.min(axis=1), edges.max(axis=1)])  # a sort of two columns, at a third of its cost
+    edges = face_edges(faces)
+    edges = np.column_stack([np.minimum(edges[:, 0], edges[:, 1]), np.maximum(edges[:, 0], edges[:, 1])])
     keys, count = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)
     boundary = np.unique(np.concatenate([keys[count == 1] // n, keys[count == 1] % n]))
     if not len(boundary):
@@ -661,7 +666,7 @@ def _keep_body_components(vertices, faces, area, options: CleanOptions):
     """Keep the connected pieces that make up the body; drop debris and flat slabs.
     Returns the faces kept and the Levels the dropped pieces give."""
     n = len(vertices)
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
+    edges = face_edges(faces)[:2 * len(faces)]
     graph = scipy.sparse.coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])),
                                     shape=(n, n))
     count, vertex_label = scipy.sparse.csgraph.connected_components(graph, directed=False)

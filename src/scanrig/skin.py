@@ -83,7 +83,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
-from .geometry import grid_cells, same_position
+from .geometry import face_edges, grid_cells, same_position
 from .runtime import threads
 from .skeleton import JOINT_INDEX, N_JOINTS, PARENTS, bone_distances, bone_segments
 
@@ -509,7 +509,7 @@ def limb_islands(vertices, faces, weights, joints, options: SkinOptions | None =
     it within island_reach virtual bones of a hand or toe joint, bordered by the skin
     of one limb only and with no skin of the other side's limb that near."""
     options = options or SkinOptions()
-    edges = _mesh_edges(faces)
+    edges = face_edges(faces)
     limbs = SUBTREE[[JOINT_INDEX[root] for _, root in EXTREMITIES]]
     shares = weights @ limbs.T.astype(weights.dtype)
     limb = np.where(shares.max(axis=1) >= 0.5, shares.argmax(axis=1), -1)
@@ -607,17 +607,12 @@ def rigid_pieces(vertices, weights, joints, pieces, options: SkinOptions | None 
 def _welded_pieces(vertices, faces):
     """The mesh's pieces, connected over edges with the vertices at one position joined
     (a mesh as given is cut at its UV seams): their number and each vertex's piece."""
-    count, piece = _pieces(len(vertices), faces[:, [0, 1, 1, 2]].reshape(-1, 2))  # two edges join a face
+    count, piece = _pieces(len(vertices), face_edges(faces)[:2 * len(faces)])
     if count > 1:
         same = same_position(vertices)
-        count, piece = _pieces(same.max() + 1, same[faces][:, [0, 1, 1, 2]].reshape(-1, 2))
+        count, piece = _pieces(same.max() + 1, face_edges(same[faces])[:2 * len(faces)])
         piece = piece[same]
     return count, piece
-
-
-def _mesh_edges(faces) -> np.ndarray:
-    """(3f, 2): each face's three edges."""
-    return faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
 
 
 def _pieces(n, edges):
@@ -638,7 +633,7 @@ def smoothed(vertices, faces, weights, length) -> np.ndarray:
     Averaging over the mesh's edges instead smooths a fine mesh too little and a
     coarse one too much."""
     n = len(vertices)
-    edges = _mesh_edges(faces)
+    edges = face_edges(faces)
     cell, _ = grid_cells(vertices - vertices.min(axis=0), length)
     within = cell[edges[:, 0]] == cell[edges[:, 1]]
     count, cluster = _pieces(n, edges[within])
