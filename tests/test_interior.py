@@ -109,3 +109,25 @@ def test_takes_whatever_load_scan_takes(body, tmp_path):
                        interior_cloud(load_scan(points), n_spheres=300).centers, atol=1e-6)
     with pytest.raises(ValueError, match="n_spheres"):
         interior_cloud(body, n_spheres=0)
+
+
+def test_estimated_normals_point_out_where_two_parts_press_together():
+    """A thigh pressed to the belly, as two cylinders touching along their length and
+    sampled all over: the propagation's neighbours cross from one to the other with
+    parallel normals, and before the |w| check 39 % of the
+    normals pointed in."""
+    from scanrig.interior import _PointSurface
+
+    trunk = trimesh.creation.cylinder(radius=0.08, height=0.5, sections=64)
+    thigh = trimesh.creation.cylinder(radius=0.06, height=0.4, sections=64)
+    thigh.apply_translation([0.14, 0.0, 0.0])
+    points, normals = [], []
+    for seed, part in enumerate((trunk, thigh)):
+        sample, face = trimesh.sample.sample_surface(part, 30_000, seed=seed)
+        points.append(sample)
+        normals.append(part.face_normals[face])
+    points, normals = np.vstack(points), np.vstack(normals)
+    surface = _PointSurface(points, None)
+    _, nearest = cKDTree(points).query(surface.points @ surface.rotation.T + surface.origin)
+    estimated = surface.normals @ surface.rotation.T
+    assert np.mean(np.einsum("ij,ij->i", estimated, normals[nearest]) > 0) > 0.99

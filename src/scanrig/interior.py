@@ -255,7 +255,10 @@ class _PointSurface(_Surface):
     the mesh's fast winding number (libigl's point-cloud version agrees on 99.97 % of
     the queries and is 9 times slower). Being a sum over the whole surface, it is
     shifted by a mis-oriented patch or a hole only near them; a local vote of the
-    nearest normals is fooled far from the surface.
+    nearest normals is fooled far from the surface. Estimated normals (_oriented_normals)
+    are then checked against that field: where the step out along a normal is deeper
+    inside (by |w|, which a patch of wrong signs does not turn over) than the step in, the
+    normal turns (a crouching body's pressed thighs and belly, 30-45 % of its normals).
     """
 
     K = 8
@@ -270,7 +273,8 @@ class _PointSurface(_Surface):
             distance_points = points
         self.tree = cKDTree(distance_points)
         self.extent = np.abs(distance_points).max()
-        if normals is None:
+        estimated = normals is None
+        if estimated:
             self.points = _voxel_means(points, self.NORMAL_SPACING)
             self.normals = _oriented_normals(self.points)
         else:
@@ -279,6 +283,11 @@ class _PointSurface(_Surface):
         # the volume, as for a mesh: negative for normals given pointing into the body
         if np.einsum("i,ij,ij->", self.areas, self.points, self.normals) < 0:
             self.normals = -self.normals
+        if estimated:  # a patch given the wrong sign turns the field inside out there (w
+            # near -1), but not |w|: each normal turns to the side that is less inside
+            ahead = np.abs(self._winding(self.points + LAYER_GAP * self.normals))
+            behind = np.abs(self._winding(self.points - LAYER_GAP * self.normals))
+            self.normals[ahead > behind] *= -1
         inner, inwards = _layers(self._winding, self.points, self.normals)
         self.normals[inwards] *= -1
         if inner.any():  # the distances and the winding number from the outer layer alone
