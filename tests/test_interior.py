@@ -96,6 +96,22 @@ def test_a_surface_turned_inside_out_gives_the_same_cloud(body):
     assert np.allclose(inwards.centers, outwards.centers, atol=1e-9)
 
 
+def test_a_part_wound_the_other_way_is_inside_too(body):
+    """A part of a mesh exported wound the other way (a mirrored shin: its winding
+    number is near -1 inside) fills with spheres as it does wound the right way."""
+    vertices, faces = np.asarray(body.vertices), np.asarray(body.faces)
+    low, high = vertices.min(axis=0), vertices.max(axis=0)
+    centre = vertices[faces].mean(axis=1)
+    shin = (centre[:, 1] < low[1] + 0.28 * (high[1] - low[1])) & (centre[:, 0] > 0.5 * (low[0] + high[0]))
+    mirrored = faces.copy()
+    mirrored[shin] = mirrored[shin][:, ::-1]
+    clouds = [interior_cloud((vertices, f), n_spheres=600) for f in (faces, mirrored)]
+    corner = low[1] + 0.25 * (high[1] - low[1]), 0.5 * (low[0] + high[0])
+    in_shin = [np.sum((c.centers[:, 1] < corner[0]) & (c.centers[:, 0] > corner[1])) for c in clouds]
+    assert in_shin[0] > 10
+    assert in_shin[1] >= 0.8 * in_shin[0]
+
+
 def test_takes_whatever_load_scan_takes(body, tmp_path):
     """A trimesh, (V, F) arrays, a point array or a path give the cloud of the loaded scan."""
     expected = interior_cloud(load_scan(body), n_spheres=300)

@@ -174,10 +174,11 @@ class _Surface:
     """A scan's surface in its principal frame: `tree` of distance samples, `_winding`."""
 
     def inside(self, queries):
-        """(q,) bool: generalized winding number > 1/2."""
+        """(q,) bool: |generalized winding number| > 1/2 (a part wound the other way, a
+        mirrored shoe, has w near -1 inside it)."""
         if len(queries) == 0:
             return np.zeros(0, bool)
-        return self._winding(queries) > 0.5
+        return np.abs(self._winding(queries)) > 0.5
 
 
 class _MeshSurface(_Surface):
