@@ -130,8 +130,7 @@ def test_takes_whatever_load_scan_takes(body, tmp_path):
 def test_estimated_normals_point_out_where_two_parts_press_together():
     """A thigh pressed to the belly, as two cylinders touching along their length and
     sampled all over: the propagation's neighbours cross from one to the other with
-    parallel normals, and before the |w| check 39 % of the
-    normals pointed in."""
+    parallel normals, and before the |w| check 39 % of the normals pointed in."""
     from scanrig.interior import _PointSurface
 
     trunk = trimesh.creation.cylinder(radius=0.08, height=0.5, sections=64)
