@@ -69,13 +69,14 @@ def _depths(surface, points):
     return surface.tree.query((points - surface.origin) @ surface.rotation)[0]
 
 
-def test_a_hidden_inner_layer_is_not_the_skin(upright):
-    """An inner garment layer 15 mm under the torso's skin, kept in the mesh (the
+@pytest.mark.parametrize("depth", [0.003, 0.015])
+def test_a_hidden_inner_layer_is_not_the_skin(upright, depth):
+    """An inner garment layer 3 or 15 mm under the torso's skin, kept in the mesh (the
     loader would drop it as a piece inside the body: here the interior cloud gets it),
-    changes neither the interior's volume nor the joints much: the layer test leaves
-    it out of the distances and the inside test."""
+    changes neither the interior's volume nor the joints much: the layer test, which no
+    depth fools, leaves it out of the distances and the inside test."""
     vertices, faces, joints = upright
-    layered_vertices, layered_faces, _ = inner_layer(vertices, faces, joints, np.random.default_rng(3), depth=0.015)
+    layered_vertices, layered_faces, _ = inner_layer(vertices, faces, joints, np.random.default_rng(3), depth=depth)
     plain = scanrig.interior_cloud((vertices, faces))
     error = np.abs(_depths(_MeshSurface(layered_vertices, layered_faces), plain.centers) - plain.radii)
     assert np.percentile(error, 99) < 0.003
