@@ -40,7 +40,6 @@ from .io import Scan, load_scan, triangle_areas
 
 MAX_WINDING_FACES = 60_000   # larger meshes are grid-clustered for the inside test...
 WINDING_SPACING = 0.007       # ...on a 7 mm grid (about 60k faces for an adult)
-RAY_NEAR = 1e-5  # metres: a ray starts past its own face
 LAYER_GAP = 0.008  # surface deeper than this under another layer is not the skin (_layers)
 CAP_FLATNESS = 0.1  # a boundary loop is capped when its fan's net area is this share of its area
 MAX_DISTANCE_SAMPLES = 300_000
@@ -203,16 +202,14 @@ class _MeshSurface(_Surface):
         else:  # a dense mesh: its faces alone sample it finely enough
             samples = [_face_samples(vertices, faces, spacing=0.003)]
         samples = np.vstack(samples)
-        # every face and cap checked for lying under another layer, the step out along
-        # its normal at most half the way to the next face there (a shirt 4 mm under a
-        # jacket); the distances from the outer layers alone, the winding numbers from
-        # every face (leaving some of a layer out would open it and the body with it)
+        # every face and cap checked for lying under another layer: the distances from
+        # the outer layers alone, the winding numbers from every face (leaving some of a
+        # layer out would open it, and the body with it)
         tris = self.wn_vertices[self.wn_faces]
         centres = tris.mean(axis=1)
         normal = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
-        ahead = _first_hit(self.wn_vertices, self.wn_faces, centres, normal)
-        inner, _ = _layers(self._winding, centres, normal, np.minimum(LAYER_GAP, ahead / 2))
+        inner, _ = _layers(self._winding, centres, normal)
         _, nearest = cKDTree(centres[:len(wn_faces)]).query(samples, workers=-1)
         samples = samples[~inner[nearest]]
         outer_caps = self.cap_faces[~inner[len(wn_faces):]]
@@ -232,27 +229,16 @@ class _MeshSurface(_Surface):
 
 
 
-def _first_hit(vertices, faces, points, directions):
-    """(n,): how far each ray (points, unit directions) goes before it meets a face of
-    the mesh; inf where it meets none."""
-    met, _, depth = pcu.ray_mesh_intersection(np.ascontiguousarray(vertices, dtype=np.float64),
-                                              np.ascontiguousarray(faces, dtype=np.int32),
-                                              np.ascontiguousarray(points, dtype=np.float64),
-                                              np.ascontiguousarray(directions, dtype=np.float64), ray_near=RAY_NEAR)
-    return np.where(met >= 0, depth, np.inf)
-
-
-def _layers(winding, points, normals, out_steps=LAYER_GAP):
+def _layers(winding, points, normals):
     """Each oriented surface element (points, unit normals (n, 3)) checked against the
-    winding number of the whole surface (`winding`: queries -> (q,) float): a step out
-    along its normal (`out_steps`, one or (n,)) should leave the body and a step of
-    LAYER_GAP in should not.
+    winding number of the whole surface (`winding`: queries -> (q,) float): a step
+    LAYER_GAP out along its normal should leave the body and a step in should not.
     Returns (n,) bool twice: where both steps stay inside, the element lies under
     another layer (a body under its clothes, an inner garment, eyes in the head); where
     they swap, its normal points in."""
     # the step in only where the step out stays inside: near-surface queries are the
     # winding number's dearest, and on most surfaces the step out leaves the body
-    out = winding(points + np.reshape(out_steps, (-1, 1)) * normals) > 0.5
+    out = winding(points + LAYER_GAP * normals) > 0.5
     inward = np.zeros(len(points), bool)
     if out.any():
         inward[out] = winding(points[out] - LAYER_GAP * normals[out]) > 0.5
