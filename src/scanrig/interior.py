@@ -205,7 +205,7 @@ class _MeshSurface(_Surface):
         # every face and cap checked for lying under another layer: the distances from
         # the outer layers alone, the winding numbers from every face (leaving some of a
         # layer out would open it, and the body with it)
-        tris = self.wn_vertices[self.wn_faces]
+        tris = np.vstack([corners, self.wn_vertices[self.cap_faces]])
         centres = tris.mean(axis=1)
         normal = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
