@@ -77,10 +77,11 @@ def main():
                  f"scanrig's facing is within 15 / 20 deg of the truth on {ours['facing_within_15_pct']:.1f} / "
                  f"{ours['facing_within_20_pct']:.1f} % of the scans; its up error's 99th percentile is "
                  f"{ours['up_p99_deg']:.1f} deg. The up came from a floor or a scanner's pole that the loader "
-                 f"dropped on {ours['n'] - ours['failed'] - ours['up_networks_n']} of them; on the other "
-                 f"{ours['up_networks_n']}, from the networks alone, its median is "
-                 f"{ours['up_networks_median_deg']:.2f} deg and its 99th percentile "
-                 f"{ours['up_networks_p99_deg']:.1f} deg.", "",
+                 f"dropped on {ours['n'] - ours['failed'] - ours['up_body_n']} of them; on the other "
+                 f"{ours['up_body_n']}, from the body itself (the floor under its soles on "
+                 f"{ours['up_soles_n']}, else the networks), its median is "
+                 f"{ours['up_body_median_deg']:.2f} deg and its 99th percentile "
+                 f"{ours['up_body_p99_deg']:.1f} deg.", "",
                  "### Table IV: per joint", "", per_joint_table(ours), "",
                  "### Table V: runtime per stage (seconds, this machine)", "", stage_table(records["scanrig"]),
                  "", *[f"![{i}]({i})" for i in images], ""]

@@ -101,7 +101,8 @@ def run_case(name, vertices, faces, joints, kind, rng):
     seconds = time.perf_counter() - start
     scores = score(case, rig)
     return {"pck": scores["pck"], "precision": scores["precision"], "cd_j2j": scores["cd_j2j"],
-            "lr_swap": scores["lr_swap"], "up_deg": scores["up_deg"], "facing_deg": scores["facing_deg"],
+            "lr_swap": scores["lr_swap"], "up_deg": scores["up_deg"], "up_from": rig.up_from,
+            "facing_deg": scores["facing_deg"],
             "worst_joint_m": max(scores["joint_errors_m"]), "confidence": float(np.mean(rig.confidence)),
             "joint_errors_m": scores["joint_errors_m"], "joint_confidence": [round(float(c), 4) for c in rig.confidence],
             "coverage": coverage, "seconds": seconds, "inputs": len(points), "faces": 0 if tris is None else len(tris)}

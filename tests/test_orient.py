@@ -183,3 +183,26 @@ def test_skeleton_frame_reads_a_skeleton_with_a_joint_missing(body, monkeypatch)
     monkeypatch.setattr(pipeline, "_skeleton_frame", lambda *a, **k: read.append(1) or skeleton_frame(*a, **k))
     rig = scanrig.rig(body, skin=False)
     assert read and rig.evidence[JOINT_INDEX["l_hand"], FEATURES.index("attention")] == MISSING_CONFIDENCE
+
+
+def test_the_soles_give_the_up_of_a_body_standing_on_them(body):
+    """A body standing on both feet gets the up of the floor under them, within half a
+    degree, whatever its turn; leaning off its feet, or with a foot lifted, none."""
+    import scanrig
+    from scanrig.geometry import volume_centroid
+    from scanrig.orient import soles_up
+    from scanrig.skeleton import JOINT_INDEX
+
+    rotation = random_rotation(11)
+    rig = scanrig.rig((np.asarray(body.vertices) @ rotation.T, np.asarray(body.faces)), skin=False, units="m")
+    assert rig.up_from == "soles"
+    assert np.degrees(np.arccos(np.clip(rig.up @ rotation[:, 1], -1, 1))) < 0.5
+
+    points = rig.frame.to_canonical(np.asarray(body.vertices) @ rotation.T)
+    joints = rig.frame.to_canonical(rig.joints)
+    centroid = volume_centroid(rig.centers, rig.radii)
+    assert np.allclose(soles_up(points, joints, centroid), rig.frame.rotation @ rotation[:, 1], atol=1e-3)
+    assert soles_up(points, joints, centroid + [0.0, 0.0, 0.4]) is None  # its weight in front of its toes
+    foot = np.linalg.norm(points - joints[JOINT_INDEX["l_ankle"]], axis=1) < 0.2
+    lifted = points + np.where(foot[:, None], [0.0, 0.05, 0.0], 0.0)
+    assert soles_up(lifted, joints, centroid) is None

@@ -11,6 +11,7 @@ import trimesh
 
 import scanrig
 from scanrig.cli import main
+from scanrig.orient import SoleOptions
 from scanrig.skeleton import JOINT_NAMES, PARENTS
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "scan.ply"
@@ -125,13 +126,16 @@ def test_a_floor_in_the_scan_gives_the_rig_its_up():
     rig = scanrig.rig(scan, skin=False)
     assert rig.up_from == "floor" and angle_deg(rig.up, rotation[:, 1]) < 0.01
     assert angle_deg(rig.facing, rotation[:, 2]) < 15
-    assert angle_deg(scanrig.rig(scan, skin=False, level_up=False).up, rotation[:, 1]) > 0.1
+    # without it, the soles on it give it too, as the networks alone do not
+    assert angle_deg(scanrig.rig(scan, skin=False, level_up=False).up, rotation[:, 1]) < 0.5
+    networks = scanrig.rig(scan, skin=False, level_up=False, soles=SoleOptions(enabled=False))
+    assert angle_deg(networks.up, rotation[:, 1]) > 0.1
 
 
 def test_a_table_the_body_lies_on_does_not_give_the_up():
     """A body lying on its side on a table, its spread arms as tall as half its length:
     the loader drops the table as a floor, whose normal lies across the networks' up,
-    so the networks' up stands and the joints are the body's alone (read upright
+    so the body's own up stands and the joints are the body's alone (read upright
     along the table's normal, the example scan's were 0.6 m off)."""
     body = trimesh.load(Path(__file__).parent / "data" / "anny_body.ply", process=False)
     lying = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # up along +x, left along -y
@@ -141,14 +145,14 @@ def test_a_table_the_body_lies_on_does_not_give_the_up():
     scan = trimesh.util.concatenate([trimesh.Trimesh(vertices, body.faces, process=False), table])
     assert scanrig.load_scan(scan).floor_up @ [0, 1, 0] > 0.99
     rig = scanrig.rig(scan, skin=False)
-    assert rig.up_from == "networks"
+    assert rig.up_from != "floor"
     alone = scanrig.rig(body, skin=False).joints @ lying.T
     assert np.linalg.norm(rig.joints - alone, axis=1).max() < 0.03
 
 
 def test_a_brim_over_the_head_is_not_taken_for_the_floor():
     """A small thin piece just over the head (a hat's brim, 2 % of the body's area)
-    passes the loader's floor test with the body hanging under it; the networks' up,
+    passes the loader's floor test with the body hanging under it; the body's own up,
     the other way, overrules it."""
     from scanrig.metrics import angle_deg
 
@@ -159,7 +163,7 @@ def test_a_brim_over_the_head_is_not_taken_for_the_floor():
     loaded = scanrig.load_scan(scan)
     assert angle_deg(loaded.floor_up, [0, -1, 0]) < 0.01 and loaded.floor_area < 0.03
     rig = scanrig.rig(scan, skin=False)
-    assert rig.up_from == "networks" and angle_deg(rig.up, [0, 1, 0]) < 15
+    assert rig.up_from != "floor" and angle_deg(rig.up, [0, 1, 0]) < 15
 
 
 def test_accuracy_floor_on_fixed_synthetic_scans(fixed_scans):

@@ -314,7 +314,8 @@ def summarise(records) -> dict:
     errors = np.array([r["joint_errors_m"] for r in good])
     facing = np.array([r["facing_deg"] for r in good])
     up = np.array([r["up_deg"] for r in good])
-    networks = np.array([r.get("up_from", "networks") == "networks" for r in good])
+    # the up read from the body itself: the networks', or the floor its soles stand on
+    body = np.array([r.get("up_from", "networks") in ("networks", "soles") for r in good])
     return {
         "n": len(records), "failed": len(records) - len(good),
         "cd_j2j_pct": float(np.mean([r["cd_j2j"] for r in good])),
@@ -325,10 +326,11 @@ def summarise(records) -> dict:
         "mean_error_cm": 100 * float(np.mean(errors)),
         "lr_swaps": int(sum(r["lr_swap"] for r in good)),
         "up_median_deg": float(np.median(up)), "up_p99_deg": float(np.percentile(up, 99)),
-        # the networks' own up, on the scans that had no floor or pole to give it
-        "up_networks_n": int(np.sum(networks)),
-        "up_networks_median_deg": float(np.median(up[networks])) if networks.any() else float("nan"),
-        "up_networks_p99_deg": float(np.percentile(up[networks], 99)) if networks.any() else float("nan"),
+        # on the scans that had no floor or pole to give it
+        "up_body_n": int(np.sum(body)),
+        "up_soles_n": sum(r.get("up_from") == "soles" for r in good),
+        "up_body_median_deg": float(np.median(up[body])) if body.any() else float("nan"),
+        "up_body_p99_deg": float(np.percentile(up[body], 99)) if body.any() else float("nan"),
         "facing_median_deg": float(np.median(facing)),
         "facing_within_15_pct": 100 * float(np.mean(facing <= 15)),
         "facing_within_20_pct": 100 * float(np.mean(facing <= 20)),

@@ -474,3 +474,81 @@ def level_up(scan, cloud, model: OrientationModel | None = None):
     if abs(cos) >= np.cos(np.radians(POLE_MAX_DEG)):
         return np.sign(cos) * scan.pole_axis, "pole"
     return None, None
+
+
+# ---------------------------------------------------------------- the soles
+
+@dataclasses.dataclass
+class SoleOptions:
+    """When the floor a body stands on gives its up (soles_up)."""
+    enabled: bool = True
+    contact_m: float = 0.005    # a point this near the plane under the feet touches it
+    min_patch: float = 0.15     # each foot touches it over this share of its bone's length squared, at least
+    max_tilt_deg: float = 35.0  # that plane's normal within this of the skeleton's up
+
+
+def soles_up(points, joints, centroid, options: SoleOptions | None = None):
+    """The up of the floor the body stands on, or None: canonical frame (up about +Y),
+    metres; points (n, 3) the scan's surface, joints (21, 3), centroid (3,) the body's
+    centre of mass (the interior spheres' volume centroid).
+
+    The networks and the skeleton frame read the up from the body's shape, 3 to 7 deg
+    off on realval's upright avatars (their skeletons lean otherwise than the training
+    skeleton's) and 20 deg on one. A body that stands has an up that needs no reading:
+    the floor under it. The plane under the feet is the lowest face of the convex hull
+    of the points below the knees (its normal within max_tilt_deg of +Y), with the
+    faces coplanar with it; it is the floor when both feet touch it over a patch each,
+    not at a point or along an edge (min_patch), and the body stands in balance on it,
+    its centre of mass over the polygon of the contact (a pose that leans the body on
+    tilted feet, or lifts a foot, does not)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    from .skeleton import JOINT_INDEX
+
+    options = options or SoleOptions()
+    knees = min(joints[JOINT_INDEX["l_knee"], 1], joints[JOINT_INDEX["r_knee"], 1])
+    low = points[points[:, 1] < knees]
+    try:
+        hull = ConvexHull(low)
+    except (QhullError, ValueError):  # too few points, or flat
+        return None
+    normal = hull.equations[:, :3]  # outward, unit
+    corners = low[hull.simplices]
+    area = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    under = -normal[:, 1] >= np.cos(np.radians(options.max_tilt_deg))
+    if not under.any():
+        return None
+    largest = np.flatnonzero(under)[np.argmax(area[under])]
+    coplanar = under & (normal @ normal[largest] >= np.cos(np.radians(1.0)))
+    up = -_unit(area[coplanar] @ normal[coplanar])
+    height = low @ up
+    contact = low[height <= height.min() + options.contact_m]
+    across = _unit(np.cross(up, [1.0, 0.0, 0.0]))
+    flat = np.stack([contact @ across, contact @ np.cross(up, across)], axis=1)  # on the plane
+    feet, gaps = [], []
+    for side in ("l", "r"):
+        ankle, toe = joints[JOINT_INDEX[f"{side}_ankle"]], joints[JOINT_INDEX[f"{side}_toe"]]
+        bone = toe - ankle
+        t = np.clip((contact - ankle) @ bone / max(bone @ bone, 1e-12), 0.0, 1.0)
+        gaps.append(np.linalg.norm(contact - ankle - t[:, None] * bone, axis=1))
+        feet.append(bone @ bone)
+    left = gaps[0] < gaps[1]
+    for mine, length2 in zip((left, ~left), feet):
+        patch = _polygon(flat[mine])
+        if patch is None or patch.volume < options.min_patch * length2:
+            return None  # a foot off the plane, or on it at a point or along an edge
+    polygon = _polygon(flat)
+    over = polygon.equations[:, :2] @ [centroid @ across, centroid @ np.cross(up, across)] + polygon.equations[:, 2]
+    return up if (over <= 0).all() else None
+
+
+def _polygon(points):
+    """The convex hull of 2D points (its .volume: the area), or None where they span none."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    if len(points) < 3:
+        return None
+    try:
+        return ConvexHull(points)
+    except QhullError:
+        return None

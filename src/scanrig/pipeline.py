@@ -18,8 +18,8 @@ from .interior import interior_cloud
 from .io import CleanOptions, Scan, ScanError, atomic_write, load_scan
 from .joints import JointOptions
 from .limits import ScanLimits
-from .orient import (MAX_SKELETON_TILT_DEG, MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation, level_up,
-                     estimate_orientation)
+from .orient import (MAX_SKELETON_TILT_DEG, MAX_SKELETON_TURN_DEG, CanonicalFrame, Orientation, SoleOptions, level_up,
+                     estimate_orientation, soles_up)
 from .skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, part_labels
 from .skin import SkinOptions, skin_weights
 
@@ -51,6 +51,7 @@ class RigOptions:
     refine_joints: bool = True           # the refinement network's second look at each joint
     frame_search: bool = True            # read the cloud in other frames too, keep the most plausible (needs refine_joints)
     skeleton_frame: bool = True          # last, up and facing from the refined joints (needs refine_joints)
+    soles: SoleOptions = dataclasses.field(default_factory=SoleOptions)  # then the floor the feet stand on
     limb_ends: bool = True               # end joints off their limbs go to the limbs' ends (needs refine_joints)
     method: str = "network"              # or "template": the baseline of eval
     skin: bool = True                    # compute skinning weights (eval skips them)
@@ -80,7 +81,7 @@ class Rig:
     radii: np.ndarray | None = None     # (n,) their radii, metres
     labels: np.ndarray | None = None    # (n,) their body parts (the skin follows them)
     probabilities: np.ndarray | None = None  # (n, 21) the segmentation's for them (None: the template's)
-    up_from: str = "networks"           # or "given", "floor", "pole", "input axes" (no orientation)
+    up_from: str = "networks"           # or "soles", "given", "floor", "pole", "input axes" (no orientation)
     skeleton: str = DEFAULT             # the convention the joints follow
     evidence: np.ndarray | None = None  # (21, F) what the confidence was read from (confidence.evidence)
     skinning: SkinOptions = dataclasses.field(default_factory=SkinOptions)  # how its weights were made (and remade)
@@ -261,6 +262,9 @@ def rig_cloud(scan: Scan, cloud, options: RigOptions, timings=None, progress=Non
                 frame, joints = _skeleton_frame(found.frame, found.refined, given_up=given_up)
             else:
                 frame, joints = found.frame, found.refined
+            if options.orient and options.soles.enabled and not given_up:
+                frame, joints, standing = _soles_frame(scan, cloud, frame, joints, options.soles)
+                up_from = "soles" if standing else up_from
             # the evidence in the frame the joints were found in (the skeleton frame only turns them)
             attention, parts, joint_evidence = found.confidence, found.parts, found.evidence
             confidence = shipped_calibration().probability(joint_evidence)
@@ -347,6 +351,18 @@ def _skeleton_frame(frame, joints, given_up: bool):
     if tilt > MAX_SKELETON_TILT_DEG or turn > MAX_SKELETON_TURN_DEG:
         return frame, joints
     return turned, turned.to_canonical(frame.to_input(joints))
+
+
+def _soles_frame(scan: Scan, cloud, frame, joints, options: SoleOptions):
+    """The frame turned to the up of the floor the body stands on (orient.soles_up),
+    its facing kept as near as it can be; the joints (canonical) in it; and whether it
+    turned. frame: metres in the scan's axes."""
+    points = frame.to_canonical(scan.vertices * scan.scale)
+    up = soles_up(points, joints, volume_centroid(frame.to_canonical(cloud.centers), cloud.radii), options)
+    if up is None:
+        return frame, joints, False
+    turned = CanonicalFrame.from_orientation(frame.rotation.T @ up, frame.rotation[2], frame.origin)
+    return turned, turned.to_canonical(frame.to_input(joints)), True
 
 
 def template_joints(canonical, radii):
