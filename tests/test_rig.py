@@ -145,7 +145,7 @@ def test_a_table_the_body_lies_on_does_not_give_the_up():
     scan = trimesh.util.concatenate([trimesh.Trimesh(vertices, body.faces, process=False), table])
     assert scanrig.load_scan(scan).floor_up @ [0, 1, 0] > 0.99
     rig = scanrig.rig(scan, skin=False)
-    assert rig.up_from != "floor"
+    assert rig.up_from in ("networks", "soles")
     alone = scanrig.rig(body, skin=False).joints @ lying.T
     assert np.linalg.norm(rig.joints - alone, axis=1).max() < 0.03
 
@@ -163,7 +163,7 @@ def test_a_brim_over_the_head_is_not_taken_for_the_floor():
     loaded = scanrig.load_scan(scan)
     assert angle_deg(loaded.floor_up, [0, -1, 0]) < 0.01 and loaded.floor_area < 0.03
     rig = scanrig.rig(scan, skin=False)
-    assert rig.up_from != "floor" and angle_deg(rig.up, [0, 1, 0]) < 15
+    assert rig.up_from in ("networks", "soles") and angle_deg(rig.up, [0, 1, 0]) < 15
 
 
 def test_accuracy_floor_on_fixed_synthetic_scans(fixed_scans):

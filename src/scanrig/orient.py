@@ -503,7 +503,7 @@ def soles_up(points, joints, centroid, options: SoleOptions | None = None):
     tilted feet, or lifts a foot, does not)."""
     from scipy.spatial import ConvexHull, QhullError
 
-    from .skeleton import JOINT_INDEX
+    from .skeleton import JOINT_INDEX, bone_distances, bone_segments
 
     options = options or SoleOptions()
     knees = min(joints[JOINT_INDEX["l_knee"], 1], joints[JOINT_INDEX["r_knee"], 1])
@@ -524,21 +524,20 @@ def soles_up(points, joints, centroid, options: SoleOptions | None = None):
     height = low @ up
     contact = low[height <= height.min() + options.contact_m]
     across = _unit(np.cross(up, [1.0, 0.0, 0.0]))
-    flat = np.stack([contact @ across, contact @ np.cross(up, across)], axis=1)  # on the plane
-    feet, gaps = [], []
-    for side in ("l", "r"):
-        ankle, toe = joints[JOINT_INDEX[f"{side}_ankle"]], joints[JOINT_INDEX[f"{side}_toe"]]
-        bone = toe - ankle
-        t = np.clip((contact - ankle) @ bone / max(bone @ bone, 1e-12), 0.0, 1.0)
-        gaps.append(np.linalg.norm(contact - ankle - t[:, None] * bone, axis=1))
-        feet.append(bone @ bone)
-    left = gaps[0] < gaps[1]
-    for mine, length2 in zip((left, ~left), feet):
+    plane = np.stack([across, np.cross(up, across)], axis=1)  # (3, 2): on the plane
+    flat = contact @ plane
+    # each contact point's foot: the nearer foot bone (ankle to toe)
+    ends, first, last = bone_segments(joints)
+    feet = [np.flatnonzero((first == JOINT_INDEX[f"{side}_ankle"]) & (last == JOINT_INDEX[f"{side}_toe"]))[0]
+            for side in ("l", "r")]
+    gap, _ = bone_distances(contact, joints)
+    left = gap[:, feet[0]] < gap[:, feet[1]]
+    for mine, foot in zip((left, ~left), feet):
         patch = _polygon(flat[mine])
-        if patch is None or patch.volume < options.min_patch * length2:
+        if patch is None or patch.volume < options.min_patch * np.sum(np.diff(ends[foot], axis=0) ** 2):
             return None  # a foot off the plane, or on it at a point or along an edge
     polygon = _polygon(flat)
-    over = polygon.equations[:, :2] @ [centroid @ across, centroid @ np.cross(up, across)] + polygon.equations[:, 2]
+    over = polygon.equations[:, :2] @ (centroid @ plane) + polygon.equations[:, 2]
     return up if (over <= 0).all() else None
 
 

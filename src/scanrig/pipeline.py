@@ -358,7 +358,8 @@ def _soles_frame(scan: Scan, cloud, frame, joints, options: SoleOptions):
     its facing kept as near as it can be; the joints (canonical) in it; and whether it
     turned. frame: metres in the scan's axes."""
     points = frame.to_canonical(scan.vertices * scan.scale)
-    up = soles_up(points, joints, volume_centroid(frame.to_canonical(cloud.centers), cloud.radii), options)
+    centroid = frame.to_canonical(volume_centroid(cloud.centers, cloud.radii)[None])[0]
+    up = soles_up(points, joints, centroid, options)
     if up is None:
         return frame, joints, False
     turned = CanonicalFrame.from_orientation(frame.rotation.T @ up, frame.rotation[2], frame.origin)
