@@ -288,6 +288,35 @@ def test_glb_keeps_texture_and_colours(tmp_path, body, validator):
             assert document.images and document.materials[0].pbrMetallicRoughness.baseColorTexture is not None
 
 
+def test_a_textured_mesh_cut_at_its_uv_seams_keeps_its_seams_closed_when_animated(tmp_path, body):
+    """A textured mesh repeats its vertices along its UV seams; the GLB keeps that mesh,
+    and each copy of a vertex gets the weights of the cleaned scan's one vertex there, so
+    no seam opens in a walk (skinned on the cut mesh, copies differed by up to 0.49 in
+    weight and a walk opened seams up to 81 cm wide on a Rocketbox avatar)."""
+    from PIL import Image
+
+    v, f = np.asarray(body.vertices), np.asarray(body.faces)
+    centre = v[f].mean(axis=1)
+    chart = (centre[:, 0] > 0) * 4 + np.digitize(centre[:, 1], np.quantile(centre[:, 1], [0.25, 0.5, 0.75]))
+    copies, index = np.unique((f * 8 + chart[:, None]).ravel(), return_inverse=True)
+    vertices, faces = v[copies // 8], index.reshape(-1, 3)
+    uv = np.column_stack([(copies % 8) / 8.0, vertices[:, 1] / vertices[:, 1].max()])
+    cut = trimesh.Trimesh(vertices, faces, process=False,
+                          visual=trimesh.visual.TextureVisuals(uv=uv, image=Image.new("RGB", (8, 8))))
+    rig = scanrig.rig(cut)
+    order = np.argsort(copies // 8, kind="stable")
+    same = (copies // 8)[order][1:] == (copies // 8)[order][:-1]
+    assert same.sum() > 300  # the seams' copies
+    first, second = order[:-1][same], order[1:][same]
+    assert np.array_equal(rig.original_weights[first], rig.original_weights[second])
+    path = rig.save(tmp_path / "cut.rig.glb")
+    animate(path, MOTIONS / "cmu_mb_02_01_walk.bvh", tmp_path / "walk.glb")
+    walk = load_rig_glb(tmp_path / "walk.glb")
+    for frame in (10, 40):
+        posed = posed_vertices(walk, frame)
+        assert np.abs(posed[first] - posed[second]).max() < 1e-5
+
+
 def test_a_coloured_mesh_with_a_vertex_not_finite_is_rigged_without_its_colours(tmp_path, body, validator):
     """The mesh as given is kept for its look only when every vertex is finite: a NaN
     vertex could be neither skinned nor written (it stopped the skin with scipy's error)."""

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .confidence import shipped_calibration
 from .conventions import DEFAULT, Convention, resolve
@@ -318,15 +319,17 @@ def skin_scan(scan: Scan, frame: CanonicalFrame, centers, radii, labels, joints,
               options: SkinOptions | None = None):
     """Skin weights of the cleaned scan's vertices and of the mesh as given (None
     unless kept for its UVs or colours). frame: input units <-> canonical; centers,
-    radii, joints: canonical metres; probabilities: the segmentation's for the labels."""
+    radii, joints: canonical metres; probabilities: the segmentation's for the labels.
+
+    Each vertex of the mesh as given takes the weights of the cleaned scan's vertex
+    nearest it (its own, welded, where cleaning kept it): the copies of a vertex along
+    a UV seam then move as one, where skinned apart on the cut mesh they tore open."""
     weights = skin_weights(frame.to_canonical(scan.vertices), scan.faces, centers, radii, labels, joints,
                            probabilities=probabilities, options=options)
     original_weights = None
     if scan.original is not None:
-        original = scan.original
-        original_weights = skin_weights(frame.to_canonical(np.asarray(original.vertices)),
-                                        np.asarray(original.faces), centers, radii, labels, joints,
-                                        probabilities=probabilities, options=options)
+        _, nearest = cKDTree(scan.vertices).query(np.asarray(scan.original.vertices, float), workers=-1)
+        original_weights = weights[nearest]
     return weights, original_weights
 
 
