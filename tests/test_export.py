@@ -317,6 +317,34 @@ def test_a_textured_mesh_cut_at_its_uv_seams_keeps_its_seams_closed_when_animate
         assert np.abs(posed[first] - posed[second]).max() < 1e-5
 
 
+def test_a_textured_scan_on_its_floor_gives_a_glb_of_the_body_alone(tmp_path, body, validator):
+    """A photogrammetry mesh holds the floor the body stands on in one textured mesh: the
+    GLB keeps the mesh as given for its look, less the floor the cleaning dropped (kept,
+    the floor was skinned to the body and flew 3.6 m about in a walk), and the floor
+    still gives the up."""
+    from PIL import Image
+
+    import pygltflib
+
+    floor = trimesh.creation.box(extents=[1.2, 0.02, 1.2]).subdivide().subdivide()
+    floor.apply_translation([0.0, body.vertices[:, 1].min() - 0.01, 0.0])
+    both = trimesh.util.concatenate([body, floor])
+    uv = (both.vertices[:, :2] - both.vertices[:, :2].min(0)) / np.ptp(both.vertices[:, :2], axis=0)
+    scan = trimesh.Trimesh(both.vertices, both.faces, process=False,
+                           visual=trimesh.visual.TextureVisuals(uv=uv, image=Image.new("RGB", (8, 8))))
+    scan.export(tmp_path / "scan.obj")
+    rig = scanrig.rig(tmp_path / "scan.obj")
+    assert rig.up_from == "floor"
+    assert len(rig.scan.original.vertices) == len(body.vertices) == len(rig.original_weights)
+    assert len(rig.scan.original.faces) == len(body.faces)
+    path = rig.save(tmp_path / "scan.rig.glb")
+    assert validator(path)["numErrors"] == 0
+    document = pygltflib.GLTF2().load(str(path))
+    primitive = document.meshes[0].primitives[0]
+    assert document.accessors[primitive.attributes.POSITION].count == len(body.vertices)
+    assert primitive.attributes.TEXCOORD_0 is not None
+
+
 def test_a_coloured_mesh_with_a_vertex_not_finite_is_rigged_without_its_colours(tmp_path, body, validator):
     """The mesh as given is kept for its look only when every vertex is finite: a NaN
     vertex could be neither skinned nor written (it stopped the skin with scipy's error)."""

@@ -82,8 +82,9 @@ class Scan:
     normals : (n, 3) float64 unit vectors, or None (point clouds only)
     units : 'm', 'cm' or 'mm'
     source : where it came from (a path), for messages
-    original : the mesh as given, before cleaning, kept when it has UVs or colours
-      (the rigged GLB carries it, with its look); None otherwise
+    original : the mesh as given, kept when it has UVs or colours (the rigged GLB
+      carries it, with its look), less the pieces cleaning dropped as no part of the
+      body (a floor, a pole, debris); None otherwise
     floor_up : (3,) unit vector, the normal of the floor the body stands on when the
       cleaning dropped one (pointing to the body), or None
     pole_axis : (3,) unit vector (no sign), the axis of a scanner's pole the cleaning
@@ -152,6 +153,7 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     name = str(source) if isinstance(source, (str, os.PathLike)) else "<array>"
     vertices, faces, normals, read = _read(source, limits)
     original = _with_look(read)
+    not_body = None
     if faces is None:
         limits.check_points(len(vertices))
     else:
@@ -161,15 +163,28 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     if faces is None:
         vertices, normals, levels = _clean_points(vertices, normals, cleaning)
     else:
-        vertices, faces, levels = _clean_mesh(vertices, faces, cleaning)
+        vertices, faces, levels, not_body = _clean_mesh(vertices, faces, cleaning)
     if len(vertices) == 0:
         raise ScanError("the scan contains no usable geometry")
     if len(vertices) < cleaning.min_points:
         left = f" left of {given} once cleaned" if len(vertices) < given else ""
         raise ScanError(f"only {len(vertices)} points{left}; a scan needs at least {cleaning.min_points}")
     units = _resolve_units(vertices, units)
+    if original is not None and not_body.any():
+        original = _body_of(original, not_body)
     return Scan(vertices=vertices, faces=faces, units=units, normals=normals, source=name, original=original,
                 floor_up=levels.floor_up, pole_axis=levels.pole_axis, floor_area=levels.floor_area)
+
+
+def _body_of(mesh, not_body) -> trimesh.Trimesh:
+    """A copy of the mesh without the faces cleaning dropped as no part of the body (a
+    floor, a pole, debris) and the vertices only they used, its look (UVs, colours)
+    kept: the rigged file holds the body, which the skin moves, and not the ground
+    under it. The pieces dropped inside the body (eyes, teeth, an inner layer) stay."""
+    body = mesh.copy()
+    body.update_faces(~not_body)
+    body.remove_unreferenced_vertices()
+    return body
 
 
 def _with_look(source) -> trimesh.Trimesh | None:
@@ -545,23 +560,27 @@ def _ply_normals(geometry):
 
 def _clean_mesh(vertices, faces, options: CleanOptions):
     """Drop bad vertices and faces, then debris and flat pieces (floors, walls).
-    Returns vertices, faces and the Levels its dropped pieces give."""
+    Returns vertices, faces, the Levels its dropped pieces give, and (f,) bool over the
+    faces given: those of the pieces dropped as no part of the body (a floor, a pole,
+    debris; not those inside it)."""
     if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
         raise ScanError("the mesh has faces that point at missing vertices")
+    not_body = np.zeros(len(faces), bool)
     finite = np.isfinite(vertices).all(axis=1)
-    faces = faces[finite[faces].all(axis=1)]
+    given = np.flatnonzero(finite[faces].all(axis=1))  # each face's place in the faces given
+    faces = faces[given]
     vertices, faces = weld(vertices, faces)
     finite = np.isfinite(vertices).all(axis=1)
     vertices, faces = _zip_cracks(vertices, faces, options.crack_width * np.ptp(vertices[finite], axis=0).max())
     # degenerate: a repeated index or (numerically) zero area
-    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
-                  & (faces[:, 0] != faces[:, 2])]
+    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    faces, given = faces[keep], given[keep]
     if len(faces) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), Levels()
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), Levels(), not_body
     area = _face_areas(vertices, faces)
     extent = np.ptp(vertices[finite], axis=0).max()
     keep = area > 1e-14 * extent ** 2
-    faces, area = faces[keep], area[keep]
+    faces, area, given = faces[keep], area[keep], given[keep]
     # duplicates: the same three vertices in any order
     ordered = np.sort(faces, axis=1).astype(np.int64, copy=False)
     n = len(vertices)
@@ -572,15 +591,17 @@ def _clean_mesh(vertices, faces, options: CleanOptions):
     ranked = np.take(ordered, order, axis=0)
     repeat = np.zeros(len(faces), bool)
     repeat[order[1:]] = (ranked[1:] == ranked[:-1]).all(axis=1)
-    faces, area = faces[~repeat], area[~repeat]
+    faces, area, given = faces[~repeat], area[~repeat], given[~repeat]
     if len(faces) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), Levels()
-    faces, levels = _keep_body_components(vertices, faces, area, options)
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), Levels(), not_body
+    kept, outside, levels = _keep_body_components(vertices, faces, area, options)
+    not_body[given[outside]] = True
+    faces = faces[kept]
     # drop unreferenced vertices, keeping the original order of the others
     used = np.zeros(len(vertices), bool)
     used[faces] = True
     remap = np.cumsum(used) - 1
-    return vertices[used], remap[faces], levels
+    return vertices[used], remap[faces], levels, not_body
 
 
 def weld(vertices, faces):
@@ -664,7 +685,8 @@ def triangle_areas(e1, e2):
 
 def _keep_body_components(vertices, faces, area, options: CleanOptions):
     """Keep the connected pieces that make up the body; drop debris and flat slabs.
-    Returns the faces kept and the Levels the dropped pieces give."""
+    Returns (f,) bool twice: the faces kept, and those of the pieces dropped as no part
+    of the body (not those dropped inside it); and the Levels the dropped pieces give."""
     n = len(vertices)
     edges = face_edges(faces)[:2 * len(faces)]
     graph = scipy.sparse.coo_matrix((np.ones(len(edges), np.int8), (edges[:, 0], edges[:, 1])),
@@ -674,7 +696,7 @@ def _keep_body_components(vertices, faces, area, options: CleanOptions):
     present = np.zeros(count, bool)
     present[vertex_label[faces[:, 0]]] = True
     if present.sum() == 1:
-        return faces, Levels()
+        return np.ones(len(faces), bool), np.zeros(len(faces), bool), Levels()
     label = (np.cumsum(present) - 1)[vertex_label[faces[:, 0]]]
     def normals(mask):  # unit normals of the faces in mask, asked for a floor's faces only
         f = faces[mask]
@@ -687,7 +709,7 @@ def _keep_body_components(vertices, faces, area, options: CleanOptions):
     pieces = np.arange(len(big))
     for piece in np.flatnonzero(keep & big & (pieces != largest)):
         inner |= _inner_pieces(vertices, faces, label, keep & big & (pieces != piece), pieces == piece, options)
-    return faces[keep[label] & ~inner[label]], levels
+    return keep[label] & ~inner[label], ~keep[label], levels
 
 
 def _inner_pieces(vertices, faces, label, outer, candidates, options: CleanOptions):
