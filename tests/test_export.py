@@ -345,6 +345,29 @@ def test_a_textured_scan_on_its_floor_gives_a_glb_of_the_body_alone(tmp_path, bo
     assert primitive.attributes.TEXCOORD_0 is not None
 
 
+def test_a_coloured_point_cloud_keeps_each_points_colour_in_the_glb(tmp_path, body, validator):
+    """A photogrammetry or scanner cloud's points carry colours: the GLB's points keep
+    each one's own, through the cleaning (repeated points and debris dropped)."""
+    import pygltflib
+
+    points = trimesh.sample.sample_surface(body, 20000, seed=0)[0]
+    debris = np.random.default_rng(0).normal([1.5, 0.3, 0.0], 0.02, (200, 3))
+    points = np.vstack([points, points[:500], debris])  # 500 points twice, and debris
+
+    def colour(p):  # a colour per point, from where it lies
+        return np.column_stack([(p[:, :3] * 200.0 % 256).astype(np.uint8), np.full(len(p), 255, np.uint8)])
+
+    trimesh.PointCloud(points, colors=colour(points)).export(tmp_path / "cloud.ply")
+    rig = scanrig.rig(tmp_path / "cloud.ply")
+    assert len(rig.scan.vertices) <= 20000 and rig.scan.vertices[:, 0].max() < 1.0  # no repeat, no debris
+    assert np.array_equal(rig.scan.colours, colour(rig.scan.vertices))
+    path = rig.save(tmp_path / "cloud.rig.glb")
+    assert validator(path)["numErrors"] == 0
+    document = pygltflib.GLTF2().load(str(path))
+    written = accessor_array(document, document.meshes[0].primitives[0].attributes.COLOR_0)
+    assert np.array_equal(written, rig.scan.colours)
+
+
 def test_a_coloured_mesh_with_a_vertex_not_finite_is_rigged_without_its_colours(tmp_path, body, validator):
     """The mesh as given is kept for its look only when every vertex is finite: a NaN
     vertex could be neither skinned nor written (it stopped the skin with scipy's error)."""

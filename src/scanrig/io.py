@@ -80,6 +80,8 @@ class Scan:
     vertices : (n, 3) float64, in `units`
     faces : (m, 3) int64, or None for a point cloud
     normals : (n, 3) float64 unit vectors, or None (point clouds only)
+    colours : (n, 4) uint8 RGBA of a point cloud's points when the file gives them (the
+      rigged GLB carries them), or None
     units : 'm', 'cm' or 'mm'
     source : where it came from (a path), for messages
     original : the mesh as given, kept when it has UVs or colours (the rigged GLB
@@ -95,6 +97,7 @@ class Scan:
     faces: np.ndarray | None
     units: str
     normals: np.ndarray | None = None
+    colours: np.ndarray | None = None
     source: str = "<array>"
     original: trimesh.Trimesh | None = None
     floor_up: np.ndarray | None = None
@@ -153,6 +156,7 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     name = str(source) if isinstance(source, (str, os.PathLike)) else "<array>"
     vertices, faces, normals, read = _read(source, limits)
     original = _with_look(read)
+    colours = _point_colours(read, len(vertices)) if faces is None else None
     not_body = None
     if faces is None:
         limits.check_points(len(vertices))
@@ -161,7 +165,7 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     _check_shape(vertices[np.isfinite(vertices).all(axis=1)])
     given = len(vertices)
     if faces is None:
-        vertices, normals, levels = _clean_points(vertices, normals, cleaning)
+        vertices, normals, colours, levels = _clean_points(vertices, normals, colours, cleaning)
     else:
         vertices, faces, levels, not_body = _clean_mesh(vertices, faces, cleaning)
     if len(vertices) == 0:
@@ -172,7 +176,8 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     units = _resolve_units(vertices, units)
     if original is not None and not_body.any():
         original = _body_of(original, not_body)
-    return Scan(vertices=vertices, faces=faces, units=units, normals=normals, source=name, original=original,
+    return Scan(vertices=vertices, faces=faces, units=units, normals=normals, colours=colours, source=name,
+                original=original,
                 floor_up=levels.floor_up, pole_axis=levels.pole_axis, floor_area=levels.floor_area)
 
 
@@ -185,6 +190,20 @@ def _body_of(mesh, not_body) -> trimesh.Trimesh:
     body.update_faces(~not_body)
     body.remove_unreferenced_vertices()
     return body
+
+
+def _point_colours(source, count) -> np.ndarray | None:
+    """(count, 4) uint8: the RGBA of a point cloud's points as read, or None where the
+    file gives none (trimesh's default grey is no colour of the scan's)."""
+    if isinstance(source, trimesh.PointCloud):
+        colours = np.asarray(source.colors)
+    elif isinstance(source, trimesh.Trimesh) and source.visual.kind == "vertex":
+        colours = np.asarray(source.visual.vertex_colors)
+    else:
+        return None
+    if colours.shape != (count, 4):
+        return None
+    return colours.astype(np.uint8)
 
 
 def _with_look(source) -> trimesh.Trimesh | None:
@@ -210,7 +229,7 @@ def _read(source, limits):
     if isinstance(source, trimesh.Trimesh):
         return (*_from_trimesh(source), source)
     if isinstance(source, trimesh.PointCloud):
-        return np.asarray(source.vertices, np.float64), None, None, None
+        return np.asarray(source.vertices, np.float64), None, None, source
     if isinstance(source, tuple) and len(source) == 2:
         return _as_vertices(source[0]), _as_faces(source[1]), None, None
     if isinstance(source, np.ndarray):
@@ -271,10 +290,10 @@ def _read(source, limits):
             raise ScanError("the file holds no mesh or point cloud")
     if isinstance(loaded, trimesh.Trimesh):
         if len(loaded.faces) == 0:
-            return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded), None
+            return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded), loaded
         return (*_from_trimesh(loaded), loaded)
     if isinstance(loaded, trimesh.PointCloud):
-        return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded), None
+        return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded), loaded
     raise ScanError("the file holds no mesh or point cloud")
 
 
@@ -909,25 +928,27 @@ def _pole_axis(points, label, total, size, keep, big, centred, weight, axes, spr
     return None
 
 
-def _clean_points(vertices, normals, options: CleanOptions):
+def _clean_points(vertices, normals, colours, options: CleanOptions):
+    """The finite points, each position once, without debris and floors; their normals
+    and colours (each None or per point) with them; and the Levels the dropped give."""
     finite = np.isfinite(vertices).all(axis=1)
     if normals is not None:
         finite &= np.isfinite(normals).all(axis=1)
-    vertices = vertices[finite]
-    normals = normals[finite] if normals is not None else None
-    if len(vertices) == 0:
-        return vertices, normals, Levels()
-    _, first = np.unique(vertices, axis=0, return_index=True)
-    first = np.sort(first)
-    vertices = vertices[first]
-    normals = normals[first] if normals is not None else None
+    kept = np.flatnonzero(finite)
+    if len(kept) == 0:
+        return vertices[kept], None if normals is None else normals[kept], None, Levels()
+    _, first = np.unique(vertices[kept], axis=0, return_index=True)
+    kept = kept[np.sort(first)]
+    vertices = vertices[kept]
+    normals = normals[kept] if normals is not None else None
     if normals is not None:
         length = np.linalg.norm(normals, axis=1)
         normals = normals / np.where(length > 0, length, 1.0)[:, None]
         if (length == 0).mean() > 0.5:
             normals = None  # mostly missing: estimate them later instead
     keep, levels = _point_body_mask(vertices, options)
-    return vertices[keep], (normals[keep] if normals is not None else None), levels
+    return (vertices[keep], normals[keep] if normals is not None else None,
+            colours[kept[keep]] if colours is not None else None, levels)
 
 
 def _point_body_mask(points, options: CleanOptions):

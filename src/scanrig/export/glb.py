@@ -175,6 +175,8 @@ def gltf_document(rig, options: ExportOptions = ExportOptions()):
         else:
             colours = np.asarray(visual.vertex_colors, np.uint8)
             attributes.COLOR_0 = add(colours, UNSIGNED_BYTE, "VEC4", ARRAY_BUFFER, normalized=True)
+    elif faces is None and rig.scan.colours is not None:  # a point cloud's own colours
+        attributes.COLOR_0 = add(rig.scan.colours, UNSIGNED_BYTE, "VEC4", ARRAY_BUFFER, normalized=True)
     if faces is not None:
         indices = add(np.asarray(faces, np.uint32).reshape(-1), UNSIGNED_INT, "SCALAR", ELEMENT_ARRAY_BUFFER)
         primitive = g.Primitive(attributes=attributes, indices=indices, mode=TRIANGLES,
