@@ -161,6 +161,40 @@ def test_scanner_point_clouds(tmp_path, body, encoding):
         load_scan(tmp_path / "bad.pcd")
 
 
+def test_scanner_point_clouds_keep_their_colours(tmp_path, body):
+    """A .pcd's packed rgb, a LAS's 16-bit and an E57's 8-bit red, green and blue come
+    through as each point's RGBA (what the GLB's points carry); none where a file has none."""
+    import laspy
+    import pye57
+    import pypcd4
+
+    points = trimesh.sample.sample_surface(body, 3000, seed=1)[0]
+    rgb = np.random.default_rng(0).integers(0, 256, (len(points), 3)).astype(np.uint8)
+    code = (rgb[:, 0].astype(np.uint32) << 16) | (rgb[:, 1].astype(np.uint32) << 8) | rgb[:, 2]
+    pypcd4.PointCloud.from_points([*points.astype(np.float32).T, code.view(np.float32)], ("x", "y", "z", "rgb"),
+                                  (np.float32,) * 4).save(tmp_path / "c.pcd")
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales = [1e-5] * 3
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points.T
+    las.red, las.green, las.blue = (rgb.astype(np.uint16) * 257).T
+    las.write(tmp_path / "c.las")
+    e57 = pye57.E57(str(tmp_path / "c.e57"), mode="w")
+    e57.write_scan_raw({"cartesianX": points[:, 0], "cartesianY": points[:, 1], "cartesianZ": points[:, 2],
+                        "colorRed": rgb[:, 0], "colorGreen": rgb[:, 1], "colorBlue": rgb[:, 2]})
+    e57.close()
+    for name in ("c.pcd", "c.las", "c.e57"):
+        scan = load_scan(tmp_path / name)
+        nearest = cKDTree(points).query(scan.vertices)[1]
+        assert scan.colours is not None and np.array_equal(scan.colours[:, :3], rgb[nearest]), name
+        assert (scan.colours[:, 3] == 255).all()
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points.T
+    las.write(tmp_path / "plain.las")
+    assert load_scan(tmp_path / "plain.las").colours is None
+
+
 def test_ply_point_normals_are_read(tmp_path, body):
     points = np.asarray(body.vertices)
     write_points_ply(tmp_path / "n.ply", points, nx=np.ones(len(points)), ny=np.zeros(len(points)),

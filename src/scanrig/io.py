@@ -259,7 +259,9 @@ def _read(source, limits):
     if suffix in TEXT_POINT_SUFFIXES:
         return (*_from_point_array(_read_text_points(path)), None)
     if suffix in SCANNER_POINT_SUFFIXES:
-        return (*_from_point_array(_read_scanner_points(path, limits)), None)
+        array, colours = _read_scanner_points(path, limits)
+        return (*_from_point_array(array),
+                None if colours is None else trimesh.PointCloud(array[:, :3], colors=colours))
     if suffix == ".ply":
         _check_ply_header(path, limits)
     try:
@@ -501,10 +503,12 @@ def _read_scanner_points(path, limits):
     """A .pcd's (pypcd4: ascii, binary or compressed), a .las/.laz's (laspy) or an
     .e57's (pye57: every station's scan, placed by its pose, its invalid points left
     out) points (n, 3), with a .pcd's normals (normal_x, _y, _z) as columns 3 to 5 if
-    it has them. The points a depth camera's organised cloud leaves empty (NaN) are
-    dropped. A LAS's or E57's count is checked against `limits` before they are read
-    (a .laz holds ten times its size)."""
+    it has them; and their colours (n, 4) uint8 RGBA, or None where the file has none
+    (a .pcd's packed rgb, a LAS's or E57's red, green and blue). The points a depth
+    camera's organised cloud leaves empty (NaN) are dropped. A LAS's or E57's count is
+    checked against `limits` before they are read (a .laz holds ten times its size)."""
     suffix = path.suffix.lower()
+    rgb = None
     try:
         if suffix == ".pcd":
             import pypcd4
@@ -513,14 +517,22 @@ def _read_scanner_points(path, limits):
             fields = ("x", "y", "z") + (("normal_x", "normal_y", "normal_z")
                                         if {"normal_x", "normal_y", "normal_z"} <= set(cloud.fields) else ())
             array = np.asarray(cloud.numpy(fields), np.float64)
+            packed = next((name for name in ("rgb", "rgba") if name in cloud.fields), None)
+            if packed:  # 0x00RRGGBB in a float's or an integer's four bytes
+                code = np.ascontiguousarray(cloud.pc_data[packed]).view(np.uint32)
+                rgb = np.column_stack([(code >> 16) & 255, (code >> 8) & 255, code & 255])
         elif suffix == ".e57":
             import pye57
 
             e57 = pye57.E57(str(path))
             limits.check_points(sum(e57.get_header(i).point_count for i in range(e57.scan_count)))
-            scans = [e57.read_scan(i, transform=True, ignore_missing_fields=True) for i in range(e57.scan_count)]
+            scans = [e57.read_scan(i, transform=True, ignore_missing_fields=True, colors=True)
+                     for i in range(e57.scan_count)]
             array = np.vstack([np.zeros((0, 3))] + [np.column_stack([scan["cartesianX"], scan["cartesianY"],
                                                                    scan["cartesianZ"]]) for scan in scans])
+            colour = ("colorRed", "colorGreen", "colorBlue")
+            if scans and all(all(name in scan for name in colour) for scan in scans):
+                rgb = np.vstack([np.column_stack([scan[name] for name in colour]) for scan in scans])
         else:
             import laspy
 
@@ -528,11 +540,23 @@ def _read_scanner_points(path, limits):
                 limits.check_points(reader.header.point_count)
                 points = reader.read()
             array = np.column_stack([points.x, points.y, points.z]).astype(np.float64)
+            if {"red", "green", "blue"} <= set(points.point_format.dimension_names):
+                rgb = np.column_stack([points.red, points.green, points.blue])
     except ScanError:
         raise
     except Exception as error:
         raise ScanError(f"not a readable {suffix[1:].upper()} point cloud ({_reason(error)})") from None
-    return array[np.isfinite(array[:, :3]).all(axis=1)]
+    finite = np.isfinite(array[:, :3]).all(axis=1)
+    return array[finite], None if rgb is None else _eight_bit_rgba(np.asarray(rgb)[finite])
+
+
+def _eight_bit_rgba(rgb) -> np.ndarray:
+    """(n, 4) uint8 from (n, 3) colours in 0-255, or in 16 bits (LAS's, and an E57's
+    that says so by a value over 255)."""
+    rgb = np.asarray(rgb, np.float64)
+    if rgb.size and rgb.max() > 255:
+        rgb = rgb / 257.0
+    return np.column_stack([np.clip(np.rint(rgb), 0, 255), np.full(len(rgb), 255)]).astype(np.uint8)
 
 
 def number_row(line: str, delimiter=None) -> bool:
