@@ -368,6 +368,41 @@ def test_a_coloured_point_cloud_keeps_each_points_colour_in_the_glb(tmp_path, bo
     assert np.array_equal(written, rig.scan.colours)
 
 
+def test_a_textures_own_jpeg_goes_into_the_glb_as_it_is(tmp_path, body, validator):
+    """An OBJ's JPEG texture is written into the GLB byte for byte (a photogrammetry
+    texture of 8k pixels written as PNG took 35 s more and made the GLB 83 MB, not 8);
+    a texture made in memory is written as JPEG where it is opaque and as PNG where not."""
+    import io
+
+    from PIL import Image
+
+    import pygltflib
+
+    uv = (body.vertices[:, :2] - body.vertices[:, :2].min(0)) / np.ptp(body.vertices[:, :2], axis=0)
+    pixels = np.random.default_rng(0).integers(0, 256, (64, 64, 4)).astype(np.uint8)
+    Image.fromarray(pixels[..., :3]).save(tmp_path / "skin.jpg", quality=90)
+    textured = trimesh.Trimesh(body.vertices, body.faces, process=False,
+                               visual=trimesh.visual.TextureVisuals(uv=uv, image=Image.open(tmp_path / "skin.jpg")))
+    textured.export(tmp_path / "scan.obj")
+    given = next(tmp_path.glob("material*.jp*g")).read_bytes()  # the texture the OBJ refers to
+
+    def written(rig, name):
+        path = rig.save(tmp_path / name)
+        assert validator(path)["numErrors"] == 0
+        document = pygltflib.GLTF2().load(str(path))
+        view = document.bufferViews[document.images[0].bufferView]
+        data = document.binary_blob()[view.byteOffset:view.byteOffset + view.byteLength]
+        return data, document.images[0].mimeType
+
+    assert written(scanrig.rig(tmp_path / "scan.obj"), "obj.rig.glb") == (given, "image/jpeg")
+    for mode, mime in (("RGB", "image/jpeg"), ("RGBA", "image/png")):
+        image = Image.fromarray(pixels if mode == "RGBA" else pixels[..., :3], mode)
+        mesh = trimesh.Trimesh(body.vertices, body.faces, process=False,
+                               visual=trimesh.visual.TextureVisuals(uv=uv, image=image))
+        data, kind = written(scanrig.rig(mesh), f"{mode}.rig.glb")
+        assert kind == mime and Image.open(io.BytesIO(data)).size == (64, 64)
+
+
 def test_a_coloured_mesh_with_a_vertex_not_finite_is_rigged_without_its_colours(tmp_path, body, validator):
     """The mesh as given is kept for its look only when every vertex is finite: a NaN
     vertex could be neither skinned nor written (it stopped the skin with scipy's error)."""

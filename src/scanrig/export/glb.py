@@ -163,11 +163,11 @@ def gltf_document(rig, options: ExportOptions = ExportOptions()):
             uv = np.asarray(visual.uv, np.float32).copy()
             uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down the image
             attributes.TEXCOORD_0 = add(uv, FLOAT, "VEC2", ARRAY_BUFFER)
-            image = _texture_png(visual)
+            image = _texture_image(visual)
             material = g.Material(name=stem, pbrMetallicRoughness=g.PbrMetallicRoughness(
                 metallicFactor=0.0, roughnessFactor=1.0))
             if image is not None:
-                images.append(g.Image(bufferView=buffer.view(image), mimeType="image/png"))
+                images.append(g.Image(bufferView=buffer.view(image[0]), mimeType=image[1]))
                 samplers.append(g.Sampler())
                 textures.append(g.Texture(source=0, sampler=0))
                 material.pbrMetallicRoughness.baseColorTexture = g.TextureInfo(index=0)
@@ -260,17 +260,32 @@ def _quaternion(matrix) -> list[float]:
     return [float(x) for x in (q if q[3] >= 0 else -q)]
 
 
-def _texture_png(visual) -> bytes | None:
-    """The texture image of trimesh TextureVisuals as PNG bytes, or None."""
+def _texture_image(visual) -> tuple[bytes, str] | None:
+    """The base colour texture of trimesh TextureVisuals as JPEG or PNG bytes with its
+    MIME type, or None: the file's own bytes where the image still holds them (an
+    OBJ's .jpg or .png), else the image encoded, as JPEG (quality 95) where it is
+    opaque and as PNG where it is not. A photogrammetry texture is a JPEG of 4k to 16k
+    pixels: written as PNG, an 8k one took 27 s and 109 MB for its 16 MB."""
     import io
 
     material = visual.material
     image = getattr(material, "baseColorTexture", None) or getattr(material, "image", None)
     if image is None:
         return None
+    source = getattr(image, "fp", None)  # what PIL read it from
+    if image.format in ("JPEG", "PNG") and isinstance(source, io.BytesIO):
+        data = source.getvalue()
+        if data.startswith(b"\xff\xd8\xff"):
+            return data, "image/jpeg"
+        if data.startswith(b"\x89PNG\r\n\x1a\n"):
+            return data, "image/png"
+    opaque = image.mode in ("RGB", "L") or (image.mode == "RGBA" and image.getchannel("A").getextrema()[0] == 255)
     buffer = io.BytesIO()
+    if opaque:
+        image.convert("RGB").save(buffer, format="JPEG", quality=95)
+        return buffer.getvalue(), "image/jpeg"
     image.save(buffer, format="PNG")
-    return buffer.getvalue()
+    return buffer.getvalue(), "image/png"
 
 
 def write_glb(rig, path, options: ExportOptions = ExportOptions()) -> None:
