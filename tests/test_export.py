@@ -343,6 +343,9 @@ def test_a_textured_scan_on_its_floor_gives_a_glb_of_the_body_alone(tmp_path, bo
     primitive = document.meshes[0].primitives[0]
     assert document.accessors[primitive.attributes.POSITION].count == len(body.vertices)
     assert primitive.attributes.TEXCOORD_0 is not None
+    view = document.bufferViews[document.images[0].bufferView]  # the texture as the OBJ gives it
+    given = next(p for p in tmp_path.glob("material*") if p.suffix != ".mtl").read_bytes()
+    assert document.binary_blob()[view.byteOffset:view.byteOffset + view.byteLength] == given
 
 
 def test_a_coloured_point_cloud_keeps_each_points_colour_in_the_glb(tmp_path, body, validator):

@@ -182,14 +182,24 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
 
 
 def _body_of(mesh, not_body) -> trimesh.Trimesh:
-    """A copy of the mesh without the faces cleaning dropped as no part of the body (a
-    floor, a pole, debris) and the vertices only they used, its look (UVs, colours)
-    kept: the rigged file holds the body, which the skin moves, and not the ground
-    under it. The pieces dropped inside the body (eyes, teeth, an inner layer) stay."""
-    body = mesh.copy()
-    body.update_faces(~not_body)
-    body.remove_unreferenced_vertices()
-    return body
+    """The mesh without the faces cleaning dropped as no part of the body (a floor, a
+    pole, debris) and the vertices only they used, its look (UVs and the texture as
+    read, colours) kept: the rigged file holds the body, which the skin moves, and not
+    the ground under it. The pieces dropped inside the body (eyes, teeth, an inner
+    layer) stay."""
+    keep = ~not_body
+    faces = np.asarray(mesh.faces)[keep]
+    used = np.unique(faces)
+    index = np.full(len(mesh.vertices), -1)
+    index[used] = np.arange(len(used))
+    visual = mesh.visual
+    if visual.kind == "texture":  # the material itself: its image keeps the bytes it was read from
+        look = trimesh.visual.TextureVisuals(uv=np.asarray(visual.uv)[used], material=visual.material)
+    elif visual.kind == "vertex":
+        look = trimesh.visual.ColorVisuals(vertex_colors=np.asarray(visual.vertex_colors)[used])
+    else:
+        look = trimesh.visual.ColorVisuals(face_colors=np.asarray(visual.face_colors)[keep])
+    return trimesh.Trimesh(np.asarray(mesh.vertices)[used], index[faces], visual=look, process=False)
 
 
 def _point_colours(source, count) -> np.ndarray | None:

@@ -487,11 +487,12 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model=None,
     weights, reach, edge_joint = _by_blocks(lambda v: spheres.first_weights(v, model), vertices)
     if faces is None or not len(faces):
         return _by_blocks(lambda w: _top(w, options.max_influences), weights)
-    weights = smoothed(vertices, faces, weights, options.smoothing_m)
+    edges = face_edges(faces)
+    weights = smoothed(vertices, faces, weights, options.smoothing_m, edges)
     # the fade again, not only its mask (the smoothing carries a part back out)
     weights = _by_blocks(lambda w, r, e: _top(_faded(w, r, e, options.edge_fade), options.max_influences),
                          weights, reach, edge_joint)
-    pieces = _welded_pieces(vertices, faces)
+    pieces = _welded_pieces(vertices, faces, edges)
     loose = loose_vertices(vertices, faces, joints, options, pieces)
     if loose.any():  # within the loose vertices' own reach (a piece far out keeps its own)
         body, stray = np.flatnonzero(~loose), np.flatnonzero(loose)
@@ -499,17 +500,19 @@ def skin_weights(vertices, faces, centers, radii, labels, joints, model=None,
         taken = weights[body[nearest]] * _by_blocks(spheres.vertex_features, vertices[stray])[2]  # their fade
         total = taken.sum(axis=1)
         weights[stray[total > 0]] = taken[total > 0] / total[total > 0, None]
-    return rigid_pieces(vertices, limb_islands(vertices, faces, weights, joints, options), joints, pieces, options)
+    weights = limb_islands(vertices, faces, weights, joints, options, edges)
+    return rigid_pieces(vertices, weights, joints, pieces, options)
 
 
-def limb_islands(vertices, faces, weights, joints, options: SkinOptions | None = None) -> np.ndarray:
+def limb_islands(vertices, faces, weights, joints, options: SkinOptions | None = None, edges=None) -> np.ndarray:
     """Step 6: the weights with each island of an extremity's skin given the weights of
     the nearest skin over the mesh that follows the extremity's limb. An island: a piece
     of the skin that follows no limb (under half its weight on any arm or leg), all of
     it within island_reach virtual bones of a hand or toe joint, bordered by the skin
-    of one limb only and with no skin of the other side's limb that near."""
+    of one limb only and with no skin of the other side's limb that near. edges:
+    face_edges(faces), if known."""
     options = options or SkinOptions()
-    edges = face_edges(faces)
+    edges = face_edges(faces) if edges is None else edges
     limbs = SUBTREE[[JOINT_INDEX[root] for _, root in EXTREMITIES]]
     shares = weights @ limbs.T.astype(weights.dtype)
     limb = np.where(shares.max(axis=1) >= 0.5, shares.argmax(axis=1), -1)
@@ -604,10 +607,11 @@ def rigid_pieces(vertices, weights, joints, pieces, options: SkinOptions | None 
     return weights
 
 
-def _welded_pieces(vertices, faces):
+def _welded_pieces(vertices, faces, edges=None):
     """The mesh's pieces, connected over edges with the vertices at one position joined
-    (a mesh as given is cut at its UV seams): their number and each vertex's piece."""
-    count, piece = _pieces(len(vertices), face_edges(faces)[:2 * len(faces)])
+    (a mesh as given is cut at its UV seams): their number and each vertex's piece.
+    edges: face_edges(faces), if known."""
+    count, piece = _pieces(len(vertices), (face_edges(faces) if edges is None else edges)[:2 * len(faces)])
     if count > 1:
         same = same_position(vertices)
         count, piece = _pieces(same.max() + 1, face_edges(same[faces])[:2 * len(faces)])
@@ -622,7 +626,7 @@ def _pieces(n, edges):
     return connected_components(graph, directed=False)
 
 
-def smoothed(vertices, faces, weights, length) -> np.ndarray:
+def smoothed(vertices, faces, weights, length, edges=None) -> np.ndarray:
     """Step 4's smoothing: weights (v, k) of a mesh's vertices smoothed over its surface
     at `length` (metres) whatever its resolution: the screened Poisson equation
     (I + length^2 L) W' = W, L the Laplacian of the surface's graph with edges weighted
@@ -631,9 +635,9 @@ def smoothed(vertices, faces, weights, length) -> np.ndarray:
     its own), so the system stays small for a mesh of millions of faces, and brought
     back to each vertex by a Gaussian over its own cluster and the clusters next to it.
     Averaging over the mesh's edges instead smooths a fine mesh too little and a
-    coarse one too much."""
+    coarse one too much. edges: face_edges(faces), if known."""
     n = len(vertices)
-    edges = face_edges(faces)
+    edges = face_edges(faces) if edges is None else edges
     cell, _ = grid_cells(vertices - vertices.min(axis=0), length)
     within = cell[edges[:, 0]] == cell[edges[:, 1]]
     count, cluster = _pieces(n, edges[within])
@@ -652,12 +656,16 @@ def smoothed(vertices, faces, weights, length) -> np.ndarray:
     lu = splu(system.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     smooth = lu.solve((member.T @ weights.astype(np.float64)) / size)
     near = (member @ (graph != 0) + member).tocsr()  # each vertex's cluster and the clusters next to it
-    row = np.repeat(np.arange(n), np.diff(near.indptr))
-    offset = (np.take(vertices.astype(np.float32), row, axis=0)
-              - np.take(centroid.astype(np.float32), near.indices, axis=0))
-    kernel = np.exp(np.einsum("ij,ij->i", offset, offset) * np.float32(-0.5 / length ** 2))
-    back = sp.csr_matrix((kernel, near.indices, near.indptr), shape=(n, count))
-    return (back @ smooth) / np.asarray(back.sum(axis=1))
+    centroid = centroid.astype(np.float32)
+
+    def back(index, points):  # these vertices' Gaussian over their clusters (each row its own)
+        rows = near[index[0]:index[-1] + 1] if len(index) else near[:0]
+        offset = np.repeat(points, np.diff(rows.indptr), axis=0) - np.take(centroid, rows.indices, axis=0)
+        kernel = np.exp(np.einsum("ij,ij->i", offset, offset) * np.float32(-0.5 / length ** 2))
+        kernel = sp.csr_matrix((kernel, rows.indices, rows.indptr), shape=rows.shape)
+        return (kernel @ smooth) / np.asarray(kernel.sum(axis=1))
+
+    return _by_blocks(back, np.arange(n), vertices.astype(np.float32))
 
 
 def _top(weights, count) -> np.ndarray:
