@@ -126,8 +126,8 @@ def main():
             cut.export(folder / "seams.obj")
             gaps.append(seam_gap(folder / "seams.obj", folder))
             print(f"{path.parent.name}: widest seam gap in the walk {100 * gaps[-1]:.2f} cm", flush=True)
-        print(f"\nUV seams, {len(gaps)} meshes x 8 charts, walk: widest seam gap median {100 * np.median(gaps):.2f} cm, "
-              f"max {100 * max(gaps):.2f} cm")
+        print(f"\nUV seams, {len(gaps)} meshes x 8 charts, walk: widest seam gap median "
+              f"{100 * np.median(gaps):.2f} cm, max {100 * max(gaps):.2f} cm")
         floor = floor_scan(folder, args.texture)
     print(f"\nThe test body on a floor slab, textured ({args.texture} px JPEG, {floor['texture_mb']:.1f} MB), as OBJ:"
           f" `scanrig rig` {floor['wall_s']:.1f} s, GLB {floor['glb_mb']:.1f} MB, {floor['glb_vertices']} vertices"
