@@ -372,7 +372,7 @@ def test_a_coloured_point_cloud_keeps_each_points_colour_in_the_glb(tmp_path, bo
 
 
 def test_a_textures_own_jpeg_goes_into_the_glb_as_it_is(tmp_path, body, validator):
-    """An OBJ's JPEG texture is written into the GLB byte for byte (a photogrammetry
+    """An OBJ's or a GLB's JPEG texture is written into the GLB byte for byte (a photogrammetry
     texture of 8k pixels written as PNG took 35 s more and made the GLB 83 MB, not 8);
     a texture made in memory is written as JPEG where it is opaque and as PNG where not."""
     import io
@@ -398,6 +398,7 @@ def test_a_textures_own_jpeg_goes_into_the_glb_as_it_is(tmp_path, body, validato
         return data, document.images[0].mimeType
 
     assert written(scanrig.rig(tmp_path / "scan.obj"), "obj.rig.glb") == (given, "image/jpeg")
+    assert written(scanrig.rig(tmp_path / "obj.rig.glb"), "glb.rig.glb") == (given, "image/jpeg")  # a GLB's too
     for mode, mime in (("RGB", "image/jpeg"), ("RGBA", "image/png")):
         image = Image.fromarray(pixels if mode == "RGBA" else pixels[..., :3], mode)
         mesh = trimesh.Trimesh(body.vertices, body.faces, process=False,

@@ -292,9 +292,12 @@ def _read(source, limits):
         raise ScanError(f"not a readable {suffix[1:].upper()} mesh ({reason})") from None
     if isinstance(loaded, trimesh.Scene):
         # a glTF scene: bake every node's transform into one mesh
-        meshes = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh)]
-        clouds = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.PointCloud)]
-        if meshes:
+        placed = _placed(loaded)
+        meshes = [g for g in placed if isinstance(g, trimesh.Trimesh)]
+        clouds = [g for g in placed if isinstance(g, trimesh.PointCloud)]
+        if len(meshes) == 1:
+            loaded = meshes[0]
+        elif meshes:
             loaded = trimesh.util.concatenate(meshes)
         elif clouds:
             loaded = trimesh.PointCloud(np.vstack([c.vertices for c in clouds]))
@@ -307,6 +310,28 @@ def _read(source, limits):
     if isinstance(loaded, trimesh.PointCloud):
         return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded), loaded
     raise ScanError("the file holds no mesh or point cloud")
+
+
+def _placed(scene) -> list:
+    """Every geometry of a scene, placed by its node's transform. A mesh shares its
+    material with the one read, so its texture keeps the bytes it was read from (which
+    the GLB then carries as they are; scene.dump copies the image's pixels)."""
+    placed = []
+    for node in scene.graph.nodes_geometry:
+        transform, name = scene.graph[node]
+        geometry = scene.geometry[name]
+        if isinstance(geometry, trimesh.Trimesh):
+            visual = geometry.visual
+            look = (trimesh.visual.TextureVisuals(uv=visual.uv, material=visual.material)
+                    if visual.kind == "texture" else visual.copy())
+            mesh = trimesh.Trimesh(geometry.vertices, geometry.faces, vertex_normals=geometry.vertex_normals,
+                                   visual=look, process=False)
+        elif isinstance(geometry, trimesh.PointCloud):
+            mesh = geometry.copy()
+        else:
+            continue
+        placed.append(mesh.apply_transform(transform))
+    return placed
 
 
 # glTF extensions that leave trimesh without the geometry (no fallback is written with them)
