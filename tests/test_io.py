@@ -203,24 +203,30 @@ def test_ply_point_normals_are_read(tmp_path, body):
     assert scan.is_point_cloud and np.allclose(scan.normals, [1, 0, 0])
 
 
-@pytest.mark.parametrize("columns", ["xyz", "xyz i", "xyz rgb", "xyz rgb01", "xyz n", "xyz n rgb", "xyz rgb n"])
+@pytest.mark.parametrize("columns", ["xyz", "xyz i", "xyz rgb", "xyz rgb01", "xyz n", "xyz n rgb", "xyz rgb n",
+                                     "xyz pts rgb"])
 def test_xyz_columns_after_the_position(tmp_path, body, columns):
     """An .xyz file's normals are the first three columns after the position that are
-    unit vectors; colours (0-255 or 0-1) and intensities are not normals."""
+    unit vectors; colours (0-255 or 0-1) and intensities are not normals. Its colours
+    are the first three other columns of whole numbers from 0 to 255 (after a .pts
+    file's intensity, -2048 to 2047)."""
     points = np.asarray(body.vertices)
     rng = np.random.default_rng(0)
     normals = rng.normal(size=points.shape)
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     extra = {"i": rng.random((len(points), 1)), "rgb": rng.integers(0, 256, points.shape),
-             "rgb01": rng.random(points.shape), "n": normals}
+             "rgb01": rng.random(points.shape), "n": normals, "pts": rng.integers(-2048, 2048, (len(points), 1))}
     table = np.hstack([points] + [extra[c] for c in columns.split()[1:]])
     np.savetxt(tmp_path / "cloud.xyz", table, fmt="%.6f")
     scan = load_scan(tmp_path / "cloud.xyz")
     assert scan.is_point_cloud and len(scan.vertices) == len(np.unique(points.round(6), axis=0))
     assert (scan.normals is not None) == ("n" in columns.split())
+    _, row = cKDTree(points).query(scan.vertices)
     if scan.normals is not None:
-        _, row = cKDTree(points).query(scan.vertices)
         assert np.allclose(scan.normals, normals[row], atol=1e-4)
+    assert (scan.colours is not None) == ("rgb" in columns.split())
+    if scan.colours is not None:
+        assert np.array_equal(scan.colours[:, :3], extra["rgb"][row])
 
 
 @pytest.mark.parametrize("suffix,header,delimiter", [

@@ -267,7 +267,9 @@ def _read(source, limits):
             limits.check_points(len(array))
         return (*_from_point_array(np.array(array)), None)
     if suffix in TEXT_POINT_SUFFIXES:
-        return (*_from_point_array(_read_text_points(path)), None)
+        array, colours = _read_text_points(path)
+        return (*_from_point_array(array),
+                None if colours is None else trimesh.PointCloud(array[:, :3], colors=colours))
     if suffix in SCANNER_POINT_SUFFIXES:
         array, colours = _read_scanner_points(path, limits)
         return (*_from_point_array(array),
@@ -513,7 +515,9 @@ def _from_point_array(array):
 def _read_text_points(path, header_lines: int = TEXT_HEADER_LINES):
     """A text point cloud's points (n, 3), with their normals as columns 3 to 5 if it
     holds any: the first three columns after the position that are unit vectors on
-    nearly every line (exports also write colours, 0-255 or 0-1, and intensities).
+    nearly every line (exports also write colours, 0-255 or 0-1, and intensities); and
+    their colours (n, 4) uint8 RGBA, the first three other columns after the position
+    that hold whole numbers from 0 to 255 on every line, or None.
     Numbers apart by spaces or commas; lines before the first of 3 or more numbers (up to
     header_lines: names, a .pts file's count) are skipped."""
     with open(path, "rb") as file:
@@ -527,11 +531,16 @@ def _read_text_points(path, header_lines: int = TEXT_HEADER_LINES):
     except Exception:
         raise ScanError("not a readable point cloud (expected the same count of numbers, 3 or more, "
                         "on every line)") from None
-    for start in range(3, array.shape[1] - 2):
-        length = np.linalg.norm(array[:, start:start + 3], axis=1)
-        if np.mean(np.abs(length - 1.0) < 0.01) >= 0.99:
-            return np.hstack([array[:, :3], array[:, start:start + 3]])
-    return array[:, :3]
+    starts = range(3, array.shape[1] - 2)
+    normal = next((start for start in starts if np.mean(np.abs(np.linalg.norm(
+        array[:, start:start + 3], axis=1) - 1.0) < 0.01) >= 0.99), None)
+    rgb = next((start for start in starts if (normal is None or abs(start - normal) >= 3) and np.all(
+        (array[:, start:start + 3] == np.rint(array[:, start:start + 3]))
+        & (array[:, start:start + 3] >= 0) & (array[:, start:start + 3] <= 255))), None)
+    colours = None if rgb is None else _eight_bit_rgba(array[:, rgb:rgb + 3])
+    if normal is None:
+        return array[:, :3], colours
+    return np.hstack([array[:, :3], array[:, normal:normal + 3]]), colours
 
 
 def _read_scanner_points(path, limits):
