@@ -407,6 +407,52 @@ def test_a_textures_own_jpeg_goes_into_the_glb_as_it_is(tmp_path, body, validato
         assert kind == mime and Image.open(io.BytesIO(data)).size == (64, 64)
 
 
+def test_a_scenes_materials_stay_apart_in_the_glb(tmp_path, body, validator):
+    """An avatar as a glTF scene of several meshes, each with its material (body,
+    clothes, hair cards with an alpha mode): the GLB has a primitive per material over
+    the one skinned mesh, each texture as the file gave it and each alpha mode kept
+    (packed into one atlas they were encoded again, and hair cards turned opaque)."""
+    from PIL import Image
+
+    import pygltflib
+
+    v, f = np.asarray(body.vertices), np.asarray(body.faces)
+    height = v[f].mean(axis=1)[:, 1]
+    scene = trimesh.Scene()
+    for k, (low, high) in enumerate([(-1, 0.9), (0.9, 1.45), (1.45, 9)]):
+        part = body.submesh([np.flatnonzero((height >= low) & (height < high))], append=True)
+        uv = (part.vertices[:, :2] - part.vertices[:, :2].min(0)) / np.ptp(part.vertices[:, :2], axis=0)
+        pixels = np.full((16, 16, 4), [60 * k, 100, 200, 255 if k < 2 else 128], np.uint8)
+        material = trimesh.visual.material.PBRMaterial(
+            name=f"part{k}", baseColorTexture=Image.fromarray(pixels),
+            alphaMode="BLEND" if k == 2 else None, doubleSided=k == 2)
+        part.visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
+        scene.add_geometry(part, node_name=f"part{k}")
+    scene.export(tmp_path / "avatar.glb")
+    rig = scanrig.rig(tmp_path / "avatar.glb")
+    path = rig.save(tmp_path / "avatar.rig.glb")
+    assert validator(path)["numErrors"] == 0
+
+    def texture(document, material):  # the bytes of a material's base colour image
+        image = document.images[document.textures[material.pbrMetallicRoughness.baseColorTexture.index].source]
+        view = document.bufferViews[image.bufferView]
+        return document.binary_blob()[(view.byteOffset or 0):(view.byteOffset or 0) + view.byteLength]
+
+    source = pygltflib.GLTF2().load(str(tmp_path / "avatar.glb"))
+    given = {m.name: texture(source, m) for m in source.materials}
+    document = pygltflib.GLTF2().load(str(path))
+    primitives = document.meshes[0].primitives
+    assert len(primitives) == 3 and len({p.attributes.POSITION for p in primitives}) == 1
+    assert sum(document.accessors[p.indices].count for p in primitives) == 3 * len(rig.scan.original.faces)
+    names = [document.materials[p.material].name for p in primitives]
+    assert sorted(names) == ["part0", "part1", "part2"]
+    for primitive in primitives:
+        material = document.materials[primitive.material]
+        assert texture(document, material) == given[material.name]
+        hair = material.name == "part2"
+        assert (material.alphaMode == "BLEND") == hair and bool(material.doubleSided) == hair
+
+
 def test_a_coloured_mesh_with_a_vertex_not_finite_is_rigged_without_its_colours(tmp_path, body, validator):
     """The mesh as given is kept for its look only when every vertex is finite: a NaN
     vertex could be neither skinned nor written (it stopped the skin with scipy's error)."""

@@ -199,7 +199,12 @@ def _body_of(mesh, not_body) -> trimesh.Trimesh:
         look = trimesh.visual.ColorVisuals(vertex_colors=np.asarray(visual.vertex_colors)[used])
     else:
         look = trimesh.visual.ColorVisuals(face_colors=np.asarray(visual.face_colors)[keep])
-    return trimesh.Trimesh(np.asarray(mesh.vertices)[used], index[faces], visual=look, process=False)
+    body = trimesh.Trimesh(np.asarray(mesh.vertices)[used], index[faces], visual=look, process=False,
+                           vertex_normals=np.asarray(mesh.vertex_normals)[used])
+    if "material" in mesh.face_attributes:  # a scene's meshes' materials (_joined)
+        body.face_attributes["material"] = np.asarray(mesh.face_attributes["material"])[keep]
+        body.metadata["materials"] = mesh.metadata["materials"]
+    return body
 
 
 def _point_colours(source, count) -> np.ndarray | None:
@@ -300,7 +305,7 @@ def _read(source, limits):
         if len(meshes) == 1:
             loaded = meshes[0]
         elif meshes:
-            loaded = trimesh.util.concatenate(meshes)
+            loaded = _joined(meshes)
         elif clouds:
             loaded = trimesh.PointCloud(np.vstack([c.vertices for c in clouds]))
         else:
@@ -334,6 +339,33 @@ def _placed(scene) -> list:
             continue
         placed.append(mesh.apply_transform(transform))
     return placed
+
+
+def _joined(meshes) -> trimesh.Trimesh:
+    """One mesh of a scene's several. Where each has a material (a glTF avatar's body,
+    clothes, hair and eyes), they stay apart: the faces' "material" attribute indexes
+    metadata["materials"], each mesh keeps its own UVs, and the rigged GLB has a
+    primitive per material with its texture as read (trimesh's concatenate packs them
+    into one atlas, which had to be encoded again, and drops an alpha mode: hair cards
+    turned opaque). Else trimesh's concatenate."""
+    if not all(isinstance(mesh.visual, trimesh.visual.TextureVisuals) for mesh in meshes):
+        return trimesh.util.concatenate(meshes)
+    materials, which = [], []
+    for mesh in meshes:  # one entry per material, however many meshes share it
+        known = next((k for k, m in enumerate(materials) if m is mesh.visual.material), None)
+        if known is None:
+            materials.append(mesh.visual.material)
+        which.append(len(materials) - 1 if known is None else known)
+    uv = [np.asarray(mesh.visual.uv, float) if mesh.visual.uv is not None and len(mesh.visual.uv) == len(mesh.vertices)
+          else np.zeros((len(mesh.vertices), 2)) for mesh in meshes]
+    start = np.cumsum([0] + [len(mesh.vertices) for mesh in meshes])
+    joined = trimesh.Trimesh(np.vstack([mesh.vertices for mesh in meshes]),
+                             np.vstack([mesh.faces + first for mesh, first in zip(meshes, start)]),
+                             vertex_normals=np.vstack([mesh.vertex_normals for mesh in meshes]), process=False,
+                             visual=trimesh.visual.TextureVisuals(uv=np.vstack(uv), material=materials[0]))
+    joined.face_attributes["material"] = np.repeat(which, [len(mesh.faces) for mesh in meshes])
+    joined.metadata["materials"] = materials
+    return joined
 
 
 # glTF extensions that leave trimesh without the geometry (no fallback is written with them)

@@ -156,33 +156,31 @@ def gltf_document(rig, options: ExportOptions = ExportOptions()):
                               WEIGHTS_0=add(weights0, FLOAT, "VEC4", ARRAY_BUFFER))
     if pose.normals is not None:
         attributes.NORMAL = add(pose.normals.astype(np.float32), FLOAT, "VEC3", ARRAY_BUFFER)
-    materials, textures, images, samplers = [], [], [], []
+    document.textures, document.images, document.samplers = [], [], []
+    materials, face_material = [], None
     if original is not None:
         visual = original.visual
         if visual.kind == "texture":
             uv = np.asarray(visual.uv, np.float32).copy()
             uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down the image
             attributes.TEXCOORD_0 = add(uv, FLOAT, "VEC2", ARRAY_BUFFER)
-            image = _texture_image(visual)
-            material = g.Material(name=stem, pbrMetallicRoughness=g.PbrMetallicRoughness(
-                metallicFactor=0.0, roughnessFactor=1.0))
-            if image is not None:
-                images.append(g.Image(bufferView=buffer.view(image[0]), mimeType=image[1]))
-                samplers.append(g.Sampler())
-                textures.append(g.Texture(source=0, sampler=0))
-                material.pbrMetallicRoughness.baseColorTexture = g.TextureInfo(index=0)
-            materials.append(material)
+            given = original.metadata.get("materials", [visual.material])  # a scene's several (io._joined)
+            materials = [_material(document, buffer, material, stem) for material in given]
+            face_material = np.asarray(original.face_attributes.get("material", np.zeros(len(faces), int)))
         else:
             colours = np.asarray(visual.vertex_colors, np.uint8)
             attributes.COLOR_0 = add(colours, UNSIGNED_BYTE, "VEC4", ARRAY_BUFFER, normalized=True)
     elif faces is None and rig.scan.colours is not None:  # a point cloud's own colours
         attributes.COLOR_0 = add(rig.scan.colours, UNSIGNED_BYTE, "VEC4", ARRAY_BUFFER, normalized=True)
-    if faces is not None:
+    if faces is None:
+        primitives = [g.Primitive(attributes=attributes, mode=POINTS)]
+    elif face_material is None:
         indices = add(np.asarray(faces, np.uint32).reshape(-1), UNSIGNED_INT, "SCALAR", ELEMENT_ARRAY_BUFFER)
-        primitive = g.Primitive(attributes=attributes, indices=indices, mode=TRIANGLES,
-                                material=0 if materials else None)
-    else:
-        primitive = g.Primitive(attributes=attributes, mode=POINTS)
+        primitives = [g.Primitive(attributes=attributes, indices=indices, mode=TRIANGLES)]
+    else:  # one primitive per material, over the same vertices
+        primitives = [g.Primitive(attributes=attributes, mode=TRIANGLES, material=k, indices=add(
+            np.asarray(faces, np.uint32)[face_material == k].reshape(-1), UNSIGNED_INT, "SCALAR", ELEMENT_ARRAY_BUFFER))
+            for k in range(len(materials)) if (face_material == k).any()]
     rest = np.tile(np.eye(4), (len(JOINT_NAMES), 1, 1))
     rest[:, :3, :3], rest[:, :3, 3] = pose.rotations, pose.joints
     ibm = add(np.linalg.inv(rest).transpose(0, 2, 1).astype(np.float32), FLOAT, "MAT4")
@@ -202,10 +200,10 @@ def gltf_document(rig, options: ExportOptions = ExportOptions()):
     document.scene = 0
     document.scenes = [g.Scene(name=stem, nodes=[0, 1], extras=pose.extras())]
     document.nodes = nodes
-    document.meshes = [g.Mesh(name=stem, primitives=[primitive])]
+    document.meshes = [g.Mesh(name=stem, primitives=primitives)]
     document.skins = [g.Skin(name=f"{stem}_skeleton", joints=[joint_node[k] for k in range(len(JOINT_NAMES))],
                              inverseBindMatrices=ibm, skeleton=joint_node[0])]
-    document.materials, document.textures, document.images, document.samplers = materials, textures, images, samplers
+    document.materials = materials
     buffer.finish()
     return document
 
@@ -260,15 +258,42 @@ def _quaternion(matrix) -> list[float]:
     return [float(x) for x in (q if q[3] >= 0 else -q)]
 
 
-def _texture_image(visual) -> tuple[bytes, str] | None:
-    """The base colour texture of trimesh TextureVisuals as JPEG or PNG bytes with its
+def _material(document, buffer, material, stem):
+    """A glTF material of a trimesh material, its texture (_texture_image), base colour,
+    alpha mode and sidedness carried over; metal 0 and roughness 1 unless it says."""
+    import pygltflib as g
+
+    def given(name, default=None):
+        value = getattr(material, name, None)
+        return default if value is None else value
+
+    pbr = g.PbrMetallicRoughness(metallicFactor=float(given("metallicFactor", 0.0)),
+                                 roughnessFactor=float(given("roughnessFactor", 1.0)))
+    factor = given("baseColorFactor")
+    if factor is not None:  # trimesh keeps it as RGBA bytes
+        pbr.baseColorFactor = (np.asarray(factor, float).ravel()[:4] / 255.0).tolist()
+    image = _texture_image(material)
+    if image is not None:
+        document.images.append(g.Image(bufferView=buffer.view(image[0]), mimeType=image[1]))
+        if not document.samplers:
+            document.samplers.append(g.Sampler())
+        document.textures.append(g.Texture(source=len(document.images) - 1, sampler=0))
+        pbr.baseColorTexture = g.TextureInfo(index=len(document.textures) - 1)
+    alpha = given("alphaMode")
+    return g.Material(name=given("name") or stem, pbrMetallicRoughness=pbr,
+                      alphaMode=alpha if alpha in ("MASK", "BLEND") else None,
+                      alphaCutoff=float(given("alphaCutoff", 0.5)) if alpha == "MASK" else None,
+                      doubleSided=True if given("doubleSided") else None)
+
+
+def _texture_image(material) -> tuple[bytes, str] | None:
+    """The base colour texture of a trimesh material as JPEG or PNG bytes with its
     MIME type, or None: the file's own bytes where the image still holds them (an
     OBJ's .jpg or .png, a GLB's of one mesh), else the image encoded, as JPEG (quality 95) where it is
     opaque and as PNG where it is not. A photogrammetry texture is a JPEG of 4k to 16k
     pixels: written as PNG, an 8k one took 27 s and 109 MB for its 16 MB."""
     import io
 
-    material = visual.material
     image = getattr(material, "baseColorTexture", None) or getattr(material, "image", None)
     if image is None:
         return None
