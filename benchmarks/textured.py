@@ -11,6 +11,9 @@
    mesh, an N x N photo-like JPEG texture, as OBJ: `scanrig rig` wall time (whole
    process), the GLB's size, how many of its vertices lie at the floor's height, and
    how far those move in the walk.
+3. A game avatar: the test body as a glTF scene of 5 meshes, each with its own 2048-px
+   texture (the hair's with an alpha mode, BLEND): `scanrig rig` wall time, the GLB's
+   size, its primitives and the hair's alpha mode.
 """
 import argparse
 import os
@@ -108,6 +111,39 @@ def floor_scan(folder, n) -> dict:
             "glb_vertices": len(rest)}
 
 
+def avatar_scene(folder) -> dict:
+    body = trimesh.load(ROOT / "tests" / "data" / "anny_body.ply", process=False)
+    v, f = np.asarray(body.vertices), np.asarray(body.faces)
+    height = v[f].mean(axis=1)[:, 1]
+    band = np.digitize(height, np.quantile(height, [0.2, 0.4, 0.6, 0.8]))
+    scene = trimesh.Scene()
+    for k in range(5):
+        part = body.submesh([np.flatnonzero(band == k)], append=True)
+        uv = (part.vertices[:, :2] - part.vertices[:, :2].min(0)) / np.ptp(part.vertices[:, :2], axis=0)
+        image = photo_texture(2048, seed=k)
+        if k == 4:  # the hair: cards with see-through parts
+            pixels = np.asarray(image.convert("RGBA")).copy()
+            pixels[::8, :, 3] = 0
+            image = Image.fromarray(pixels)
+        material = trimesh.visual.material.PBRMaterial(name=f"part{k}", baseColorTexture=image,
+                                                       alphaMode="BLEND" if k == 4 else None)
+        part.visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
+        scene.add_geometry(part, node_name=f"part{k}")
+    scene.export(folder / "avatar.glb")
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "scanrig", "rig", str(folder / "avatar.glb"), "--out", str(folder)],
+                   env=env, check=True, capture_output=True)
+    wall = time.perf_counter() - start
+    import pygltflib
+
+    glb = folder / "avatar.rig.glb"
+    document = pygltflib.GLTF2().load(str(glb))
+    return {"wall_s": wall, "glb_mb": glb.stat().st_size / 1e6, "in_mb": (folder / "avatar.glb").stat().st_size / 1e6,
+            "primitives": len(document.meshes[0].primitives),
+            "blend": sorted(m.name for m in document.materials if m.alphaMode == "BLEND")}
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "realval"))
@@ -129,10 +165,14 @@ def main():
         print(f"\nUV seams, {len(gaps)} meshes x 8 charts, walk: widest seam gap median "
               f"{100 * np.median(gaps):.2f} cm, max {100 * max(gaps):.2f} cm")
         floor = floor_scan(folder, args.texture)
+        avatar = avatar_scene(folder)
     print(f"\nThe test body on a floor slab, textured ({args.texture} px JPEG, {floor['texture_mb']:.1f} MB), as OBJ:"
           f" `scanrig rig` {floor['wall_s']:.1f} s, GLB {floor['glb_mb']:.1f} MB, {floor['glb_vertices']} vertices"
           f" (the body's {floor['body_vertices']}); {floor['floor_vertices']} at the floor's height, moving up to"
           f" {100 * floor['floor_move_m']:.1f} cm in the walk")
+    print(f"\nA 5-material glTF avatar, 2048-px textures ({avatar['in_mb']:.1f} MB): `scanrig rig`"
+          f" {avatar['wall_s']:.1f} s, GLB {avatar['glb_mb']:.1f} MB, {avatar['primitives']} primitive(s),"
+          f" alpha mode BLEND on: {', '.join(avatar['blend']) or 'none'}")
 
 
 if __name__ == "__main__":
