@@ -53,6 +53,26 @@ def test_fbx_and_collada_load_with_their_node_transforms(tmp_path):
         load_scan(tmp_path / "bad.fbx")
 
 
+def test_fbx_and_collada_keep_their_uvs_and_textures():
+    """An .fbx and a .dae that Blender wrote of a UV-unwrapped icosphere whose material
+    has an image texture beside the file (tests/data/skin.png): the mesh as given
+    keeps its UVs (the OBJ Blender wrote of it has the same, vertex by vertex) and the
+    texture as the file is, which the rigged GLB then carries."""
+    from scanrig.export.glb import _texture_image
+
+    blender_uv = cKDTree(np.asarray(trimesh.load(DATA / "sphere_textured.obj", process=False).visual.uv))
+    for suffix in (".fbx", ".dae"):
+        scan = load_scan(DATA / f"sphere_textured{suffix}")
+        look = scan.original
+        assert look is not None and look.visual.kind == "texture" and look.visual.material.name == "skin_material"
+        uv = np.asarray(look.visual.uv)
+        assert len(uv) == len(look.vertices) > len(scan.vertices) and uv.min() >= 0 and uv.max() <= 1
+        assert np.ptp(uv, axis=0).min() > 0.5
+        assert blender_uv.query(uv)[0].max() < 1e-5 and cKDTree(uv).query(blender_uv.data)[0].max() < 1e-5
+        assert _texture_image(look.visual.material) == ((DATA / "skin.png").read_bytes(), "image/png")
+        assert cKDTree(scan.vertices).query(look.vertices)[0].max() < 1e-6 * np.ptp(scan.vertices)
+
+
 def _usd_mesh(stage, path, vertices, sides, corners, purpose=None):
     from pxr import UsdGeom, Vt
 

@@ -444,16 +444,55 @@ def _read_gltf(path):
 
 def _read_assimp(path):
     """An .fbx's or .dae's meshes (assimp_py), every node's transform applied, as one
-    trimesh.Trimesh (its textures are not read)."""
+    trimesh.Trimesh, each with its UVs and material: its diffuse colour, and its
+    diffuse texture where the image file lies where the file says (relative to it, or
+    by name beside it; a texture embedded in an FBX is not read)."""
     import assimp_py
 
-    scene = assimp_py.import_file(str(path), assimp_py.Process_Triangulate | assimp_py.Process_PreTransformVertices)
-    meshes = [trimesh.Trimesh(np.frombuffer(mesh.vertices, np.float32).reshape(-1, 3).astype(np.float64),
-                              np.frombuffer(mesh.indices, np.uint32).reshape(-1, 3).astype(np.int64), process=False)
-              for mesh in scene.meshes if mesh.num_indices and mesh.num_indices % 3 == 0]  # not points or lines
+    scene = assimp_py.import_file(str(path), assimp_py.Process_Triangulate | assimp_py.Process_PreTransformVertices
+                                  | assimp_py.Process_JoinIdenticalVertices)
+    materials = [_assimp_material(material, path.parent) for material in scene.materials]
+    meshes = []
+    for mesh in scene.meshes:
+        if not mesh.num_indices or mesh.num_indices % 3:  # points or lines
+            continue
+        vertices = np.frombuffer(mesh.vertices, np.float32).reshape(-1, 3).astype(np.float64)
+        faces = np.frombuffer(mesh.indices, np.uint32).reshape(-1, 3).astype(np.int64)
+        uv = None
+        if mesh.texcoords and mesh.num_uv_components and mesh.num_uv_components[0] >= 2:
+            uv = np.frombuffer(mesh.texcoords[0], np.float32).reshape(len(vertices), -1)[:, :2].astype(np.float64)
+        normals = np.frombuffer(mesh.normals, np.float32).reshape(-1, 3) if mesh.normals else None
+        material = materials[mesh.material_index] if mesh.material_index < len(materials) else None
+        look = None if material is None else trimesh.visual.TextureVisuals(
+            uv=uv if uv is not None else np.zeros((len(vertices), 2)), material=material)
+        meshes.append(trimesh.Trimesh(vertices, faces, vertex_normals=normals if normals is not None and len(normals)
+                                      == len(vertices) else None, visual=look, process=False))
     if not meshes:
         raise ScanError("the file holds no mesh or point cloud")
-    return trimesh.util.concatenate(meshes)
+    return meshes[0] if len(meshes) == 1 else _joined(meshes)
+
+
+def _assimp_material(material: dict, folder: Path):
+    """A trimesh PBRMaterial of an assimp material: its name, diffuse colour and the
+    diffuse texture's image (opened from its file, so its bytes go into the GLB as they
+    are), when that file is found."""
+    import io as bytes_io
+
+    import PIL.Image
+
+    image = None
+    for name in material.get("TEXTURES", {}).get(1, [])[:1]:  # assimp's diffuse textures
+        name = str(name).replace("\\", "/")
+        for candidate in (folder / name, folder / Path(name).name):
+            if not name.startswith("*") and candidate.is_file():
+                image = PIL.Image.open(bytes_io.BytesIO(candidate.read_bytes()))
+                break
+    colour = material.get("COLOR_DIFFUSE")
+    factor = None
+    if image is None and colour is not None and len(colour) >= 3:
+        factor = np.clip(np.round(np.r_[np.asarray(colour[:3], float), material.get("OPACITY", 1.0)] * 255), 0, 255)
+    return trimesh.visual.material.PBRMaterial(name=material.get("NAME"), baseColorTexture=image,
+                                               baseColorFactor=None if factor is None else factor.astype(np.uint8))
 
 
 def _read_usd(path):
