@@ -183,10 +183,12 @@ def upright_clip(motion, step: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 def rest_edges(rig: RigFile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The skinned mesh's edges (e, 2), their rest lengths (e,) in upright metres, and
-    each vertex's main joint (v,): what a check for torn skin compares a pose with."""
+    each vertex's main joint (v,): what a check for torn skin compares a pose with.
+    The faces are every primitive's (one per material, over the same vertices)."""
     document = rig.document
     primitive = document.meshes[0].primitives[0]
-    faces = accessor_array(document, primitive.indices).reshape(-1, 3).astype(np.int64)
+    faces = np.concatenate([accessor_array(document, p.indices).reshape(-1, 3).astype(np.int64)
+                            for p in document.meshes[0].primitives if p.indices is not None])
     edges = np.unique(np.sort(face_edges(faces), axis=1), axis=0)
     rest = accessor_array(document, primitive.attributes.POSITION).astype(np.float64) @ rig.to_upright[:3, :3].T
     joints = accessor_array(document, primitive.attributes.JOINTS_0).astype(np.int64)
