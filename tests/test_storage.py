@@ -71,6 +71,43 @@ def test_rig_reads_and_writes_urls(s3, tmp_path, capsys):
     assert "nosuch://x/y.ply: cannot read" in capsys.readouterr().err
 
 
+def test_a_scan_on_s3_comes_with_the_files_it_refers_to(s3, tmp_path, body):
+    """An OBJ on object storage brings its .mtl and its texture, a .gltf its buffers
+    (downloaded alone, the OBJ's GLB had no texture and the .gltf could not be read):
+    the GLB rigged from s3:// carries the texture's own bytes."""
+    import io
+
+    import pygltflib
+    import trimesh
+    from PIL import Image
+
+    uv = (body.vertices[:, :2] - body.vertices[:, :2].min(0)) / np.ptp(body.vertices[:, :2], axis=0)
+    Image.fromarray(np.random.default_rng(0).integers(0, 256, (32, 32, 3)).astype(np.uint8)).save(tmp_path / "t.jpg")
+    textured = trimesh.Trimesh(body.vertices, body.faces, process=False,
+                               visual=trimesh.visual.TextureVisuals(uv=uv, image=Image.open(tmp_path / "t.jpg")))
+    (tmp_path / "obj").mkdir()
+    textured.export(tmp_path / "obj" / "scan.obj")
+    (tmp_path / "gltf").mkdir()
+    for name, data in trimesh.exchange.gltf.export_gltf(trimesh.Scene(textured)).items():
+        (tmp_path / "gltf" / name).write_bytes(data)
+    s3.mkdir("scans")
+    s3.put(str(tmp_path / "obj"), "scans/obj", recursive=True)
+    s3.put(str(tmp_path / "gltf"), "scans/gltf", recursive=True)
+    texture = next(p for p in (tmp_path / "obj").iterdir() if p.suffix in (".jpg", ".jpeg")).read_bytes()
+    for scan in ("s3://scans/obj/scan.obj", "s3://scans/gltf/model.gltf"):
+        assert main(["rig", scan, "--out", "s3://scans/rigs", "--format", "glb"]) == 0
+    s3.pipe_file("scans/secret.mtl", b"newmtl x\n")  # a name that leads out of the scan's folder stays out
+    s3.pipe_file("scans/evil/scan.obj", b"mtllib ../secret.mtl\nmtllib sub/../../secret.mtl\nv 0 0 0\n")
+    with storage.local_copy("s3://scans/evil/scan.obj") as local:
+        assert not (local.parent.parent / "secret.mtl").exists()
+        assert [p.name for p in local.parent.rglob("*")] == ["scan.obj"]
+    for stem in ("scan", "model"):
+        document = pygltflib.GLTF2().load_from_bytes(s3.cat_file(f"scans/rigs/{stem}.rig.glb"))
+        view = document.bufferViews[document.images[0].bufferView]
+        given = document.binary_blob()[view.byteOffset:view.byteOffset + view.byteLength]
+        assert given == texture if stem == "scan" else Image.open(io.BytesIO(given)).size == (32, 32)
+
+
 def test_batch_from_s3_to_s3_resumes_and_fails_alone(s3):
     _upload(s3, 3)
     s3.pipe_file("scans/in/broken.ply", b"ply\nformat binary_little_endian 1.0\nelement vertex 99\n")

@@ -583,6 +583,38 @@ def _from_point_array(array):
     return array[:, :3], None, normals
 
 
+def referenced_files(path: Path) -> list[str]:
+    """The files a scan file refers to by relative name, which must lie beside it to
+    be read: an OBJ's material libraries (.mtl), a material library's texture maps, a
+    .gltf's buffers and images (not data URIs), a COLLADA file's images. Names as
+    written, '/'-separated; for the other formats none (an FBX's textures are not
+    looked for)."""
+    import json
+    import re
+    from urllib.parse import unquote
+
+    suffix = path.suffix.lower()
+    data = path.read_bytes() if suffix in (".obj", ".mtl", ".gltf", ".dae") else b""
+    if suffix == ".obj":
+        names = re.findall(rb"^[ \t]*mtllib[ \t]+(.+?)[ \t]*\r?$", data, re.M)
+    elif suffix == ".mtl":  # a map's options (-bm 1, -o u v) come before its file name
+        names = [line.split()[-1] for line in re.findall(
+            rb"^[ \t]*(?:map_\w+|bump|disp|decal|refl|norm)[ \t]+(.+?)[ \t]*\r?$", data, re.M | re.I)]
+    elif suffix == ".dae":
+        names = [n for n in re.findall(rb"<init_from>\s*([^<]+?)\s*</init_from>", data) if b"." in n]
+    elif suffix == ".gltf":
+        try:
+            document = json.loads(data)
+        except ValueError:
+            return []
+        names = [entry.get("uri", "").encode() for key in ("buffers", "images") for entry in document.get(key, [])
+                 if isinstance(entry, dict)]
+        names = [unquote(n.decode()).encode() for n in names if n and not n.startswith(b"data:")]
+    else:
+        return []
+    return [n.decode("utf-8", "replace").replace("\\", "/") for n in names]
+
+
 def _read_text_points(path, header_lines: int = TEXT_HEADER_LINES):
     """A text point cloud's points (n, 3), with their normals as columns 3 to 5 if it
     holds any: the first three columns after the position that are unit vectors on
