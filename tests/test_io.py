@@ -215,6 +215,46 @@ def test_scanner_point_clouds_keep_their_colours(tmp_path, body):
     assert load_scan(tmp_path / "plain.las").colours is None
 
 
+def test_a_zip_of_one_scan_loads_with_the_files_beside_it(tmp_path, body):
+    """A .zip as Sketchfab or a photogrammetry service gives it (a folder with the
+    scan, its .mtl, its texture and a licence.txt) loads its one scan, textured; a zip
+    of no scan, of two, over the size limit unpacked, or not a zip is refused by name."""
+    import zipfile
+
+    from PIL import Image
+
+    from scanrig.export.glb import _texture_image
+    from scanrig.limits import ScanLimits
+
+    uv = (body.vertices[:, :2] - body.vertices[:, :2].min(0)) / np.ptp(body.vertices[:, :2], axis=0)
+    Image.fromarray(np.random.default_rng(0).integers(0, 256, (32, 32, 3)).astype(np.uint8)).save(tmp_path / "t.jpg")
+    (tmp_path / "model").mkdir()
+    trimesh.Trimesh(body.vertices, body.faces, process=False, visual=trimesh.visual.TextureVisuals(
+        uv=uv, image=Image.open(tmp_path / "t.jpg"))).export(tmp_path / "model" / "scan.obj")
+    (tmp_path / "model" / "licence.txt").write_text("CC-BY 4.0\n")
+    files = sorted((tmp_path / "model").iterdir())
+    with zipfile.ZipFile(tmp_path / "scan.zip", "w", zipfile.ZIP_DEFLATED) as archive:
+        for path in files:
+            archive.write(path, f"model/{path.name}")
+        archive.writestr("__MACOSX/model/._scan.obj", b"\0\5\26\7")
+    scan = load_scan(tmp_path / "scan.zip")
+    texture = next(p for p in files if p.suffix in (".jpg", ".jpeg")).read_bytes()
+    assert len(scan.faces) == len(body.faces) and scan.original is not None
+    assert _texture_image(scan.original.visual.material) == (texture, "image/jpeg")
+    with zipfile.ZipFile(tmp_path / "two.zip", "w") as archive:
+        archive.write(tmp_path / "model" / "scan.obj", "a.obj")
+        archive.write(tmp_path / "model" / "scan.obj", "b/c.obj")
+    with zipfile.ZipFile(tmp_path / "none.zip", "w") as archive:
+        archive.writestr("readme.md", "nothing here")
+    (tmp_path / "bad.zip").write_bytes(b"PK\x03\x04 not really")
+    for name, message in (("two.zip", r"^the \.zip holds 2 scans \(a\.obj, b/c\.obj\); zip one$"),
+                          ("none.zip", r"^the \.zip holds no scan \("), ("bad.zip", r"^not a readable ZIP archive")):
+        with pytest.raises(ScanError, match=message):
+            load_scan(tmp_path / name)
+    with pytest.raises(ScanError, match="over the limit"):  # what it holds, unpacked, not the zip's own size
+        load_scan(tmp_path / "scan.zip", limits=ScanLimits(max_bytes=2 * (tmp_path / "scan.zip").stat().st_size))
+
+
 def test_ply_point_normals_are_read(tmp_path, body):
     points = np.asarray(body.vertices)
     write_points_ply(tmp_path / "n.ply", points, nx=np.ones(len(points)), ny=np.zeros(len(points)),

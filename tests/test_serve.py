@@ -189,10 +189,11 @@ def test_a_scan_that_cannot_be_rigged_fails_in_the_page(server, ball, tmp_path):
 
 
 def test_the_page_offers_what_the_loader_reads(server):
-    from scanrig.io import MESH_SUFFIXES, POINT_SUFFIXES
+    from scanrig.io import ARCHIVE_SUFFIXES, MESH_SUFFIXES, POINT_SUFFIXES
 
     formats = server.get("/api/formats").json()
-    assert formats == {"meshes": list(MESH_SUFFIXES), "points": list(POINT_SUFFIXES)}
+    assert formats == {"meshes": list(MESH_SUFFIXES), "points": list(POINT_SUFFIXES),
+                       "archives": list(ARCHIVE_SUFFIXES)}
     assert ".fbx" in formats["meshes"] and ".e57" in formats["points"]
 
 

@@ -43,7 +43,7 @@ def without_step_6(monkeypatch):
     spheres, their arm's weights past the reach that the arm's spheres give."""
     from scanrig import skin
 
-    monkeypatch.setattr(skin, "limb_islands", lambda vertices, faces, weights, joints, options=None: weights)
+    monkeypatch.setattr(skin, "limb_islands", lambda vertices, faces, weights, joints, *_, **__: weights)
 
 
 def _skin_inputs(sample):

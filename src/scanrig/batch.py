@@ -22,16 +22,10 @@ from pathlib import PurePosixPath
 
 from . import storage
 from .export import ExportOptions
-from .io import MESH_SUFFIXES, POINT_SUFFIXES, ScanError
+from .io import NOT_SEARCHED, SCAN_SUFFIXES, ScanError
 from .limits import run_limited
 
 LOG_NAME = "batch.jsonl"
-SCAN_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES)))
-# a folder's .txt and .csv files are more often notes and tables beside the scans than
-# point clouds, and its .usd .usda .usdc files the layers of one asset (its geometry,
-# materials, looks) rather than scans: a folder search passes them over (a glob or the
-# file's own name takes them; a .usdz is a whole asset)
-NOT_SEARCHED = (".txt", ".csv", ".usd", ".usda", ".usdc")
 OUTPUT_MARKERS = (".rig.", ".interior.")   # our own outputs are never inputs
 NOTHING_FOUND = {"missing": "file not found", "glob": "no scan files match",
                  "folder": "folder holds no scan files (" + " ".join(sorted(set(SCAN_SUFFIXES) - set(NOT_SEARCHED)))

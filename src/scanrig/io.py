@@ -41,6 +41,15 @@ TEXT_HEADER_LINES = 5  # lines (names, a count) a text point cloud may start wit
 # and ASTM E57 (terrestrial scanners, photogrammetry)
 SCANNER_POINT_SUFFIXES = (".pcd", ".las", ".laz", ".e57")
 POINT_SUFFIXES = (".ply", ".npy") + TEXT_POINT_SUFFIXES + SCANNER_POINT_SUFFIXES
+# a .zip of one scan with the files beside it (a Sketchfab or a photogrammetry download)
+ARCHIVE_SUFFIXES = (".zip",)
+SCAN_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES + ARCHIVE_SUFFIXES)))
+# a folder's or a zip's .txt and .csv files are more often notes and tables beside the
+# scans than point clouds, and its .usd .usda .usdc files the layers of one asset (its
+# geometry, materials, looks) rather than scans: a folder search passes them over (a
+# glob or the file's own name takes them; a .usdz is a whole asset), and so does the
+# search for a zip's one scan where it holds another
+NOT_SEARCHED = (".txt", ".csv", ".usd", ".usda", ".usdc")
 
 
 @dataclasses.dataclass
@@ -257,12 +266,13 @@ def _read(source, limits):
     if not path.is_file():
         raise ScanError("not a file")
     suffix = path.suffix.lower()
-    if suffix not in MESH_SUFFIXES + POINT_SUFFIXES:
-        raise ScanError(f"unsupported file type {suffix or '(none)'}; use one of "
-                        + " ".join(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES))))
+    if suffix not in SCAN_SUFFIXES:
+        raise ScanError(f"unsupported file type {suffix or '(none)'}; use one of " + " ".join(SCAN_SUFFIXES))
     if path.stat().st_size == 0:
         raise ScanError("the file is empty")
     limits.check_bytes(path.stat().st_size)
+    if suffix in ARCHIVE_SUFFIXES:
+        return _read_zip(path, limits)
     if suffix == ".npy":
         try:
             array = np.load(path, mmap_mode="r", allow_pickle=False)
@@ -475,7 +485,8 @@ def _read_assimp(path):
 def _assimp_material(material: dict, folder: Path):
     """A trimesh PBRMaterial of an assimp material: its name, diffuse colour and the
     diffuse texture's image (opened from its file, so its bytes go into the GLB as they
-    are), when that file is found."""
+    are), when that file is found: where the path says, or by its name beside the scan
+    or in a textures folder beside it or its folder (as a download lays them out)."""
     import io as bytes_io
 
     import PIL.Image
@@ -483,7 +494,8 @@ def _assimp_material(material: dict, folder: Path):
     image = None
     for name in material.get("TEXTURES", {}).get(1, [])[:1]:  # assimp's diffuse textures
         name = str(name).replace("\\", "/")
-        for candidate in (folder / name, folder / Path(name).name):
+        base = Path(name).name
+        for candidate in (folder / name, folder / base, folder / "textures" / base, folder.parent / "textures" / base):
             if not name.startswith("*") and candidate.is_file():
                 image = PIL.Image.open(bytes_io.BytesIO(candidate.read_bytes()))
                 break
@@ -581,6 +593,35 @@ def _from_point_array(array):
     array = array.astype(np.float64)
     normals = array[:, 3:6] if array.shape[1] == 6 else None
     return array[:, :3], None, normals
+
+
+def _read_zip(path, limits):
+    """The one scan in a .zip, read with the archive's other files beside it (a
+    scene.gltf with its buffers and textures, an OBJ with its .mtl and images). The
+    archive's size unpacked is held to the limits as a file's; one of no scan or of
+    several is refused by name."""
+    import zipfile
+
+    try:
+        archive = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError):
+        raise ScanError("not a readable ZIP archive") from None
+    with archive, tempfile.TemporaryDirectory(prefix="scanrig-zip-") as folder:
+        members = [m for m in archive.infolist() if not m.is_dir()]
+        limits.check_bytes(sum(m.file_size for m in members))
+        scans = sorted(m.filename for m in members if Path(m.filename).suffix.lower() in SCAN_SUFFIXES
+                       and not m.filename.startswith("__MACOSX/") and not Path(m.filename).name.startswith("._"))
+        scans = [n for n in scans if Path(n).suffix.lower() not in NOT_SEARCHED] or scans  # not its licence.txt
+        if not scans:
+            raise ScanError("the .zip holds no scan (" + " ".join(SCAN_SUFFIXES) + ")")
+        if len(scans) > 1:
+            listed = ", ".join(scans[:4]) + (", ..." if len(scans) > 4 else "")
+            raise ScanError(f"the .zip holds {len(scans)} scans ({listed}); zip one")
+        try:
+            archive.extractall(folder)  # zipfile keeps every name inside the folder
+        except (zipfile.BadZipFile, OSError, ValueError) as error:
+            raise ScanError(f"not a readable ZIP archive ({_reason(error)})") from None
+        return _read(Path(folder) / scans[0], limits)  # what it returns holds its images' bytes
 
 
 def referenced_files(path: Path) -> list[str]:

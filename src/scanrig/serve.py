@@ -37,8 +37,8 @@ import numpy as np
 
 from .cluster import limit_threads
 from .conventions import DEFAULT, shipped
-from .io import (MESH_SUFFIXES, POINT_SUFFIXES, TEXT_HEADER_LINES, USD_SUFFIXES, ScanError, atomic_write, load_scan,
-                 number_row)
+from .io import (ARCHIVE_SUFFIXES, MESH_SUFFIXES, POINT_SUFFIXES, SCAN_SUFFIXES, TEXT_HEADER_LINES, USD_SUFFIXES,
+                 ScanError, atomic_write, load_scan, number_row)
 from .limits import Cancelled, ScanLimits, die_with_parent, format_bytes, run_limited
 
 WEB = Path(__file__).parent / "web"
@@ -48,7 +48,6 @@ def three_dir(web_dir=None) -> Path:
     """Where the viewer's three.js is: `web_dir`/node_modules/three, else the package's."""
     return (Path(web_dir) if web_dir else WEB) / "node_modules" / "three"
 
-SCAN_SUFFIXES = tuple(sorted(set(MESH_SUFFIXES + POINT_SUFFIXES)))
 JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 # when each stage of rig() ends: the stage that runs next (the page names it), and how
 # far along the job is then
@@ -94,7 +93,7 @@ def check_content(path: Path, suffix: str) -> str | None:
         ok = head[:4] == b"LASF"
     elif suffix == ".e57":
         ok = head[:8] == b"ASTM-E57"
-    elif suffix == ".3mf":  # a zip package
+    elif suffix in (".3mf",) + ARCHIVE_SUFFIXES:  # zip packages
         ok = head[:4] == b"PK\x03\x04"
     elif suffix == ".fbx":
         ok = head.startswith(b"Kaydara FBX Binary") or (text and b"FBXHeaderExtension" in head)
@@ -505,7 +504,7 @@ def create_app(jobs_dir, *, limits: ScanLimits = ScanLimits(), workers: int = 1,
 
     @app.get("/api/formats")
     async def list_formats():  # what the page's file picker offers: what load_scan reads
-        return {"meshes": list(MESH_SUFFIXES), "points": list(POINT_SUFFIXES)}
+        return {"meshes": list(MESH_SUFFIXES), "points": list(POINT_SUFFIXES), "archives": list(ARCHIVE_SUFFIXES)}
 
     @app.post("/api/jobs", status_code=201)
     async def upload(request: Request, name: str = "", skeleton: str = DEFAULT):

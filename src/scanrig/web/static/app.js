@@ -339,10 +339,11 @@ async function listSkeletons() {
 listSkeletons();
 
 async function listFormats() {
-  const { meshes, points } = await (await fetch('/api/formats')).json();
-  $('file').accept = [...new Set([...meshes, ...points])].join(',');
+  const { meshes, points, archives } = await (await fetch('/api/formats')).json();
+  $('file').accept = [...new Set([...meshes, ...points, ...archives])].join(',');
   const names = (suffixes) => suffixes.map((s) => s.slice(1).toUpperCase()).join(', ');
-  $('formats').textContent = `${names(meshes)} meshes; ${names(points)} point clouds; any orientation and units`;
+  $('formats').textContent = `${names(meshes)} meshes; ${names(points)} point clouds; `
+    + `a ${names(archives)} of one with its textures; any orientation and units`;
 }
 listFormats();
 
