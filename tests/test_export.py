@@ -453,6 +453,25 @@ def test_a_scenes_materials_stay_apart_in_the_glb(tmp_path, body, validator):
         assert (material.alphaMode == "BLEND") == hair and bool(material.doubleSided) == hair
 
 
+def test_an_obj_materials_diffuse_colour_is_its_base_colour_without_a_texture():
+    """An OBJ material's Kd gives the glTF base colour where it has no texture; with one,
+    the texture alone (clients disagree whether Kd tints it: three.js does, Blender not)."""
+    import pygltflib
+    from PIL import Image
+
+    from scanrig.export.glb import BufferWriter, _material
+
+    document = pygltflib.GLTF2()
+    document.textures, document.images, document.samplers = [], [], []
+    plain = _material(document, BufferWriter(document), trimesh.visual.material.SimpleMaterial(
+        diffuse=[102, 51, 0, 255]), "scan")
+    assert np.allclose(plain.pbrMetallicRoughness.baseColorFactor, [0.4, 0.2, 0.0, 1.0])
+    textured = _material(document, BufferWriter(document), trimesh.visual.material.SimpleMaterial(
+        diffuse=[102, 102, 102, 255], image=Image.new("RGB", (4, 4))), "scan")
+    assert textured.pbrMetallicRoughness.baseColorFactor in (None, [1.0, 1.0, 1.0, 1.0])
+    assert textured.pbrMetallicRoughness.baseColorTexture is not None and len(document.images) == 1
+
+
 def test_a_coloured_mesh_with_a_vertex_not_finite_is_rigged_without_its_colours(tmp_path, body, validator):
     """The mesh as given is kept for its look only when every vertex is finite: a NaN
     vertex could be neither skinned nor written (it stopped the skin with scipy's error)."""

@@ -269,10 +269,12 @@ def _material(document, buffer, material, stem):
 
     pbr = g.PbrMetallicRoughness(metallicFactor=float(given("metallicFactor", 0.0)),
                                  roughnessFactor=float(given("roughnessFactor", 1.0)))
-    factor = given("baseColorFactor")
+    image = _texture_image(material)
+    # an OBJ's (a SimpleMaterial's) diffuse colour where it has no texture: with one,
+    # clients disagree whether it tints the texture (three.js does, Blender does not)
+    factor = given("baseColorFactor", None if image is not None else given("diffuse"))
     if factor is not None:  # trimesh keeps it as RGBA bytes
         pbr.baseColorFactor = (np.asarray(factor, float).ravel()[:4] / 255.0).tolist()
-    image = _texture_image(material)
     if image is not None:
         document.images.append(g.Image(bufferView=buffer.view(image[0]), mimeType=image[1]))
         if not document.samplers:
