@@ -1,6 +1,7 @@
 """Speed of the whole chain: `scanrig.rig()` on the test body subdivided to ~107k faces
 (every stage, in process, models loaded), the `scanrig rig` command's wall time
-including start-up (Python, the libraries, the weights), and rig() once on the body
+including start-up (Python, the libraries, the weights), rig() on the same body as a
+textured OBJ cut into UV charts (its mesh as given skinned too), and rig() once on the body
 subdivided to 1.7M faces with the process's peak memory (the speed issue's targets:
 0.7 s, 1.0 s, and 3 s within 2 GB).
 
@@ -59,6 +60,20 @@ def main():
                            check=True, capture_output=True)
             commands.append(time.perf_counter() - start)
         print(f"`scanrig rig` (json + glb), wall including start-up: median {np.median(commands):.2f} s")
+        # the same body as a textured OBJ, cut into UV charts as a textured export holds it
+        from PIL import Image
+        from textured import cut_into_charts
+
+        textured = cut_into_charts(trimesh.Trimesh(vertices, faces, process=False), Image.new("RGB", (64, 64)))
+        textured.export(Path(folder) / "textured.obj")
+        walls, skins = [], []
+        for _ in range(args.repeats):
+            start = time.perf_counter()
+            result = scanrig.rig(Path(folder) / "textured.obj")
+            walls.append(time.perf_counter() - start)
+            skins.append(result.timings["skin"])
+        print(f"the same as a textured OBJ ({len(textured.vertices) - len(vertices):,} seam copies): rig() median "
+              f"{np.median(walls):.3f} s, its skin {np.median(skins):.3f} s")
     if not args.no_large:
         large = body(subdivisions=3)
         start = time.perf_counter()
