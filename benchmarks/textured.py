@@ -83,6 +83,14 @@ def photo_texture(n, seed=0) -> Image.Image:
     return Image.fromarray(np.clip(base + rng.normal(0, 6, base.shape), 0, 255).astype(np.uint8))
 
 
+def rig_command(path) -> float:
+    """`scanrig rig PATH` (GLB and JSON beside it), as a user runs it: its wall time, s."""
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "scanrig", "rig", str(path), "--out", str(path.parent)],
+                   env=dict(os.environ, PYTHONPATH=str(ROOT / "src")), check=True, capture_output=True)
+    return time.perf_counter() - start
+
+
 def floor_scan(folder, n) -> dict:
     body = trimesh.load(ROOT / "tests" / "data" / "anny_body.ply", process=False)
     floor = trimesh.creation.box(extents=[1.2, 0.02, 1.2]).subdivide().subdivide()
@@ -94,11 +102,7 @@ def floor_scan(folder, n) -> dict:
                            visual=trimesh.visual.TextureVisuals(uv=uv, image=Image.open(folder / "skin.jpg")))
     scan.export(folder / "scan.obj")
     texture = sum(p.stat().st_size for p in folder.glob("material*") if p.suffix != ".mtl")
-    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
-    start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "scanrig", "rig", str(folder / "scan.obj"), "--out", str(folder)],
-                   env=env, check=True, capture_output=True)
-    wall = time.perf_counter() - start
+    wall = rig_command(folder / "scan.obj")
     glb = folder / "scan.rig.glb"
     animate(glb, WALK, folder / "scan.walk.glb")
     rig_file, frames = walk_frames(folder / "scan.walk.glb")
@@ -130,11 +134,7 @@ def avatar_scene(folder) -> dict:
         part.visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
         scene.add_geometry(part, node_name=f"part{k}")
     scene.export(folder / "avatar.glb")
-    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
-    start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "scanrig", "rig", str(folder / "avatar.glb"), "--out", str(folder)],
-                   env=env, check=True, capture_output=True)
-    wall = time.perf_counter() - start
+    wall = rig_command(folder / "avatar.glb")
     import pygltflib
 
     glb = folder / "avatar.rig.glb"
