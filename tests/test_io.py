@@ -57,7 +57,7 @@ def test_fbx_and_collada_keep_their_uvs_and_textures():
     """An .fbx and a .dae that Blender wrote of a UV-unwrapped icosphere whose material
     has an image texture beside the file (tests/data/skin.png): the mesh as given
     keeps its UVs (the OBJ Blender wrote of it has the same, vertex by vertex) and the
-    texture as the file is, which the rigged GLB then carries."""
+    texture as the file is, which the rigged GLB then carries; and one the FBX embeds."""
     from scanrig.export.glb import _texture_image
 
     blender_uv = cKDTree(np.asarray(trimesh.load(DATA / "sphere_textured.obj", process=False).visual.uv))
@@ -71,6 +71,10 @@ def test_fbx_and_collada_keep_their_uvs_and_textures():
         assert blender_uv.query(uv)[0].max() < 1e-5 and cKDTree(uv).query(blender_uv.data)[0].max() < 1e-5
         assert _texture_image(look.visual.material) == ((DATA / "skin.png").read_bytes(), "image/png")
         assert cKDTree(scan.vertices).query(look.vertices)[0].max() < 1e-6 * np.ptp(scan.vertices)
+    # Blender's FBX with its texture embedded (embed_textures, as Mixamo's are), read alone
+    embedded = load_scan(DATA / "sphere_embedded.fbx").original.visual.material.baseColorTexture
+    assert embedded is not None and embedded.format == "PNG" and embedded.size == (8, 8)
+    assert embedded.convert("RGB").getpixel((3, 3)) == (51, 153, 230)
 
 
 def _usd_mesh(stage, path, vertices, sides, corners, purpose=None):

@@ -461,7 +461,8 @@ def _read_assimp(path):
 
     scene = assimp_py.import_file(str(path), assimp_py.Process_Triangulate | assimp_py.Process_PreTransformVertices
                                   | assimp_py.Process_JoinIdenticalVertices)
-    materials = [_assimp_material(material, path.parent) for material in scene.materials]
+    embedded = _fbx_embedded_images(path.read_bytes()) if path.suffix.lower() == ".fbx" else {}
+    materials = [_assimp_material(material, path.parent, embedded) for material in scene.materials]
     meshes = []
     for mesh in scene.meshes:
         if not mesh.num_indices or mesh.num_indices % 3:  # points or lines
@@ -482,11 +483,12 @@ def _read_assimp(path):
     return meshes[0] if len(meshes) == 1 else _joined(meshes)
 
 
-def _assimp_material(material: dict, folder: Path):
+def _assimp_material(material: dict, folder: Path, embedded: dict):
     """A trimesh PBRMaterial of an assimp material: its name, diffuse colour and the
-    diffuse texture's image (opened from its file, so its bytes go into the GLB as they
-    are), when that file is found: where the path says, or by its name beside the scan
-    or in a textures folder beside it or its folder (as a download lays them out)."""
+    diffuse texture's image (from its bytes, which then go into the GLB as they are):
+    the file where the path says, or by its name beside the scan or in a textures
+    folder beside it or its folder (as a download lays them out), or else the image the
+    FBX embeds under that name (`embedded`: _fbx_embedded_images)."""
     import io as bytes_io
 
     import PIL.Image
@@ -495,16 +497,64 @@ def _assimp_material(material: dict, folder: Path):
     for name in material.get("TEXTURES", {}).get(1, [])[:1]:  # assimp's diffuse textures
         name = str(name).replace("\\", "/")
         base = Path(name).name
-        for candidate in (folder / name, folder / base, folder / "textures" / base, folder.parent / "textures" / base):
-            if not name.startswith("*") and candidate.is_file():
-                image = PIL.Image.open(bytes_io.BytesIO(candidate.read_bytes()))
-                break
+        candidates = (folder / name, folder / base, folder / "textures" / base, folder.parent / "textures" / base)
+        data = next((c.read_bytes() for c in candidates if not name.startswith("*") and c.is_file()),
+                    embedded.get(base.lower()))
+        if data is not None:
+            try:
+                image = PIL.Image.open(bytes_io.BytesIO(data))
+            except (OSError, ValueError):  # not an image PIL reads: the mesh keeps its colour
+                image = None
     colour = material.get("COLOR_DIFFUSE")
     factor = None
     if image is None and colour is not None and len(colour) >= 3:
         factor = np.clip(np.round(np.r_[np.asarray(colour[:3], float), material.get("OPACITY", 1.0)] * 255), 0, 255)
     return trimesh.visual.material.PBRMaterial(name=material.get("NAME"), baseColorTexture=image,
                                                baseColorFactor=None if factor is None else factor.astype(np.uint8))
+
+
+def _fbx_embedded_images(data: bytes) -> dict:
+    """The images a binary FBX embeds (its Video objects' Content), by their file's name
+    in lower case (what assimp names such a texture by). An ASCII FBX, none."""
+    import struct
+
+    if not data.startswith(b"Kaydara FBX Binary  \x00") or len(data) < 27:
+        return {}
+    record = struct.Struct("<QQQB" if struct.unpack_from("<I", data, 23)[0] >= 7500 else "<IIIB")
+    found = {}
+
+    def first_bytes(offset, count):  # a node's first property, when it is a string or raw bytes
+        kind = data[offset:offset + 1]
+        if count and kind in (b"S", b"R"):
+            (length,) = struct.unpack_from("<I", data, offset + 1)
+            return data[offset + 5:offset + 5 + length]
+        return None
+
+    def walk(offset, end, video):
+        while offset + record.size <= end:
+            stop, count, length, name_length = record.unpack_from(data, offset)
+            if stop <= offset or stop > end:  # the null record that ends a list (or a broken one)
+                return
+            name = data[offset + record.size:offset + record.size + name_length]
+            start = offset + record.size + name_length
+            if name == b"Video":
+                fields = {}
+                walk(start + length, stop, fields)
+                named = fields.get(b"RelativeFilename") or fields.get(b"Filename")
+                if fields.get(b"Content") and named:
+                    found[named.decode("utf-8", "replace").replace("\\", "/").rsplit("/", 1)[-1].lower()] = \
+                        fields[b"Content"]
+            elif video is not None and name in (b"Content", b"RelativeFilename", b"Filename"):
+                video[name] = first_bytes(start, count)
+            else:
+                walk(start + length, stop, None)
+            offset = stop
+
+    try:
+        walk(27, len(data), None)
+    except (struct.error, RecursionError):  # a record that is not what the format says
+        return found
+    return found
 
 
 def _read_usd(path):
