@@ -2,6 +2,7 @@
 animation, downloads; the upload limits, content checks and path-safety rules."""
 import json
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -166,6 +167,10 @@ def test_content_sniffing_accepts_real_files(tmp_path, body):
     (tmp_path / "scan.usda").write_text('#usda 1.0\ndef Mesh "scan" {}\n')
     assert check_content(tmp_path / "scan.usda", ".usda") is None
     assert check_content(tmp_path / "scan.usda", ".usdz") == "the file's content is not a USDZ file"
+    with zipfile.ZipFile(tmp_path / "download.zip", "w") as archive:
+        archive.write(tmp_path / "body.obj", "model/body.obj")
+    assert check_content(tmp_path / "download.zip", ".zip") is None
+    assert check_content(tmp_path / "scan.usda", ".zip") == "the file's content is not a ZIP file"
 
 
 def test_names_and_ids_are_never_paths(server, rigged):
