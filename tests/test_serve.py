@@ -173,6 +173,30 @@ def test_content_sniffing_accepts_real_files(tmp_path, body):
     assert check_content(tmp_path / "scan.usda", ".zip") == "the file's content is not a ZIP file"
 
 
+def test_a_zip_upload_rigs_its_scan_with_its_texture(server, body, tmp_path):
+    """A .zip of an OBJ with its .mtl and texture (how a textured scan travels as one
+    upload) is rigged, and its GLB carries the texture."""
+    import trimesh
+    from PIL import Image
+
+    import pygltflib
+
+    uv = (body.vertices[:, :2] - body.vertices[:, :2].min(0)) / np.ptp(body.vertices[:, :2], axis=0)
+    mesh = trimesh.Trimesh(body.vertices, body.faces, process=False,
+                           visual=trimesh.visual.TextureVisuals(uv=uv, image=Image.new("RGB", (16, 16), (9, 99, 199))))
+    (tmp_path / "scan").mkdir()
+    mesh.export(tmp_path / "scan" / "scan.obj", include_normals=False)
+    with zipfile.ZipFile(tmp_path / "scan.zip", "w", zipfile.ZIP_DEFLATED) as archive:
+        for path in (tmp_path / "scan").iterdir():
+            archive.write(path, f"scan/{path.name}")
+    response = server.post("/api/jobs", params={"name": "scan.zip"}, content=(tmp_path / "scan.zip").read_bytes())
+    assert response.status_code == 201
+    status = _wait(server, response.json()["id"])
+    assert status["state"] == "done", status.get("error")
+    document = pygltflib.GLTF2().load_from_bytes(server.get(f"/api/jobs/{status['id']}/files/glb").content)
+    assert document.images and document.materials[0].pbrMetallicRoughness.baseColorTexture is not None
+
+
 def test_names_and_ids_are_never_paths(server, rigged):
     assert display_name("../../etc/passwd") == "passwd"
     assert display_name("..") == "scan"
