@@ -64,3 +64,19 @@ def test_rig_gives_scans_of_one_name_their_own_outputs(tmp_path, body, capsys):
     assert len(lines) == 2
     written = sorted(p.name for p in (tmp_path / "out").iterdir())
     assert len(written) == 2 and all(name.startswith("scan-") and name.endswith(".rig.json") for name in written)
+
+
+def test_rig_names_the_files_a_scan_names_that_are_not_there(tmp_path, body, capsys):
+    """An OBJ whose texture (or .mtl) is not beside it is rigged, untextured, and the
+    summary says which file it lacks rather than losing the look without a word."""
+    from PIL import Image
+
+    uv = (body.vertices[:, :2] - body.vertices[:, :2].min(0)) / np.ptp(body.vertices[:, :2], axis=0)
+    trimesh.Trimesh(body.vertices, body.faces, process=False, visual=trimesh.visual.TextureVisuals(
+        uv=uv, image=Image.new("RGB", (8, 8)))).export(tmp_path / "scan.obj")
+    texture = next(p for p in tmp_path.iterdir() if p.name.startswith("material") and p.suffix != ".mtl")
+    assert main(["rig", str(tmp_path / "scan.obj"), "--out", str(tmp_path / "a"), "--format", "json"]) == 0
+    assert "not found" not in capsys.readouterr().out
+    texture.unlink()
+    assert main(["rig", str(tmp_path / "scan.obj"), "--out", str(tmp_path / "b"), "--format", "json"]) == 0
+    assert f"files it names not found: {texture.name})" in capsys.readouterr().out

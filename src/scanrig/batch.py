@@ -115,6 +115,7 @@ def rig_files(source: str, outputs: list[str], options, export=ExportOptions()) 
         with storage.writer(name) as local:
             result.save(local, export)
     return {"units": result.units, "low_confidence": result.low_confidence,
+            "missing_files": list(result.scan.missing_files),
             "timings_s": {k: round(v, 4) for k, v in result.timings.items()}}
 
 

@@ -113,9 +113,9 @@ def _rig(args) -> int:
     def one(name):
         outputs = [f"{stems[name]}.rig.{f}" for f in formats] + ([f"{stems[name]}.rig.png"] if args.preview else [])
         rigged = rig_files(name, outputs, options, export)
-        low = rigged["low_confidence"]
-        return (f"21 joints (units {rigged['units']}{', low confidence: ' + ' '.join(low) if low else ''}) -> "
-                f"{', '.join(outputs)}")
+        low, missing = rigged["low_confidence"], rigged["missing_files"]
+        return (f"21 joints (units {rigged['units']}{', low confidence: ' + ' '.join(low) if low else ''}"
+                f"{', files it names not found: ' + ' '.join(missing) if missing else ''}) -> {', '.join(outputs)}")
 
     return _each_input(inputs, one)
 

@@ -10,7 +10,7 @@ import contextlib
 import dataclasses
 import os
 import tempfile
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import NamedTuple
 
 import numpy as np
@@ -101,6 +101,8 @@ class Scan:
     pole_axis : (3,) unit vector (no sign), the axis of a scanner's pole the cleaning
       dropped, when there was no floor; or None
     floor_area : the floor's area (its pieces' in one plane) as a share of the body's
+    missing_files : the files the scan names (an OBJ's .mtl and textures) that are not
+      where it says, so its look lacks them
     """
     vertices: np.ndarray
     faces: np.ndarray | None
@@ -112,6 +114,7 @@ class Scan:
     floor_up: np.ndarray | None = None
     pole_axis: np.ndarray | None = None
     floor_area: float = 0.0
+    missing_files: tuple[str, ...] = ()
 
     @property
     def scale(self) -> float:
@@ -185,8 +188,9 @@ def load_scan(source, units: str = "auto", *, limits: ScanLimits = ScanLimits(),
     units = _resolve_units(vertices, units)
     if original is not None and not_body.any():
         original = _body_of(original, not_body)
+    missing = tuple(getattr(read, "metadata", {}).get("missing_files", ()))
     return Scan(vertices=vertices, faces=faces, units=units, normals=normals, colours=colours, source=name,
-                original=original,
+                original=original, missing_files=missing,
                 floor_up=levels.floor_up, pole_axis=levels.pole_axis, floor_area=levels.floor_area)
 
 
@@ -321,6 +325,7 @@ def _read(source, limits):
         else:
             raise ScanError("the file holds no mesh or point cloud")
     if isinstance(loaded, trimesh.Trimesh):
+        loaded.metadata["missing_files"] = missing_files(path)
         if len(loaded.faces) == 0:
             return np.asarray(loaded.vertices, np.float64), None, _ply_normals(loaded), loaded
         return (*_from_trimesh(loaded), loaded)
@@ -672,6 +677,23 @@ def _read_zip(path, limits):
         except (zipfile.BadZipFile, OSError, ValueError) as error:
             raise ScanError(f"not a readable ZIP archive ({_reason(error)})") from None
         return _read(Path(folder) / scans[0], limits)  # what it returns holds its images' bytes
+
+
+def missing_files(path: Path) -> list[str]:
+    """The files a scan names (referenced_files, and those they name in turn) that are
+    not where it says, by the names it gives."""
+    missing, wanted, seen = [], referenced_files(path), set()
+    while wanted:
+        name = wanted.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        target = path.parent / name
+        if not target.is_file():
+            missing.append(name)
+            continue
+        wanted += [str(PurePosixPath(name).parent / more) for more in referenced_files(target)]
+    return sorted(missing)
 
 
 def referenced_files(path: Path) -> list[str]:
