@@ -193,8 +193,16 @@ def test_a_zip_upload_rigs_its_scan_with_its_texture(server, body, tmp_path):
     assert response.status_code == 201
     status = _wait(server, response.json()["id"])
     assert status["state"] == "done", status.get("error")
+    assert status["missing_files"] == []
     document = pygltflib.GLTF2().load_from_bytes(server.get(f"/api/jobs/{status['id']}/files/glb").content)
     assert document.images and document.materials[0].pbrMetallicRoughness.baseColorTexture is not None
+    with zipfile.ZipFile(tmp_path / "bare.zip", "w") as archive:  # the OBJ alone: the page says what it lacks
+        archive.write(tmp_path / "scan" / "scan.obj", "scan.obj")
+    response = server.post("/api/jobs", params={"name": "bare.zip"}, content=(tmp_path / "bare.zip").read_bytes())
+    status = _wait(server, response.json()["id"])
+    library = next(line.split()[1] for line in (tmp_path / "scan" / "scan.obj").read_text().splitlines()
+                   if line.startswith("mtllib"))
+    assert status["state"] == "done" and status["missing_files"] == [library]
 
 
 def test_names_and_ids_are_never_paths(server, rigged):

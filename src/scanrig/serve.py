@@ -251,10 +251,11 @@ def _stage_ended(job: Path, attempt: str, ended: str) -> None:
 
 def _rig_summary(result) -> dict:
     """What the page shows of a rig: its JSON's units, joints, parents, confidence,
-    timings, and the joints a person should check (confidence under LOW_CONFIDENCE)."""
+    timings, the joints a person should check (confidence under LOW_CONFIDENCE) and the
+    files the scan names that were not with it (a zipped OBJ's texture)."""
     rig_json = result.to_json()
     return {**{k: rig_json[k] for k in ("units", "joints", "parents", "confidence", "timings_s")},
-            "low_confidence": result.low_confidence}
+            "low_confidence": result.low_confidence, "missing_files": list(result.scan.missing_files)}
 
 
 def _edit_job(job_dir: str, moved: dict) -> str | None:

@@ -257,7 +257,9 @@ async function showRig(keepCamera = false) {
     $('joints').appendChild(item);
   }
   const low = job.low_confidence.length;
-  say(`Rigged ${job.name}: 21 joints${low ? `, ${low} with low confidence` : ''} (units ${job.units}).`, 'ok');
+  const missing = (job.missing_files || []).length ? `; not in the upload: ${job.missing_files.join(', ')}` : '';
+  say(`Rigged ${job.name}: 21 joints${low ? `, ${low} with low confidence` : ''} (units ${job.units})${missing}.`,
+    'ok');
   document.body.dataset.state = 'done';
   document.body.dataset.version = job.version;
 }
