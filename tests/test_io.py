@@ -72,7 +72,10 @@ def test_fbx_and_collada_keep_their_uvs_and_textures():
         assert _texture_image(look.visual.material) == ((DATA / "skin.png").read_bytes(), "image/png")
         assert cKDTree(scan.vertices).query(look.vertices)[0].max() < 1e-6 * np.ptp(scan.vertices)
     # Blender's FBX with its texture embedded (embed_textures, as Mixamo's are), read alone
-    embedded = load_scan(DATA / "sphere_embedded.fbx").original.visual.material.baseColorTexture
+    # and lacking nothing
+    scan = load_scan(DATA / "sphere_embedded.fbx")
+    assert scan.missing_files == ()
+    embedded = scan.original.visual.material.baseColorTexture
     assert embedded is not None and embedded.format == "PNG" and embedded.size == (8, 8)
     assert embedded.convert("RGB").getpixel((3, 3)) == (51, 153, 230)
 

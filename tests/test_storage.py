@@ -72,8 +72,8 @@ def test_rig_reads_and_writes_urls(s3, tmp_path, capsys):
 
 
 def test_a_scan_on_s3_comes_with_the_files_it_refers_to(s3, tmp_path, body):
-    """An OBJ on object storage brings its .mtl and its texture, a .gltf its buffers
-    (downloaded alone, the OBJ's GLB had no texture and the .gltf could not be read):
+    """An OBJ on object storage brings its .mtl and its texture, a .gltf its buffers, an
+    FBX its texture (downloaded alone, the OBJ's GLB had no texture and the .gltf could not be read):
     the GLB rigged from s3:// carries the texture's own bytes."""
     import io
 
@@ -96,6 +96,11 @@ def test_a_scan_on_s3_comes_with_the_files_it_refers_to(s3, tmp_path, body):
     texture = next(p for p in (tmp_path / "obj").iterdir() if p.suffix in (".jpg", ".jpeg")).read_bytes()
     for scan in ("s3://scans/obj/scan.obj", "s3://scans/gltf/model.gltf"):
         assert main(["rig", scan, "--out", "s3://scans/rigs", "--format", "glb"]) == 0
+    data = Path(__file__).parent / "data"  # an FBX with its texture beside it
+    s3.put_file(str(data / "sphere_textured.fbx"), "scans/fbx/sphere_textured.fbx")
+    s3.put_file(str(data / "skin.png"), "scans/fbx/skin.png")
+    with storage.local_copy("s3://scans/fbx/sphere_textured.fbx") as local:
+        assert (local.parent / "skin.png").read_bytes() == (data / "skin.png").read_bytes()
     s3.pipe_file("scans/secret.mtl", b"newmtl x\n")  # a name that leads out of the scan's folder stays out
     s3.pipe_file("scans/evil/scan.obj", b"mtllib ../secret.mtl\nmtllib sub/../../secret.mtl\nv 0 0 0\n")
     with storage.local_copy("s3://scans/evil/scan.obj") as local:

@@ -466,7 +466,7 @@ def _read_assimp(path):
 
     scene = assimp_py.import_file(str(path), assimp_py.Process_Triangulate | assimp_py.Process_PreTransformVertices
                                   | assimp_py.Process_JoinIdenticalVertices)
-    embedded = _fbx_embedded_images(path.read_bytes()) if path.suffix.lower() == ".fbx" else {}
+    embedded = _fbx_images(path.read_bytes())[0] if path.suffix.lower() == ".fbx" else {}
     materials = [_assimp_material(material, path.parent, embedded) for material in scene.materials]
     meshes = []
     for mesh in scene.meshes:
@@ -493,7 +493,7 @@ def _assimp_material(material: dict, folder: Path, embedded: dict):
     diffuse texture's image (from its bytes, which then go into the GLB as they are):
     the file where the path says, or by its name beside the scan or in a textures
     folder beside it or its folder (as a download lays them out), or else the image the
-    FBX embeds under that name (`embedded`: _fbx_embedded_images)."""
+    FBX embeds under that name (`embedded`: _fbx_images)."""
     import io as bytes_io
 
     import PIL.Image
@@ -518,15 +518,17 @@ def _assimp_material(material: dict, folder: Path, embedded: dict):
                                                baseColorFactor=None if factor is None else factor.astype(np.uint8))
 
 
-def _fbx_embedded_images(data: bytes) -> dict:
-    """The images a binary FBX embeds (its Video objects' Content), by their file's name
-    in lower case (what assimp names such a texture by). An ASCII FBX, none."""
+def _fbx_images(data: bytes) -> tuple[dict, list[str]]:
+    """A binary FBX's images: those it embeds (its Video objects' Content), by their
+    file's name in lower case (what assimp names such a texture by), and the relative
+    file names its textures and videos give. An ASCII FBX: none."""
     import struct
 
     if not data.startswith(b"Kaydara FBX Binary  \x00") or len(data) < 27:
-        return {}
+        return {}, []
     record = struct.Struct("<QQQB" if struct.unpack_from("<I", data, 23)[0] >= 7500 else "<IIIB")
-    found = {}
+    embedded, relative = {}, []
+    wanted = (b"Content", b"RelativeFilename", b"Filename", b"FileName")
 
     def first_bytes(offset, count):  # a node's first property, when it is a string or raw bytes
         kind = data[offset:offset + 1]
@@ -535,22 +537,24 @@ def _fbx_embedded_images(data: bytes) -> dict:
             return data[offset + 5:offset + 5 + length]
         return None
 
-    def walk(offset, end, video):
+    def walk(offset, end, image):
         while offset + record.size <= end:
             stop, count, length, name_length = record.unpack_from(data, offset)
             if stop <= offset or stop > end:  # the null record that ends a list (or a broken one)
                 return
             name = data[offset + record.size:offset + record.size + name_length]
             start = offset + record.size + name_length
-            if name == b"Video":
+            if name in (b"Video", b"Texture"):
                 fields = {}
                 walk(start + length, stop, fields)
-                named = fields.get(b"RelativeFilename") or fields.get(b"Filename")
+                if fields.get(b"RelativeFilename"):
+                    relative.append(fields[b"RelativeFilename"].decode("utf-8", "replace").replace("\\", "/"))
+                named = fields.get(b"RelativeFilename") or fields.get(b"Filename") or fields.get(b"FileName")
                 if fields.get(b"Content") and named:
-                    found[named.decode("utf-8", "replace").replace("\\", "/").rsplit("/", 1)[-1].lower()] = \
+                    embedded[named.decode("utf-8", "replace").replace("\\", "/").rsplit("/", 1)[-1].lower()] = \
                         fields[b"Content"]
-            elif video is not None and name in (b"Content", b"RelativeFilename", b"Filename"):
-                video[name] = first_bytes(start, count)
+            elif image is not None and name in wanted:
+                image[name] = first_bytes(start, count)
             else:
                 walk(start + length, stop, None)
             offset = stop
@@ -558,8 +562,8 @@ def _fbx_embedded_images(data: bytes) -> dict:
     try:
         walk(27, len(data), None)
     except (struct.error, RecursionError):  # a record that is not what the format says
-        return found
-    return found
+        pass
+    return embedded, list(dict.fromkeys(relative))
 
 
 def _read_usd(path):
@@ -699,15 +703,17 @@ def missing_files(path: Path) -> list[str]:
 def referenced_files(path: Path) -> list[str]:
     """The files a scan file refers to by relative name, which must lie beside it to
     be read: an OBJ's material libraries (.mtl), a material library's texture maps, a
-    .gltf's buffers and images (not data URIs), a COLLADA file's images. Names as
-    written, '/'-separated; for the other formats none (an FBX's textures are not
-    looked for)."""
+    .gltf's buffers and images (not data URIs), a COLLADA file's images, a binary
+    FBX's textures. Names as written, '/'-separated; for the other formats none."""
     import json
     import re
     from urllib.parse import unquote
 
     suffix = path.suffix.lower()
-    data = path.read_bytes() if suffix in (".obj", ".mtl", ".gltf", ".dae") else b""
+    data = path.read_bytes() if suffix in (".obj", ".mtl", ".gltf", ".dae", ".fbx") else b""
+    if suffix == ".fbx":  # its textures' files, but for those it embeds
+        embedded, names = _fbx_images(data)
+        return [name for name in names if name and name.rsplit("/", 1)[-1].lower() not in embedded]
     if suffix == ".obj":
         names = re.findall(rb"^[ \t]*mtllib[ \t]+(.+?)[ \t]*\r?$", data, re.M)
     elif suffix == ".mtl":  # a map's options (-bm 1, -o u v) come before its file name
