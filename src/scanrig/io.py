@@ -459,9 +459,8 @@ def _read_gltf(path):
 
 def _read_assimp(path):
     """An .fbx's or .dae's meshes (assimp_py), every node's transform applied, as one
-    trimesh.Trimesh, each with its UVs and material: its diffuse colour, and its
-    diffuse texture where the image file lies where the file says (relative to it, or
-    by name beside it; a texture embedded in an FBX is not read)."""
+    trimesh.Trimesh, each with its UVs and material (_assimp_material: its diffuse
+    colour, and its diffuse texture from the file beside it or embedded in the FBX)."""
     import assimp_py
 
     scene = assimp_py.import_file(str(path), assimp_py.Process_Triangulate | assimp_py.Process_PreTransformVertices
@@ -683,21 +682,27 @@ def _read_zip(path, limits):
         return _read(Path(folder) / scans[0], limits)  # what it returns holds its images' bytes
 
 
-def missing_files(path: Path) -> list[str]:
-    """The files a scan names (referenced_files, and those they name in turn) that are
-    not where it says, by the names it gives."""
+def named_files(path: Path, fetch) -> list[str]:
+    """Each file a scan names (referenced_files, and those they name in turn), once:
+    fetch(name) gives the local path of that file, or None where it is not there.
+    Returns the names not there, sorted."""
     missing, wanted, seen = [], referenced_files(path), set()
     while wanted:
         name = wanted.pop()
         if name in seen:
             continue
         seen.add(name)
-        target = path.parent / name
-        if not target.is_file():
+        target = fetch(name)
+        if target is None:
             missing.append(name)
             continue
         wanted += [str(PurePosixPath(name).parent / more) for more in referenced_files(target)]
     return sorted(missing)
+
+
+def missing_files(path: Path) -> list[str]:
+    """The files a scan names that are not where it says, by the names it gives."""
+    return named_files(path, lambda name: path.parent / name if (path.parent / name).is_file() else None)
 
 
 def referenced_files(path: Path) -> list[str]:

@@ -120,13 +120,13 @@ def _scratch(path: str) -> Iterator[Path]:
 def local_copy(name: str, limits=None) -> Iterator[Path]:
     """A local path holding the file `name` (downloaded to a temp folder under its own
     file name, and deleted after, when it is not local already), with the files it
-    refers to beside it (io.referenced_files: an OBJ's .mtl and textures, a .gltf's
-    buffers and images; those missing are left for the reader to miss). A file over
+    refers to beside it (io.named_files: an OBJ's .mtl and textures, a .gltf's buffers
+    and images, an FBX's textures; those missing are left for the reader to name). A file over
     `limits.max_bytes` (a limits.ScanLimits) is refused before it is downloaded."""
     if is_local(name):
         yield local_path(name)
         return
-    from .io import referenced_files
+    from .io import named_files
 
     fs, path = filesystem(name)
     with _scratch(path) as local:
@@ -138,21 +138,19 @@ def local_copy(name: str, limits=None) -> Iterator[Path]:
                 limits.check_bytes(fs.size(path))
             fs.get_file(path, str(local))
             folder, remote = local.parent.resolve(), PurePosixPath(path).parent
-            wanted, fetched = referenced_files(local), set()
-            while wanted:
-                relative = wanted.pop()
+
+            def fetch(relative):  # never from outside the scan's folder
                 target = (local.parent / relative).resolve()
-                if relative in fetched or PurePosixPath(relative).is_absolute() or folder not in target.parents:
-                    continue  # once each, and never outside the scan's folder
-                fetched.add(relative)
                 source = str(remote / relative)
-                if not fs.exists(source):
-                    continue
+                if PurePosixPath(relative).is_absolute() or folder not in target.parents or not fs.exists(source):
+                    return None
                 if limits is not None:
                     limits.check_bytes(fs.size(source))
                 target.parent.mkdir(parents=True, exist_ok=True)
                 fs.get_file(source, str(target))
-                wanted += [str(PurePosixPath(relative).parent / more) for more in referenced_files(target)]
+                return target
+
+            named_files(local, fetch)  # those missing are the reader's to report
         yield local
 
 

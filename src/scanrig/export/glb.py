@@ -291,9 +291,9 @@ def _material(document, buffer, material, stem):
 def _texture_image(material) -> tuple[bytes, str] | None:
     """The base colour texture of a trimesh material as JPEG or PNG bytes with its
     MIME type, or None: the file's own bytes where the image still holds them (an
-    OBJ's .jpg or .png, a GLB's of one mesh), else the image encoded, as JPEG (quality 95) where it is
-    opaque and as PNG where it is not. A photogrammetry texture is a JPEG of 4k to 16k
-    pixels: written as PNG, an 8k one took 27 s and 109 MB for its 16 MB."""
+    OBJ's .jpg or .png, a GLB's), else the image encoded, as JPEG (quality 95) where it
+    is opaque and as PNG where it is not. A photogrammetry texture is a JPEG of 4k to
+    16k pixels: written as PNG, an 8k one took 27 s and 109 MB for its 16 MB."""
     import io
 
     image = getattr(material, "baseColorTexture", None) or getattr(material, "image", None)
