@@ -74,7 +74,7 @@ def test_a_hidden_inner_layer_is_not_the_skin(upright, depth, tolerance):
     """An inner garment layer 15 mm under the torso's skin, kept in the mesh (the
     loader would drop it as a piece inside the body: here the interior cloud gets it),
     changes neither the interior's volume nor the joints much: the layer test leaves
-    it out of the distances. One 6 mm under it, shallower than LAYER_GAP, is taken for
+    it out of the distances. One 6 mm under it, shallower than InteriorOptions.layer_gap, is taken for
     skin, but the caps across its openings (at the neck, arms and waist, inside the
     body) are not."""
     vertices, faces, joints = upright

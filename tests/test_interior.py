@@ -4,7 +4,8 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from scanrig import interior_cloud, load_scan
-from scanrig.interior import _hole_caps
+from scanrig.geometry import WindingNumbers
+from scanrig.interior import InteriorOptions, _hole_caps
 
 from conftest import punch_holes, random_rotation, winding
 
@@ -16,6 +17,26 @@ def test_sphere_centres_and_radii_are_exact(ball):
     # |SDF| of a sphere is 0.5 - |c|; faceting and 4 mm samples cost well under 2 mm
     assert np.abs(cloud.radii - (0.5 - distance_to_centre)).max() < 0.002
     assert 250 <= len(cloud) <= 350
+
+
+@pytest.mark.parametrize("accuracy", sorted({InteriorOptions().mesh_accuracy, InteriorOptions().surfel_accuracy}))
+def test_winding_numbers_tell_inside_from_outside_as_the_exact_ones_do(body, accuracy):
+    import igl
+
+    vertices, faces = np.asarray(body.vertices, float), np.asarray(body.faces, np.int64)
+    rng = np.random.default_rng(0)
+    queries = rng.uniform(body.bounds[0] - 0.05, body.bounds[1] + 0.05, size=(20_000, 3))
+    gap, _ = cKDTree(body.sample(200_000, seed=0)).query(queries)
+    queries = queries[gap > 0.01]  # where the surface's facets cannot make it a close call
+    exact = igl.winding_number(vertices, faces, queries)
+    winding = WindingNumbers(vertices, faces, accuracy)
+    fast = winding(queries)
+    assert ((fast > 0.5) == (exact > 0.5)).all()
+    assert (exact > 0.5).sum() > 300  # inside and outside both tried
+    assert np.abs(fast - exact).max() < 0.2
+    # the hierarchy is built once: each query set gets what it gets alone
+    assert np.array_equal(np.concatenate([winding(queries[:100]), winding(queries[100:])]), fast)
+    assert winding(np.zeros((0, 3))).shape == (0,)
 
 
 def test_holed_sphere_inside_test(ball):
@@ -32,7 +53,8 @@ def test_holed_sphere_inside_test(ball):
 
 def test_hole_caps_close_the_chain(ball):
     holed = punch_holes(ball, [ball.vertices[0], ball.vertices[100]], radius=0.1)
-    cap_vertices, cap_faces = _hole_caps(np.asarray(holed.vertices), np.asarray(holed.faces))
+    cap_vertices, cap_faces = _hole_caps(np.asarray(holed.vertices), np.asarray(holed.faces),
+                                         InteriorOptions().cap_flatness)
     assert len(cap_vertices) == 2
     closed = trimesh.Trimesh(np.vstack([holed.vertices, cap_vertices]),
                              np.vstack([holed.faces, cap_faces]), process=False)

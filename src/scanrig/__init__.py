@@ -6,7 +6,7 @@ or a script that reads JOINT_NAMES need not wait for.
 """
 import importlib
 
-_HOMES = {"CleanOptions": "io", "ExportOptions": "export", "InteriorCloud": "interior",
+_HOMES = {"CleanOptions": "io", "ExportOptions": "export", "InteriorCloud": "interior", "InteriorOptions": "interior",
           "interior_cloud": "interior", "Scan": "io", "ScanError": "io", "load_scan": "io",
           "JOINT_NAMES": "skeleton", "PARENTS": "skeleton", "Rig": "pipeline", "RigOptions": "pipeline",
           "rig": "pipeline", "SkinOptions": "skin"}

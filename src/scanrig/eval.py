@@ -231,7 +231,7 @@ def rig_each(cases, options, *, progress: bool = False, total: int | None = None
         try:
             scan = load_scan(case.source, units=case.units, cleaning=options.cleaning)
             loaded = time.perf_counter()
-            cloud = interior_cloud(scan)
+            cloud = interior_cloud(scan, options.interior)
             check_cloud(cloud)
             timings = {"load": loaded - start, "interior": time.perf_counter() - loaded}
             found = dataclasses.replace(rig_cloud(scan, cloud, options, timings), **light)

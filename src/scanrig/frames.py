@@ -408,7 +408,7 @@ def collect(cases, cache: Path, *, progress: bool = False) -> list:
             record = {"name": case.name}
             try:
                 scan = load_scan(case.source, units=case.units)
-                cloud = interior_cloud(scan)
+                cloud = interior_cloud(scan, options.interior)
                 check_cloud(cloud)
                 clock = _Clock()
                 frame, up, _ = first_frame(scan, cloud, options, clock)

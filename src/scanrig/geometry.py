@@ -101,3 +101,22 @@ def grid_cells(points, spacing):
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, cell, count = np.unique(flat, return_inverse=True, return_counts=True)
     return cell.ravel(), count
+
+
+class WindingNumbers:
+    """The generalized winding number of a triangle soup (vertices (n, 3), faces (f, 3)),
+    by Barill et al. 2018's Barnes-Hut approximation (libigl's), its hierarchy built
+    once for every query set: `winding(queries)` -> (q,) float, near 1 inside a closed
+    surface, 0 outside, whether or not the soup is watertight."""
+
+    def __init__(self, vertices, faces, accuracy: float = 2.0):
+        import igl
+
+        self.accuracy = accuracy  # a cluster counts as one expansion beyond this many of its radii
+        self._tree = igl.FastWindingNumberBVH()
+        self._tree.init(np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64))
+
+    def __call__(self, queries) -> np.ndarray:
+        if len(queries) == 0:
+            return np.zeros(0)
+        return self._tree.winding_number(np.ascontiguousarray(queries, dtype=np.float64), self.accuracy)

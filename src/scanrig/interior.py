@@ -15,7 +15,7 @@ The paper's first stage, made fast and robust to raw scans:
    the surface are between 0.9 and 2.6 of their size deep, so they are finer where the
    body is thinner.
 4. Inside test, once, on every leaf: the generalized winding number of the triangle
-   soup (Barnes-Hut fast winding numbers, point-cloud-utils' build of libigl's; the
+   soup (Barnes-Hut fast winding numbers, libigl's, geometry.WindingNumbers; the
    fastest of those measured in benchmarks/inside_libs.py), which needs no watertight
    mesh; point clouds the winding number of their oriented points, as surfels.
 5. Sphere packing, largest first: a leaf becomes a sphere unless it lies within
@@ -29,20 +29,28 @@ import functools
 import itertools
 
 import numpy as np
-import point_cloud_utils as pcu
 import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.csgraph
 from scipy.spatial import cKDTree
 
-from .geometry import face_edges, grid_cells
+from .geometry import WindingNumbers, face_edges, grid_cells
 from .io import Scan, load_scan, triangle_areas
 
-MAX_WINDING_FACES = 60_000   # larger meshes are grid-clustered for the inside test...
-WINDING_SPACING = 0.007       # ...on a 7 mm grid (about 60k faces for an adult)
-LAYER_GAP = 0.008  # surface deeper than this under another layer is not the skin (_layers)
-CAP_FLATNESS = 0.1  # a boundary loop is capped when its fan's net area is this share of its area
-MAX_DISTANCE_SAMPLES = 300_000
+
+
+@dataclasses.dataclass(frozen=True)
+class InteriorOptions:
+    """How the interior cloud is found (the benchmarks that set each value: docs/MODEL_CARD.md)."""
+    n_spheres: int = 2200               # about how many sphere centres to return
+    cell_size: float = 0.01             # smallest octree cell, metres; parts thinner than half of it get no centre
+    max_winding_faces: int = 60_000     # larger meshes are grid-clustered for the inside test...
+    winding_spacing: float = 0.007      # ...on a 7 mm grid (about 60k faces for an adult)
+    layer_gap: float = 0.008            # surface deeper than this under another layer is not the skin (_layers)
+    cap_flatness: float = 0.1           # a boundary loop is capped when its fan's net area is this share of its area
+    max_distance_samples: int = 300_000  # denser scans are sampled for the distances
+    mesh_accuracy: float = 1.5          # WindingNumbers.accuracy of a mesh's faces...
+    surfel_accuracy: float = 2.0        # ...and of a point cloud's surfels
 
 
 @dataclasses.dataclass
@@ -90,8 +98,7 @@ class InteriorCloud:
         return len(self.radii)
 
 
-def interior_cloud(scan, *, n_spheres: int = 2200,
-                   cell_size: float = 0.01) -> InteriorCloud:
+def interior_cloud(scan, options: InteriorOptions | None = None, **overrides) -> InteriorCloud:
     """Build the interior point cloud of a scan.
 
     Parameters
@@ -99,15 +106,14 @@ def interior_cloud(scan, *, n_spheres: int = 2200,
     scan : Scan, or anything load_scan takes
       a loaded scan (mesh or point cloud), or a path, a trimesh geometry, (V, F)
       arrays or an (n, 3|6) point array, loaded and cleaned first
-    n_spheres : int
-      about how many sphere centres to return
-    cell_size : float
-      smallest octree cell, metres; thinner parts than half of it get no centre
+    options : InteriorOptions, or keyword overrides of its fields (`n_spheres=1000`)
 
     Returns
     -------
     cloud : InteriorCloud
     """
+    options = dataclasses.replace(options or InteriorOptions(), **overrides)
+    n_spheres, cell_size = options.n_spheres, options.cell_size
     if n_spheres < 1:
         raise ValueError(f"n_spheres must be >= 1, got {n_spheres}")
     if not 0 < cell_size < 1:
@@ -116,9 +122,9 @@ def interior_cloud(scan, *, n_spheres: int = 2200,
         scan = load_scan(scan)
     points_m = scan.vertices * scan.scale
     if scan.is_point_cloud:
-        surface = _PointSurface(points_m, scan.normals)
+        surface = _PointSurface(points_m, scan.normals, options)
     else:
-        surface = _MeshSurface(points_m, scan.faces)
+        surface = _MeshSurface(points_m, scan.faces, options)
     centers, radii = _leaf_cells(surface, cell_size)
     keep = _pack_spheres(centers, radii, n_spheres)
     centers_m = centers[keep] @ surface.rotation.T + surface.origin
@@ -184,11 +190,11 @@ class _Surface:
 class _MeshSurface(_Surface):
     """A triangle mesh in its principal frame: distance samples and winding numbers."""
 
-    def __init__(self, vertices, faces):
+    def __init__(self, vertices, faces, options: InteriorOptions = InteriorOptions()):
         self.origin, self.rotation = _principal_frame(vertices)
         vertices = (vertices - self.origin) @ self.rotation
-        if len(faces) > MAX_WINDING_FACES:
-            wn_vertices, wn_faces = _cluster_vertices(vertices, faces, WINDING_SPACING)
+        if len(faces) > options.max_winding_faces:
+            wn_vertices, wn_faces = _cluster_vertices(vertices, faces, options.winding_spacing)
         else:
             wn_vertices, wn_faces = vertices, faces
         corners = wn_vertices[wn_faces]
@@ -196,8 +202,10 @@ class _MeshSurface(_Surface):
         # vertices' mean): negative for a mesh wound inside out, as a mirrored export is
         if np.einsum("ij,ij->", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])) < 0:
             wn_faces, corners = wn_faces[:, ::-1], corners[:, ::-1]
-        self._close(wn_vertices, wn_faces)
-        if len(vertices) <= MAX_DISTANCE_SAMPLES:
+        cap_vertices, self.cap_faces = _hole_caps(wn_vertices, wn_faces, options.cap_flatness)  # index wn_vertices
+        self.wn_vertices = np.vstack([wn_vertices, cap_vertices])
+        self._winding = WindingNumbers(self.wn_vertices, np.vstack([wn_faces, self.cap_faces]), options.mesh_accuracy)
+        if len(vertices) <= options.max_distance_samples:
             samples = [vertices, _face_samples(vertices, faces, spacing=0.004, vertices_cover=True)]
         else:  # a dense mesh: its faces alone sample it finely enough
             samples = [_face_samples(vertices, faces, spacing=0.003)]
@@ -209,7 +217,7 @@ class _MeshSurface(_Surface):
         centres = tris.mean(axis=1)
         normal = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
-        inner, _ = _layers(self._winding, centres, normal)
+        inner, _ = _layers(self._winding, centres, normal, options.layer_gap)
         _, nearest = cKDTree(centres[:len(wn_faces)]).query(samples, workers=-1)
         samples = samples[~inner[nearest]]
         outer_caps = self.cap_faces[~inner[len(wn_faces):]]
@@ -217,31 +225,21 @@ class _MeshSurface(_Surface):
         self.tree = cKDTree(samples, balanced_tree=False)  # builds in half the time; queries as fast
         self.extent = np.abs(samples).max()
 
-    def _close(self, vertices, faces):
-        """The winding numbers' soup: the faces with their holes capped."""
-        cap_vertices, self.cap_faces = _hole_caps(vertices, faces)  # cap_faces index wn_vertices
-        self.wn_vertices = np.vstack([vertices, cap_vertices])
-        self.wn_faces = np.ascontiguousarray(np.vstack([faces, self.cap_faces]))
-
-    def _winding(self, queries):
-        return pcu.triangle_soup_fast_winding_number(self.wn_vertices, self.wn_faces,
-                                                     np.ascontiguousarray(queries, dtype=np.float64))
 
 
-
-def _layers(winding, points, normals):
+def _layers(winding, points, normals, gap):
     """Each oriented surface element (points, unit normals (n, 3)) checked against the
     winding number of the whole surface (`winding`: queries -> (q,) float): a step
-    LAYER_GAP out along its normal should leave the body and a step in should not.
+    `gap` (metres) out along its normal should leave the body and a step in should not.
     Returns (n,) bool twice: where both steps stay inside, the element lies under
     another layer (a body under its clothes, an inner garment, eyes in the head); where
     they swap, its normal points in."""
     # the step in only where the step out stays inside: near-surface queries are the
     # winding number's dearest, and on most surfaces the step out leaves the body
-    out = winding(points + LAYER_GAP * normals) > 0.5
+    out = winding(points + gap * normals) > 0.5
     inward = np.zeros(len(points), bool)
     if out.any():
-        inward[out] = winding(points[out] - LAYER_GAP * normals[out]) > 0.5
+        inward[out] = winding(points[out] - gap * normals[out]) > 0.5
     return out & inward, out & ~inward
 
 
@@ -263,10 +261,11 @@ class _PointSurface(_Surface):
     K = 8
     NORMAL_SPACING = 0.006  # normals are estimated and averaged on a 6 mm grid
 
-    def __init__(self, points, normals):
+    def __init__(self, points, normals, options: InteriorOptions = InteriorOptions()):
+        self.accuracy = options.surfel_accuracy
         self.origin, self.rotation = _principal_frame(points)
         points = (points - self.origin) @ self.rotation
-        if len(points) > MAX_DISTANCE_SAMPLES:
+        if len(points) > options.max_distance_samples:
             distance_points = _voxel_means(points, 0.0025)
         else:
             distance_points = points
@@ -284,25 +283,27 @@ class _PointSurface(_Surface):
             self.normals = -self.normals
         if estimated:  # a patch given the wrong sign turns the field inside out there (w
             # near -1), but not |w|: each normal turns to the side that is less inside
-            ahead = np.abs(self._winding(self.points + LAYER_GAP * self.normals))
-            behind = np.abs(self._winding(self.points - LAYER_GAP * self.normals))
+            winding = self._surfels()
+            ahead = np.abs(winding(self.points + options.layer_gap * self.normals))
+            behind = np.abs(winding(self.points - options.layer_gap * self.normals))
             self.normals[ahead > behind] *= -1
-        inner, inwards = _layers(self._winding, self.points, self.normals)
+        inner, inwards = _layers(self._surfels(), self.points, self.normals, options.layer_gap)
         self.normals[inwards] *= -1
         if inner.any():  # the distances and the winding number from the outer layer alone
             _, voxel = cKDTree(self.points).query(distance_points, workers=-1)
             self.tree = cKDTree(distance_points[~inner[voxel]])
             self.points, self.normals = self.points[~inner], self.normals[~inner]
             self.areas = self._areas(self.points)
+        self._winding = self._surfels()
 
     def _areas(self, points):
         """Each point's share of the surface: the disc its K nearest neighbours span."""
         spacing, _ = cKDTree(points).query(points, k=self.K + 1, workers=-1)
         return np.pi * spacing[:, -1] ** 2 / (self.K + 1)
 
-    def _winding(self, queries):
-        # each surfel: an equilateral triangle of the point's area, counter-clockwise
-        # about its normal
+    def _surfels(self) -> WindingNumbers:
+        """The winding numbers of the points as they stand: each a surfel, an equilateral
+        triangle of the point's area, counter-clockwise about its normal."""
         normals = self.normals
         helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
         u = np.cross(normals, helper)
@@ -312,14 +313,13 @@ class _PointSurface(_Surface):
         angles = np.array([0.0, 2 * np.pi / 3, 4 * np.pi / 3])
         corners = self.points[:, None] + radius[:, None, None] * (
             np.cos(angles)[None, :, None] * u[:, None] + np.sin(angles)[None, :, None] * w[:, None])
-        return pcu.triangle_soup_fast_winding_number(
-            np.ascontiguousarray(corners.reshape(-1, 3)), np.arange(3 * len(corners)).reshape(-1, 3),
-            np.ascontiguousarray(queries, dtype=np.float64))
+        return WindingNumbers(corners.reshape(-1, 3), np.arange(3 * len(corners)).reshape(-1, 3), self.accuracy)
 
 
-def _hole_caps(vertices, faces):
+def _hole_caps(vertices, faces, flatness):
     """Triangles that close every hole: a fan from each boundary loop's centroid, for
-    the loops whose fan is flat enough to be a hole's (CAP_FLATNESS) and not a crack's.
+    the loops whose fan is flat enough to be a hole's (its net area at least `flatness`
+    of its area) and not a crack's.
 
     A boundary is where the faces' directed edges do not cancel (the chain boundary),
     so non-manifold scans and clustered meshes are handled alike. Each boundary edge
@@ -353,7 +353,7 @@ def _hole_caps(vertices, faces):
     half = 0.5 * np.cross(vertices[a] - centre[loop], vertices[b] - centre[loop])
     net = np.stack([np.bincount(loop, half[:, i], len(loops)) for i in range(3)], axis=1)
     spread = np.bincount(loop, np.linalg.norm(half, axis=1), len(loops))
-    hole = np.linalg.norm(net, axis=1) >= CAP_FLATNESS * spread
+    hole = np.linalg.norm(net, axis=1) >= flatness * spread
     keep = hole[loop]
     return centre, np.column_stack([b[keep], a[keep], n + loop[keep]]).astype(np.int64)
 
@@ -451,14 +451,18 @@ def _oriented_normals(points, k=10):
                                      shape=forest.shape).tocsr()
     count, piece = scipy.sparse.csgraph.connected_components(forest, directed=False)
     # sign relative to each piece's root: the parity of the disagreements on the way up
-    # the tree, by pointer jumping (each step doubles the stretch a point has summed)
-    parent = np.arange(len(points))
+    # the tree, by pointer jumping (each step doubles the stretch a point has summed).
+    # The parents come from one walk over every piece, from a node joined to each root.
+    n = len(points)
     roots = np.full(count, -1)
-    roots[piece[::-1]] = np.arange(len(points))[::-1]  # first point of each piece
-    for root in roots.tolist():
-        order, predecessor = scipy.sparse.csgraph.breadth_first_order(
-            forest, root, directed=False, return_predecessors=True)
-        parent[order[1:]] = predecessor[order[1:]]
+    roots[piece[::-1]] = np.arange(n)[::-1]  # first point of each piece
+    forest = forest.tocoo()
+    joined = scipy.sparse.coo_matrix((np.r_[forest.data, np.ones(count)],
+                                      (np.r_[forest.row, np.full(count, n)], np.r_[forest.col, roots])),
+                                     shape=(n + 1, n + 1)).tocsr()
+    _, predecessor = scipy.sparse.csgraph.breadth_first_order(joined, n, directed=False, return_predecessors=True)
+    parent = predecessor[:n].copy()
+    parent[roots] = roots
     relative = np.einsum("ij,ij->i", normals[parent], normals) < 0
     while (parent[parent] != parent).any():
         relative, parent = relative ^ relative[parent], parent[parent]
@@ -472,7 +476,9 @@ def _towards_outside(points, voxel=0.015):
     """(n, 3) float: direction from each point to the nearest surely-outside voxel.
 
     Points are splatted into a grid, thickened by one voxel (which seals holes of up to
-    about 4 voxels), and the empty space connected to the grid's border is outside.
+    about 4 voxels), and the empty space connected to the grid's border is outside. The
+    nearest outside voxel always touches one that is not (one a step nearer would be
+    outside too), so only those are searched.
     """
     low = points.min(axis=0) - 3 * voxel
     keys = np.floor((points - low) / voxel).astype(np.int64)
@@ -481,6 +487,7 @@ def _towards_outside(points, voxel=0.015):
     occupied = scipy.ndimage.binary_dilation(occupied, iterations=1)
     labels, _ = scipy.ndimage.label(~occupied)
     outside = labels == labels[0, 0, 0]
+    outside &= scipy.ndimage.binary_dilation(~outside, structure=np.ones((3, 3, 3), bool))
     outside_centres = (np.argwhere(outside) + 0.5) * voxel + low
     _, nearest = cKDTree(outside_centres).query(points, workers=-1)
     return outside_centres[nearest] - points

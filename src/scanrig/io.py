@@ -14,7 +14,6 @@ from pathlib import Path, PurePosixPath
 from typing import NamedTuple
 
 import numpy as np
-import point_cloud_utils as pcu
 import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.csgraph
@@ -22,7 +21,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from .errors import ScanError
-from .geometry import face_edges, same_position, unit
+from .geometry import WindingNumbers, face_edges, same_position, unit
 from .limits import ScanLimits
 from .units import HUMAN_EXTENT_M, UNIT_SCALE, detect_units
 
@@ -1039,9 +1038,7 @@ def _inner_pieces(vertices, faces, label, outer, candidates, options: CleanOptio
     corners = corners[:: max(1, len(corners) // 5000)]  # a sample is enough for a mean
     vertex_piece = np.full(len(vertices), -1)
     vertex_piece[faces[in_candidate]] = label[in_candidate][:, None]
-    winding = pcu.triangle_soup_fast_winding_number(
-        np.ascontiguousarray(vertices), np.ascontiguousarray(faces[outer[label]]),
-        np.ascontiguousarray(vertices[corners]))
+    winding = WindingNumbers(vertices, faces[outer[label]])(vertices[corners])
     pieces = vertex_piece[corners]
     mean = np.bincount(pieces, winding, len(outer)) / np.maximum(np.bincount(pieces, minlength=len(outer)), 1)
     return candidates & (mean > options.inner_winding)

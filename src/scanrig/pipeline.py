@@ -15,7 +15,7 @@ from .confidence import shipped_calibration
 from .conventions import DEFAULT, Convention, resolve
 from .frames import FrameSearchOptions, read, settle_frame, skeleton_reading
 from .geometry import unit, volume_centroid
-from .interior import interior_cloud
+from .interior import InteriorOptions, interior_cloud
 from .io import CleanOptions, Scan, ScanError, atomic_write, load_scan
 from .joints import JointOptions
 from .limits import ScanLimits
@@ -59,6 +59,7 @@ class RigOptions:
     skeleton: str | Convention = DEFAULT  # where the joints go: a convention's name, its .json or itself
     joints: JointOptions = dataclasses.field(default_factory=JointOptions)
     cleaning: CleanOptions = dataclasses.field(default_factory=CleanOptions)
+    interior: InteriorOptions = dataclasses.field(default_factory=InteriorOptions)
     skinning: SkinOptions = dataclasses.field(default_factory=SkinOptions)
     search: FrameSearchOptions = dataclasses.field(default_factory=FrameSearchOptions)
     limits: ScanLimits = ScanLimits()    # sizes checked on loading; batch and serve enforce time and memory
@@ -207,7 +208,7 @@ def rig(source, options: RigOptions | None = None, *, progress=None, **overrides
     clock = _Clock(progress=progress)
     scan = load_scan(source, units=options.units, limits=options.limits, cleaning=options.cleaning)
     clock.lap("load")
-    cloud = interior_cloud(scan)
+    cloud = interior_cloud(scan, options.interior)
     check_cloud(cloud)
     clock.lap("interior")
     return rig_cloud(scan, cloud, options, clock.timings, progress=progress)
