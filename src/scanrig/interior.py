@@ -38,7 +38,6 @@ from .geometry import WindingNumbers, face_edges, grid_cells
 from .io import Scan, load_scan, triangle_areas
 
 
-
 @dataclasses.dataclass(frozen=True)
 class InteriorOptions:
     """How the interior cloud is found (the benchmarks that set each value: docs/MODEL_CARD.md)."""
@@ -224,7 +223,6 @@ class _MeshSurface(_Surface):
         samples = np.vstack([samples, _face_samples(self.wn_vertices, outer_caps, spacing=0.004)])
         self.tree = cKDTree(samples, balanced_tree=False)  # builds in half the time; queries as fast
         self.extent = np.abs(samples).max()
-
 
 
 def _layers(winding, points, normals, gap):
