@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from scanrig.io import ScanError, atomic_write, load_scan, write_points_ply
+from scanrig.io import ScanError, atomic_write, load_scan, referenced_files, write_points_ply
 from scanrig.limits import ScanLimits
 from scanrig.units import detect_units
 
@@ -782,3 +782,10 @@ def test_copies_of_a_point_are_one_position_and_the_rest_are_not(with_nan):
     firsts = {}
     expected = np.array([firsts.setdefault(r, len(firsts)) for r in rows])
     assert np.array_equal(index, expected)
+
+
+def test_an_obj_names_its_material_libraries_on_their_own_lines(tmp_path):
+    obj = tmp_path / "scan.obj"
+    obj.write_bytes(b"# mtllib commented.mtl\nmtllib first.mtl\n\t mtllib  with space.mtl  \r\n"
+                    b"v 0 0 0\nusemtl skin\nnotmtllib word.mtl\nmtllib sub\\second.mtl")
+    assert referenced_files(obj) == ["first.mtl", "with space.mtl", "sub/second.mtl"]
