@@ -18,6 +18,7 @@ sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from bodies import body  # noqa: E402
 from scanrig import interior as I  # noqa: E402
+from scanrig.geometry import WindingNumbers  # noqa: E402
 from scanrig.io import load_scan  # noqa: E402
 
 
@@ -43,6 +44,11 @@ def main():
     rows = [("libigl winding_number (exact)", t_exact, 0)]
     fast, t = timed(igl.fast_winding_number, v, f, queries)
     rows.append(("libigl fast_winding_number (soup)", t, int(((fast > 0.5) != truth).sum())))
+    accuracy = I.InteriorOptions().mesh_accuracy
+    winding, t_build = timed(WindingNumbers, v, f, accuracy)
+    ours, t = timed(winding, queries)
+    rows.append((f"scanrig geometry.WindingNumbers (libigl's FastWindingNumberBVH, accuracy {accuracy}; "
+                 f"+{t_build:.2f} s build, once per scan)", t, int(((ours > 0.5) != truth).sum())))
     try:
         import point_cloud_utils as pcu
         w, t = timed(pcu.triangle_soup_fast_winding_number, v, f, queries)

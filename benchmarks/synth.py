@@ -22,6 +22,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
+from scanrig.geometry import WindingNumbers  # noqa: E402
 from scanrig.skeleton import JOINT_INDEX, JOINT_NAMES, N_JOINTS, PARENTS  # noqa: E402
 from scanrig.synth.dataset import load_sample, sample_path, synthesize  # noqa: E402
 from scanrig.synth.gallery import render_gallery  # noqa: E402
@@ -34,15 +35,13 @@ LIMB_PAIRS = (("l_elbow", "r_elbow"), ("l_hand", "r_hand"), ("l_knee", "r_knee")
 
 
 def check(sample, seed) -> dict:
-    import point_cloud_utils as pcu
-
     meta = sample["meta"]
     rng = np.random.default_rng([seed, meta["index"]])
     body, vertices, joints_body, _ = clean_body(rng, DEFAULTS)
     scale = UNIT_SCALE[sample["units"]]
     rotation, shift = sample["rotation"].astype(float), sample["translation_m"].astype(float)
     joints = (sample["joints"].astype(float) * scale - shift) @ rotation  # back to the body frame
-    winding = pcu.triangle_soup_fast_winding_number(vertices, body.faces, joints)
+    winding = WindingNumbers(vertices, body.faces)(joints)
     distance = _distance_to_surface(vertices, body.faces, joints)
     inside = winding > 0.5
     surface_ok = np.array([name in SURFACE_JOINTS for name in JOINT_NAMES]) & (distance < 0.02)

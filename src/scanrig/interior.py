@@ -15,9 +15,9 @@ The paper's first stage, made fast and robust to raw scans:
    the surface are between 0.9 and 2.6 of their size deep, so they are finer where the
    body is thinner.
 4. Inside test, once, on every leaf: the generalized winding number of the triangle
-   soup (Barnes-Hut fast winding numbers, libigl's, geometry.WindingNumbers; the
-   fastest of those measured in benchmarks/inside_libs.py), which needs no watertight
-   mesh; point clouds the winding number of their oriented points, as surfels.
+   soup (Barnes-Hut fast winding numbers, geometry.WindingNumbers: libigl's hierarchy,
+   built once per scan; benchmarks/inside_libs.py measures it against the other
+   libraries), which needs no watertight mesh; point clouds the winding number of their oriented points, as surfels.
 5. Sphere packing, largest first: a leaf becomes a sphere unless it lies within
    `overlap` x (r_i + r_j) of a bigger accepted sphere (overlap ~0.85: nearly disjoint
    spheres); `overlap` is tuned in a pass or two to give about `n_spheres` spheres.
