@@ -510,7 +510,12 @@ def limb_islands(vertices, faces, weights, joints, options: SkinOptions | None =
     of the skin that follows no limb (under half its weight on any arm or leg), all of
     it within island_reach virtual bones of a hand or toe joint, bordered by the skin
     of one limb only and with no skin of the other side's limb that near. edges:
-    face_edges(faces), if known."""
+    face_edges(faces), if known.
+
+    Only the mesh around the extremities is worked on (on a scan of millions of faces
+    most of it is trunk, which follows no limb either): an island, the skin that touches
+    it and every way over the surface or through the air that it may take its weights
+    across lie within twice the reach of a hand or toe joint."""
     options = options or SkinOptions()
     edges = face_edges(faces) if edges is None else edges
     limbs = SUBTREE[[JOINT_INDEX[root] for _, root in EXTREMITIES]]
@@ -519,16 +524,22 @@ def limb_islands(vertices, faces, weights, joints, options: SkinOptions | None =
     ends, first, last = bone_segments(joints)
     radius = [options.island_reach * np.linalg.norm(np.diff(ends[(first == JOINT_INDEX[tip]) & (last < 0)][0], axis=0))
               for tip, _ in EXTREMITIES]
-    near = np.zeros(len(vertices), dtype=bool)
+    near, around = np.zeros(len(vertices), dtype=bool), np.zeros(len(vertices), dtype=bool)
     for (tip, _), r in zip(EXTREMITIES, radius):
-        near |= ((vertices - joints[JOINT_INDEX[tip]]) ** 2).sum(axis=1) <= r * r
+        gap = ((vertices - joints[JOINT_INDEX[tip]]) ** 2).sum(axis=1)
+        near |= gap <= r * r
+        around |= gap <= (r + max(radius)) ** 2
     free = limb < 0
     if not (near & free).any():
         return weights
-    count, piece = _pieces(len(vertices), edges[free[edges[:, 0]] & free[edges[:, 1]]])
+    edges = edges[around[edges[:, 0]] | around[edges[:, 1]]]
+    # the pieces of free skin near the extremities: one with free skin beyond them reaches out
+    inner = free & near
+    count, piece = _pieces(len(vertices), edges[inner[edges[:, 0]] & inner[edges[:, 1]]])
     reaches_out = np.zeros(count, dtype=bool)
-    reaches_out[piece[free & ~near]] = True
-    island = free & ~reaches_out[piece]
+    for a, b in ((0, 1), (1, 0)):
+        reaches_out[piece[edges[inner[edges[:, a]] & free[edges[:, b]] & ~near[edges[:, b]], a]]] = True
+    island = inner & ~reaches_out[piece]
     rim = np.concatenate([edges[island[edges[:, 0]] & ~free[edges[:, 1]]],  # (island vertex, limb vertex)
                           edges[island[edges[:, 1]] & ~free[edges[:, 0]]][:, ::-1]])
     borders = np.zeros((count, len(EXTREMITIES)), dtype=bool)
@@ -537,7 +548,7 @@ def limb_islands(vertices, faces, weights, joints, options: SkinOptions | None =
     weights, graph = weights.copy(), None
     for x, r in enumerate(radius):
         mine = island & (owner[piece] == x)
-        other = np.flatnonzero(limb == (x ^ 1))  # the other side's hand or foot
+        other = np.flatnonzero((limb == (x ^ 1)) & around)  # the other side's hand or foot
         if mine.any() and len(other):
             gap, _ = cKDTree(vertices[other]).query(vertices[mine], distance_upper_bound=r, workers=-1)
             contact = np.zeros(count, dtype=bool)
@@ -640,7 +651,9 @@ def smoothed(vertices, faces, weights, length, edges=None) -> np.ndarray:
     edges = face_edges(faces) if edges is None else edges
     cell, _ = grid_cells(vertices - vertices.min(axis=0), length)
     within = cell[edges[:, 0]] == cell[edges[:, 1]]
-    count, cluster = _pieces(n, edges[within])
+    joins = within.copy()  # a face's third edge joins nothing new where its first two are within
+    joins[2 * len(faces):] &= ~(within[:len(faces)] & within[len(faces):2 * len(faces)])
+    count, cluster = _pieces(n, edges[joins])
     member = sp.csr_matrix((np.ones(n), (np.arange(n), cluster)), shape=(n, count))
     size = np.bincount(cluster, minlength=count)[:, None]
     centroid = (member.T @ vertices) / size
