@@ -940,12 +940,17 @@ def _zip_cracks(vertices, faces, width):
     would join two corners of one face (near copies of distinct vertices chained
     together) is left open."""
     n = len(vertices)
-    edges = face_edges(faces)
-    edges = np.column_stack([np.minimum(edges[:, 0], edges[:, 1]), np.maximum(edges[:, 0], edges[:, 1])])
-    keys, count = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)
+    following = np.roll(faces, -1, axis=1).astype(np.int64, copy=False)  # each corner's edge to the next
+    key = np.minimum(faces, following)  # keyed by (low, high) alone, in place: a 1.7M-face scan's arrays are big
+    np.maximum(faces, following, out=following)
+    key *= n
+    key += following
+    key = key.ravel()
+    keys, count = np.unique(key, return_counts=True)
     boundary = np.unique(np.concatenate([keys[count == 1] // n, keys[count == 1] % n]))
     if not len(boundary):
         return vertices, faces
+    edges = np.column_stack([key // n, key % n])
     length = np.linalg.norm(np.take(vertices, edges[:, 0], axis=0) - np.take(vertices, edges[:, 1], axis=0), axis=1)
     shortest = np.full(n, np.inf)
     np.minimum.at(shortest, edges[:, 0], length)
