@@ -3,7 +3,7 @@ turns with scan damage, as `scanrig eval` makes its cases.
 
     python benchmarks/confidence.py [--data ../shared/data/realval] [--repeats 10] [--seed 0]
                                     [--cache data/confidence] [--calibration FILE]
-                                    [--fit-data SYNTH_DIR --fit-turns 2]
+                                    [--fit-data SYNTH_DIR --fit-turns 2 --fit-posed-turns 10]
 
 Per case it keeps each joint's error and evidence (resumable: one file per case in
 --cache, named by the code's git commit, so a re-run after a change starts afresh).
@@ -13,11 +13,13 @@ probability that a joint is within 5 cm, for the shipped calibration (or
 --calibration's) and for the segmentation's attention alone (the evidence's first
 feature). The shipped calibration was fitted on realval: with --fit-data, each
 subject's confidence comes instead from a calibration fitted as the shipped one was
-(`scanrig train confidence`: SYNTH_DIR's val split and realval) without that subject,
-so that the figures are those of scans the fit never saw. For each: a reliability table (ten equal confidence bins: joints, mean confidence,
-share within 5 cm), the expected calibration error over those bins, the share of
-joints over 10 cm off that have confidence under 0.5, and the share of joints with
-confidence 0.8 or more that are within 5 cm.
+(`scanrig train confidence`: SYNTH_DIR's val split and realval, at rest and in
+--fit-posed-turns of the data engine's poses per mesh) without that subject, so that the
+figures are those of scans the fit never saw; the posed scans are scored so too. For
+each: a reliability table (ten equal confidence bins: joints, mean confidence, share
+within 5 cm), the expected calibration error over those bins, the share of joints over
+10 cm off that have confidence under 0.5, and the share of joints with confidence 0.8 or
+more that are within 5 cm.
 Targets (the gross-errors issue): no joint over 20 cm on any scan, hands PCK@5cm >=
 0.97, >= 80 % of joints over 10 cm below 0.5, >= 97 % of joints at 0.8 or more within
 5 cm, ECE <= 0.05.
@@ -74,21 +76,38 @@ def main():
     parser.add_argument("--fit-data", help="a synthetic dataset: score calibrations fitted on its val split and "
                         "the other subjects of --data, leaving each subject out")
     parser.add_argument("--fit-turns", type=int, default=2, help="--fit-data's turns per scan")
+    parser.add_argument("--fit-posed-turns", type=int, default=10,
+                        help="with --fit-data: each mesh of --data in this many of the data engine's poses too, "
+                             "fitted on and scored leaving each subject out")
     args = parser.parse_args()
     start, version = time.perf_counter(), commit()
     cases = list(load_cases(args.data, rotate_mode="so3", damage="scan", repeats=args.repeats, seed=args.seed))
     got = rigged_evidence(cases, Path(args.cache) / version, progress=True)
+    posed = None  # the realval meshes posed, with --fit-data
     rigged, errors, evidence = got["records"], got["errors"], got["evidence"]
     if args.fit_data:
         synthetic = fitting_set(args.fit_data, Path(args.cache) / version / "fit_data", turns=args.fit_turns,
                                 seed=args.seed, progress=True)
         real = as_fitting_set(got, synthetic=False)
+        sets = [synthetic, real]
+        if args.fit_posed_turns:
+            posed_cases = load_cases(args.data, rotate_mode="so3", damage="scan", repeats=args.fit_posed_turns,
+                                     seed=args.seed, posed=True)
+            posed_got = rigged_evidence(posed_cases, Path(args.cache) / version / "posed", progress=True)
+            posed = as_fitting_set(posed_got, synthetic=False)
+            sets.append(posed)
+            posed_confidence = np.zeros(posed_got["errors"].shape)
         confidence = np.zeros(errors.shape)
         for subject in sorted(set(real["subjects"])):
             held = real["subjects"] == subject
-            confidence[held] = fit_sets([synthetic, real], leave_out=subject).probability(evidence[held])
+            calibration = fit_sets(sets, leave_out=subject)
+            confidence[held] = calibration.probability(evidence[held])
+            if posed is not None:
+                held = posed["subjects"] == subject
+                posed_confidence[held] = calibration.probability(posed["evidence"][held])
         title = (f"the confidence, fitted without the scan's subject ({args.fit_data} val x {args.fit_turns} "
-                 f"at weight {SYNTHETIC_WEIGHT}, and the other subjects)")
+                 f"at weight {SYNTHETIC_WEIGHT}, and the other subjects"
+                 + (f", at rest and in {args.fit_posed_turns} poses each)" if posed is not None else ")"))
     else:
         calibration = (Calibration.from_json(json.loads(Path(args.calibration).read_text())) if args.calibration
                        else shipped_calibration())
@@ -112,6 +131,10 @@ def main():
         print(f"| {name} | {np.mean(errors[:, JOINT_INDEX[name]] <= 0.05):.3f} |")
     print(f"| all | {np.mean(errors <= 0.05):.3f} |")
     calibration_report(title, confidence, errors)
+    if posed is not None:
+        calibration_report(f"the same on the subjects in {args.fit_posed_turns} poses each ({len(posed['near'])} "
+                           f"scans, PCK@5cm {np.mean(posed_got['errors'] <= NEAR_M):.3f})",
+                           posed_confidence, posed_got["errors"])
     calibration_report("the segmentation's attention alone", evidence[..., 0], errors)
     print(f"\n{time.perf_counter() - start:.0f} s")
 

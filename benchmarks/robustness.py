@@ -10,9 +10,9 @@ decimated, subdivided, an inner layer, floor and debris, surface points without 
 with normals, a virtual scanner of 8, 4 and 1 views), seeded per mesh, turn and kind;
 then it is turned by a seeded uniform SO(3) rotation, put in random units and moved,
 and rigged as `scanrig.rig` does (joints only: no skin). With --posed each mesh is
-first put in a pose the data engine draws (`synth.sample.draw_pose`: a frame of the
+first put in a pose the data engine draws (`synth.sample.pose_mesh`: a frame of the
 motion clips or a named, blended or noisy pose; one per mesh and turn, the same for
-every kind), skinned by our skin stage at its true joints. Each case is appended to
+every kind), skinned by our skin stage at its true joints (`skin_at_joints`). Each case is appended to
 OUT/cases.jsonl as it ends, so a stopped run goes on where it stopped. Prints one row
 per kind: PCK@5cm, precision@5cm, CD-J2J, left/right swaps, scans with a joint over 20 cm
 off, refusals (with the commonest reason), mean joint confidence and its expected
@@ -38,11 +38,10 @@ from scanrig.eval import Case, score  # noqa: E402
 from scanrig.geometry import random_rotation  # noqa: E402
 from scanrig.pipeline import RigOptions, check_cloud, rig_cloud  # noqa: E402
 from scanrig.report import POSED, ROBUSTNESS, with_section  # noqa: E402
-from scanrig.skeleton import JOINT_NAMES, part_labels  # noqa: E402
-from scanrig.skin import skin_weights  # noqa: E402
+from scanrig.skeleton import JOINT_NAMES  # noqa: E402
 from scanrig.synth.damage import INPUT_KINDS, input_kind  # noqa: E402
-from scanrig.synth.pose import blend_skin, bvh_poses, limbs_collide, pose_joints  # noqa: E402
-from scanrig.synth.sample import DEFAULTS, MOTIONS, draw_pose  # noqa: E402
+from scanrig.synth.pose import bvh_poses  # noqa: E402
+from scanrig.synth.sample import MOTIONS, pose_mesh, skin_at_joints  # noqa: E402
 from scanrig.units import UNIT_SCALE  # noqa: E402
 
 
@@ -56,28 +55,6 @@ def subjects(folder: Path):
         joints21 = json.loads(truth.read_text())["joints21"]
         yield (subject.name, np.asarray(mesh.vertices, float), np.asarray(mesh.faces),
                np.array([joints21[n] for n in JOINT_NAMES], float))
-
-
-def true_skin(vertices, faces, joints):
-    """A mesh's skin at its true joints (metres, upright), from our skin stage: each
-    vertex's four joints (v, 4) and their weights (v, 4)."""
-    cloud = scanrig.interior_cloud(scanrig.load_scan((vertices, faces), units="m"))
-    weights = skin_weights(vertices, faces, cloud.centers, cloud.radii, part_labels(cloud.centers, joints), joints)
-    index = np.argsort(-weights, axis=1)[:, :4]
-    return index, np.take_along_axis(weights, index, axis=1)
-
-
-def posed(vertices, joints, skin, rng, clips):
-    """The mesh and its joints in a pose the data engine draws (redrawn while a limb
-    goes through the body, as it does), feet on y = 0, and the pose's name."""
-    for _ in range(20):
-        pose = draw_pose(rng, DEFAULTS, clips)
-        moved_joints, rotation = pose_joints(joints, pose)
-        if not limbs_collide(moved_joints):
-            break
-    moved = blend_skin(vertices, *skin, joints, moved_joints, rotation)
-    ground = np.array([0.0, moved[:, 1].min(), 0.0])
-    return moved - ground, moved_joints - ground, pose.name
 
 
 def run_case(name, vertices, faces, joints, kind, rng):
@@ -169,8 +146,8 @@ def main():
                     if key in done:
                         continue
                     if args.posed and pose is None:  # seeded per mesh and turn: the same pose for every kind
-                        skin = skin or true_skin(rest, faces, rest_joints)
-                        vertices, joints, pose = posed(rest, rest_joints, skin,
+                        skin = skin or skin_at_joints(rest, faces, rest_joints)
+                        vertices, joints, pose = pose_mesh(rest, rest_joints, skin,
                                                        np.random.default_rng([args.seed, s, turn, 1000]), clips)
                     rng = np.random.default_rng([args.seed, s, turn, list(INPUT_KINDS).index(kind)])
                     record = {"key": key, "kind": kind, "subject": name, "turn": turn, "seed": args.seed,

@@ -373,34 +373,42 @@ def _train(args) -> int:
 def _train_confidence(args) -> int:
     """Fit the confidence's calibration on rigged scans of each --data folder (a
     synthetic dataset's val split, or a folder shaped like realval), --turns SO(3)
-    turns each with scan damage; the rigs are cached beside --out."""
+    turns each with scan damage, and of a realval-shaped folder's meshes in the data
+    engine's poses, --posed-turns each; the rigs are cached beside --out."""
     import json
 
     from .confidence import calibration_error, fit_sets, fitting_set
+    from .eval import is_synthetic
     from .io import atomic_write
 
     if len(args.turns) not in (1, len(args.data)):
         print("scanrig: error: train confidence takes one --turns, or one per --data folder", file=sys.stderr)
         return EXIT_USAGE
     turns = args.turns * len(args.data) if len(args.turns) == 1 else args.turns
-    sets = []
+    sets, names = [], []
     for folder, turn_count in zip(args.data, turns):
         if not Path(folder).is_dir():
             print(f"scanrig: error: {folder}: not a folder", file=sys.stderr)
             return EXIT_USAGE
-        sets.append(fitting_set(folder, Path(args.out + ".cases") / Path(folder).resolve().name, turns=turn_count,
-                                seed=args.seed, progress=not args.quiet))
-        if not len(sets[-1]["near"]):
-            print(f"scanrig: error: {folder}: no scan to fit on", file=sys.stderr)
-            return EXIT_USAGE
-    meta = {"data": [Path(f).name for f in args.data], "turns": turns, "seed": args.seed,
-            "scans": [len(s["near"]) for s in sets]}
+        cache = Path(args.out + ".cases") / Path(folder).resolve().name
+        runs = [(folder, turn_count, False)]
+        if args.posed_turns and not is_synthetic(folder):  # a synthetic dataset's scans are posed already
+            runs.append((f"{folder} (posed)", args.posed_turns, True))
+        for name, count, posed in runs:
+            sets.append(fitting_set(folder, cache.with_name(cache.name + "-posed") if posed else cache, turns=count,
+                                    seed=args.seed, posed=posed, progress=not args.quiet))
+            names.append(name)
+            if not len(sets[-1]["near"]):
+                print(f"scanrig: error: {name}: no scan to fit on", file=sys.stderr)
+                return EXIT_USAGE
+    meta = {"data": [Path(f).name for f in args.data], "turns": turns, "posed_turns": args.posed_turns,
+            "seed": args.seed, "scans": [len(s["near"]) for s in sets]}
     calibration = fit_sets(sets, meta=meta)
     with atomic_write(Path(args.out), "w") as f:
         json.dump(calibration.to_json(), f, indent=1)
-    for folder, found in zip(args.data, sets):
+    for name, found in zip(names, sets):
         error = calibration_error(calibration.probability(found["evidence"]), found["near"])
-        print(f"{args.out}: {folder}: {len(found['near'])} scans, expected calibration error on them {error:.3f}")
+        print(f"{args.out}: {name}: {len(found['near'])} scans, expected calibration error on them {error:.3f}")
     return EXIT_OK
 
 
@@ -589,6 +597,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="frame: each train scan through the pipeline this many times, randomly turned after the first; "
                             "confidence: SO(3) turns per scan, one for all --data folders or one for each; "
                             "search: SO(3) turns per val scan")
+    train.add_argument("--posed-turns", type=int, default=0,
+                       help="confidence: also each mesh of a folder shaped like realval in this many of the data "
+                            "engine's poses (SO(3) turns, scan damage)")
     train.add_argument("--predicted", action="store_true",
                        help="skin: train on the pipeline's own sphere labels and joints, not the true ones")
     train.add_argument("--lr", type=float, help="peak learning rate, cosine decay (segment, refine: default 1e-3; "

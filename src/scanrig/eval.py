@@ -51,7 +51,8 @@ def is_synthetic(folder) -> bool:
 
 
 def load_cases(folder, *, rotate_mode: str = "so3", damage: str = "scan", repeats: int = 1,
-               seed: int = 0, limit: int | None = None, subjects: str = "*", split: str = "test"):
+               seed: int = 0, limit: int | None = None, subjects: str = "*", split: str = "test",
+               posed: bool = False):
     """Yield the cases of a dataset folder, each scan `repeats` times, differently turned.
 
     Synthetic samples are already damaged and placed (units mixed); `so3` turns each
@@ -59,14 +60,18 @@ def load_cases(folder, *, rotate_mode: str = "so3", damage: str = "scan", repeat
     up, `none` keeps the placement. Realval meshes get the data engine's scan damage
     (`damage="scan"`), a rotation, a random translation and random units; `subjects`
     (a glob of their folders' names) picks some of them, each seeded as in the whole set.
-    Of a synthetic dataset, `split` is the one taken (test, val).
+    Of a synthetic dataset, `split` is the one taken (test, val). `posed`: each copy of
+    a realval mesh is first put in a pose the data engine draws, skinned at its true
+    joints (synth.sample.pose_mesh; other copies than the rest pose's, seeded apart).
     """
     if rotate_mode not in ROTATIONS or damage not in DAMAGES:
         raise ValueError(f"rotate must be one of {ROTATIONS}, damage one of {DAMAGES}")
     if is_synthetic(folder):
+        if posed:
+            raise ValueError("a synthetic dataset's scans are posed already")
         found = _synthetic_cases(Path(folder), rotate_mode, damage, repeats, seed, split)
     else:
-        found = _realval_cases(Path(folder), rotate_mode, damage, repeats, seed, subjects)
+        found = _realval_cases(Path(folder), rotate_mode, damage, repeats, seed, subjects, posed)
     count = 0
     for case in found:
         if limit is not None and count >= limit:
@@ -106,9 +111,11 @@ def _angle_of(rotation) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1, 1))))
 
 
-def _realval_cases(folder, mode, damage, repeats, seed, pattern="*"):
+def _realval_cases(folder, mode, damage, repeats, seed, pattern="*", posed=False):
     import trimesh
 
+    if posed:
+        from .synth.sample import MOTIONS, _clips, pose_mesh, skin_at_joints
     subjects = sorted(p for p in folder.iterdir() if p.is_dir())
     for k, subject in enumerate(subjects):
         if not subject.match(pattern):
@@ -118,12 +125,16 @@ def _realval_cases(folder, mode, damage, repeats, seed, pattern="*"):
             if not truth.exists():
                 continue
             joints21 = json.loads(truth.read_text())["joints21"]
-            joints = np.array([joints21[n] for n in JOINT_NAMES], float)
+            rest_joints = np.array([joints21[n] for n in JOINT_NAMES], float)
             mesh = trimesh.load(mesh_path, process=False)
-            vertices, faces = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
-            height = float(np.ptp(vertices[:, 1]))
+            rest, faces = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
+            skin = skin_at_joints(rest, faces, rest_joints) if posed else None
             for r in range(repeats):
-                rng = np.random.default_rng([seed, k, r])
+                rng = np.random.default_rng([seed, k, r] + ([1] if posed else []))
+                vertices, joints, name = rest, rest_joints, mesh_path.stem
+                if posed:
+                    vertices, joints, pose = pose_mesh(rest, rest_joints, skin, rng, _clips(str(MOTIONS)))
+                    name = mesh_path.stem + "-" + "".join(c if c.isalnum() or c in "._" else "-" for c in pose)
                 v, f = vertices, faces
                 if damage == "scan":
                     from .synth.damage import damage_scan
@@ -132,8 +143,8 @@ def _realval_cases(folder, mode, damage, repeats, seed, pattern="*"):
                 units = ("m", "cm", "mm")[rng.integers(3)]
                 shift = rng.uniform(-1.0, 1.0, 3)
                 scale = UNIT_SCALE[units]
-                yield Case(f"{subject.name}/{mesh_path.stem}/{r}", (v @ turn.T + shift) / scale, f, units,
-                           (joints @ turn.T + shift) / scale, turn[:, 1], turn[:, 2], height,
+                yield Case(f"{subject.name}/{name}/{r}", (v @ turn.T + shift) / scale, f, units,
+                           (joints @ turn.T + shift) / scale, turn[:, 1], turn[:, 2], float(np.ptp(rest[:, 1])),
                            _angle_of(turn))
 
 

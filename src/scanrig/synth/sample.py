@@ -22,7 +22,8 @@ from ..skeleton import part_labels
 from ..units import UNIT_SCALE
 from .body import rest_body, rig_joints, sample_phenotype
 from .damage import damage_scan, input_kind
-from .pose import Pose, bvh_poses, limbs_collide, mocap_pose, pose_body, sample_procedural_pose
+from .pose import (Pose, blend_skin, bvh_poses, limbs_collide, mocap_pose, pose_body, pose_joints,
+                   sample_procedural_pose)
 
 # 2: spine and chest by rig_joints; 3: the loader keeps touching pieces, drops floors
 # up to 8 % thick; 4: it keeps pieces as big as a hand that a hole cut loose nearby
@@ -49,6 +50,32 @@ def draw_pose(rng: np.random.Generator, params: dict, clips) -> Pose:
         name, frames = clips[rng.integers(len(clips))]
         return mocap_pose(name, frames[rng.integers(len(frames))], rng)
     return sample_procedural_pose(rng)
+
+
+def skin_at_joints(vertices, faces, joints):
+    """A rigged mesh's skin at its true joints (metres, upright), from our skin stage, to
+    pose it by (pose_mesh): each vertex's four joints (v, 4) and their weights (v, 4)."""
+    from ..skin import skin_weights
+
+    cloud = interior_cloud(load_scan((vertices, faces), units="m"))
+    weights = skin_weights(vertices, faces, cloud.centers, cloud.radii, part_labels(cloud.centers, joints), joints)
+    index = np.argsort(-weights, axis=1)[:, :4]
+    return index, np.take_along_axis(weights, index, axis=1)
+
+
+def pose_mesh(vertices, joints, skin, rng: np.random.Generator, clips, params: dict = DEFAULTS):
+    """A rigged mesh (metres, upright) and its joints in a pose the data engine draws
+    (draw_pose, redrawn while a limb goes through the body, as for its own bodies),
+    skinned by skin (skin_at_joints), feet on y = 0; and the pose's name. Linear blend
+    skinning pinches a deep bend as such skins do."""
+    for _ in range(20):
+        pose = draw_pose(rng, params, clips)
+        moved_joints, rotation = pose_joints(joints, pose)
+        if not limbs_collide(moved_joints):
+            break
+    moved = blend_skin(vertices, *skin, joints, moved_joints, rotation)
+    ground = np.array([0.0, moved[:, 1].min(), 0.0])
+    return moved - ground, moved_joints - ground, pose.name
 
 
 def clean_body(rng: np.random.Generator, params: dict, motions=MOTIONS):
