@@ -3,7 +3,8 @@ turns with scan damage, as `scanrig eval` makes its cases.
 
     python benchmarks/confidence.py [--data ../shared/data/realval] [--repeats 10] [--seed 0]
                                     [--cache data/confidence] [--calibration FILE]
-                                    [--fit-data SYNTH_DIR --fit-turns 2 --fit-posed-turns 10]
+                                    [--fit-data SYNTH_DIR --fit-turns 2 --fit-posed-turns 3
+                                     --fit-posed-kinds mesh,holes,noise,soup]
 
 Per case it keeps each joint's error and evidence (resumable: one file per case in
 --cache, named by the code's git commit, so a re-run after a change starts afresh).
@@ -14,7 +15,8 @@ probability that a joint is within 5 cm, for the shipped calibration (or
 feature). The shipped calibration was fitted on realval: with --fit-data, each
 subject's confidence comes instead from a calibration fitted as the shipped one was
 (`scanrig train confidence`: SYNTH_DIR's val split and realval, at rest and in
---fit-posed-turns of the data engine's poses per mesh) without that subject, so that the
+--fit-posed-turns of the data engine's poses per mesh, each as --fit-posed-kinds of
+input) without that subject, so that the
 figures are those of scans the fit never saw; the posed scans are scored so too. For
 each: a reliability table (ten equal confidence bins: joints, mean confidence, share
 within 5 cm), the expected calibration error over those bins, the share of joints over
@@ -76,9 +78,12 @@ def main():
     parser.add_argument("--fit-data", help="a synthetic dataset: score calibrations fitted on its val split and "
                         "the other subjects of --data, leaving each subject out")
     parser.add_argument("--fit-turns", type=int, default=2, help="--fit-data's turns per scan")
-    parser.add_argument("--fit-posed-turns", type=int, default=10,
+    parser.add_argument("--fit-posed-turns", type=int, default=3,
                         help="with --fit-data: each mesh of --data in this many of the data engine's poses too, "
                              "fitted on and scored leaving each subject out")
+    parser.add_argument("--fit-posed-kinds", default="mesh,holes,noise,soup",
+                        help="the posed meshes as these kinds of input (synth.damage.INPUT_KINDS); "
+                             "'scan': with scan damage")
     args = parser.parse_args()
     start, version = time.perf_counter(), commit()
     cases = list(load_cases(args.data, rotate_mode="so3", damage="scan", repeats=args.repeats, seed=args.seed))
@@ -91,8 +96,9 @@ def main():
         real = as_fitting_set(got, synthetic=False)
         sets = [synthetic, real]
         if args.fit_posed_turns:
+            kinds = None if args.fit_posed_kinds == "scan" else tuple(args.fit_posed_kinds.split(","))
             posed_cases = load_cases(args.data, rotate_mode="so3", damage="scan", repeats=args.fit_posed_turns,
-                                     seed=args.seed, posed=True)
+                                     seed=args.seed, posed=True, kinds=kinds)
             posed_got = rigged_evidence(posed_cases, Path(args.cache) / version / "posed", progress=True)
             posed = as_fitting_set(posed_got, synthetic=False)
             sets.append(posed)
@@ -107,7 +113,8 @@ def main():
                 posed_confidence[held] = calibration.probability(posed["evidence"][held])
         title = (f"the confidence, fitted without the scan's subject ({args.fit_data} val x {args.fit_turns} "
                  f"at weight {SYNTHETIC_WEIGHT}, and the other subjects"
-                 + (f", at rest and in {args.fit_posed_turns} poses each)" if posed is not None else ")"))
+                 + (f", at rest and in {args.fit_posed_turns} poses each as {args.fit_posed_kinds})"
+                    if posed is not None else ")"))
     else:
         calibration = (Calibration.from_json(json.loads(Path(args.calibration).read_text())) if args.calibration
                        else shipped_calibration())

@@ -121,6 +121,24 @@ def test_train_confidence_fits_on_rigged_meshes(tmp_path, body, capsys):
     assert p[knees].max() < 0.6 and np.delete(p, knees).min() > p[knees].max() + 0.3
 
 
+def test_train_confidence_fits_on_the_meshes_posed_too(tmp_path, body, capsys):
+    """--posed-turns: each mesh of a folder shaped like realval rigged in the data
+    engine's poses as well, a set of its own in the fit and in the report."""
+    from conftest import write_rigged_subjects
+    from scanrig.cli import main
+
+    write_rigged_subjects(tmp_path / "data", body, scanrig.rig(body, skin=False).joints)
+    out = tmp_path / "fit" / "confidence.json"
+    out.parent.mkdir()
+    assert main(["train", "confidence", "--data", str(tmp_path / "data"), "--turns", "1", "--posed-turns", "1",
+                 "--out", str(out), "--quiet"]) == 0
+    report = capsys.readouterr().out
+    assert "data: 2 scans" in report and "data (posed): 2 scans" in report
+    meta = Calibration.from_json(json.loads(out.read_text())).meta
+    assert meta["scans"] == [2, 2] and meta["posed_turns"] == 1
+    assert len(list((tmp_path / "fit" / "confidence.json.cases" / "data-posed").glob("*.npz"))) == 2
+
+
 def test_train_confidence_without_scans_fails_in_one_line(tmp_path, capsys):
     from scanrig.cli import main
 

@@ -11,7 +11,7 @@ import trimesh
 
 from scanrig.cli import main
 from scanrig.eval import Case, load_cases, score
-from scanrig.skeleton import JOINT_NAMES, MIRROR
+from scanrig.skeleton import JOINT_NAMES, MIRROR, PARENTS
 from scanrig.units import UNIT_SCALE
 
 pytestmark = pytest.mark.slow  # rigging whole evaluation sets
@@ -40,6 +40,33 @@ def test_cases_are_seeded_and_turned(tmp_path, fixed_scans):
     assert not np.allclose(a[0].up, a[1].up)  # each repeat its own rotation
     for case in a:  # the truth turns with the scan
         assert np.isclose(np.linalg.norm(case.up), 1) and abs(case.up @ case.facing) < 1e-6
+
+
+def test_posed_cases_are_the_meshes_in_seeded_poses(tmp_path, fixed_scans):
+    """Each posed copy is its mesh in a pose of its own (every vertex kept, the bones'
+    lengths too), the same from the same seed, and apart from the rest pose's copies."""
+    folder = _realval_folder(tmp_path / "data", fixed_scans)
+    rest = list(load_cases(folder, rotate_mode="none", damage="none", repeats=2, seed=3))
+    posed = list(load_cases(folder, rotate_mode="none", damage="none", repeats=2, seed=3, posed=True))
+    again = list(load_cases(folder, rotate_mode="none", damage="none", repeats=2, seed=3, posed=True))
+    assert [c.name for c in posed] == [c.name for c in again] and len(posed) == 4
+    assert all(np.array_equal(a.vertices, b.vertices) for a, b in zip(posed, again))
+    assert [c.name.split("/")[0] for c in posed] == [c.name.split("/")[0] for c in rest]
+    assert len({c.name for c in posed} | {c.name for c in rest}) == 8
+
+    def bones(case):
+        joints = case.joints * UNIT_SCALE[case.units]
+        return np.array([np.linalg.norm(joints[k] - joints[p]) for k, p in enumerate(PARENTS) if p >= 0])
+
+    for a, b in zip(rest, posed):
+        assert a.vertices.shape == b.vertices.shape and a.height_m == b.height_m
+        moved = np.linalg.norm((a.vertices - a.joints[0]) - (b.vertices - b.joints[0]), axis=1) * UNIT_SCALE[a.units]
+        assert np.percentile(moved, 90) > 0.02  # posed, not merely moved
+        assert np.allclose(bones(a), bones(b), atol=1e-6)
+    (tmp_path / "synth").mkdir()
+    (tmp_path / "synth" / "manifest.json").write_text("{}")  # a synthetic dataset's mark
+    with pytest.raises(ValueError, match="posed already"):
+        list(load_cases(tmp_path / "synth", posed=True))
 
 
 def test_eval_command_and_report(tmp_path, fixed_scans, capsys):

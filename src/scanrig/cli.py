@@ -374,17 +374,23 @@ def _train_confidence(args) -> int:
     """Fit the confidence's calibration on rigged scans of each --data folder (a
     synthetic dataset's val split, or a folder shaped like realval), --turns SO(3)
     turns each with scan damage, and of a realval-shaped folder's meshes in the data
-    engine's poses, --posed-turns each; the rigs are cached beside --out."""
+    engine's poses, --posed-turns each (given as each of --posed-kinds, or with scan
+    damage); the rigs are cached beside --out."""
     import json
 
     from .confidence import calibration_error, fit_sets, fitting_set
     from .eval import is_synthetic
     from .io import atomic_write
+    from .synth.damage import INPUT_KINDS
 
     if len(args.turns) not in (1, len(args.data)):
         print("scanrig: error: train confidence takes one --turns, or one per --data folder", file=sys.stderr)
         return EXIT_USAGE
     turns = args.turns * len(args.data) if len(args.turns) == 1 else args.turns
+    kinds = tuple(args.posed_kinds.split(",")) if args.posed_kinds else None
+    if kinds and not set(kinds) <= set(INPUT_KINDS):
+        print(f"scanrig: error: --posed-kinds takes names of {', '.join(INPUT_KINDS)}", file=sys.stderr)
+        return EXIT_USAGE
     sets, names = [], []
     for folder, turn_count in zip(args.data, turns):
         if not Path(folder).is_dir():
@@ -395,13 +401,15 @@ def _train_confidence(args) -> int:
         if args.posed_turns and not is_synthetic(folder):  # a synthetic dataset's scans are posed already
             runs.append((f"{folder} (posed)", args.posed_turns, True))
         for name, count, posed in runs:
-            sets.append(fitting_set(folder, cache.with_name(cache.name + "-posed") if posed else cache, turns=count,
-                                    seed=args.seed, posed=posed, progress=not args.quiet))
+            place = cache.with_name(cache.name + "-posed" + "".join(f"-{k}" for k in kinds or ())) if posed else cache
+            sets.append(fitting_set(folder, place, turns=count, seed=args.seed, posed=posed,
+                                    kinds=kinds if posed else None, progress=not args.quiet))
             names.append(name)
             if not len(sets[-1]["near"]):
                 print(f"scanrig: error: {name}: no scan to fit on", file=sys.stderr)
                 return EXIT_USAGE
     meta = {"data": [Path(f).name for f in args.data], "turns": turns, "posed_turns": args.posed_turns,
+            "posed_kinds": list(kinds or ()),
             "seed": args.seed, "scans": [len(s["near"]) for s in sets]}
     calibration = fit_sets(sets, meta=meta)
     with atomic_write(Path(args.out), "w") as f:
@@ -600,6 +608,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--posed-turns", type=int, default=0,
                        help="confidence: also each mesh of a folder shaped like realval in this many of the data "
                             "engine's poses (SO(3) turns, scan damage)")
+    train.add_argument("--posed-kinds", metavar="KIND,...",
+                       help="confidence: each posed mesh given as each of these kinds of input "
+                            "(synth.damage.INPUT_KINDS: mesh, holes, noise, soup, ...) instead of scan damage")
     train.add_argument("--predicted", action="store_true",
                        help="skin: train on the pipeline's own sphere labels and joints, not the true ones")
     train.add_argument("--lr", type=float, help="peak learning rate, cosine decay (segment, refine: default 1e-3; "

@@ -224,14 +224,17 @@ def rigged_evidence(cases, cache: Path, *, progress: bool = False) -> dict:
             "errors": np.array([r["joint_errors_m"] for r in records]).reshape(-1, N_JOINTS)}
 
 
-def fitting_set(folder, cache, *, turns: int, seed: int = 0, posed: bool = False, progress: bool = False) -> dict:
+def fitting_set(folder, cache, *, turns: int, seed: int = 0, posed: bool = False, kinds=None,
+                progress: bool = False) -> dict:
     """The rigged scans of a folder to fit on (a synthetic dataset's val split, or a
-    folder shaped like realval, its meshes `posed` as eval.load_cases poses them), `turns`
-    seeded SO(3) turns each with scan damage: {"evidence" (N, 21, F), "near" (N, 21)
-    bool, "subjects" (N,), "weights" (N,)}."""
+    folder shaped like realval, its meshes `posed` and given as `kinds` of input as
+    eval.load_cases makes them), `turns` seeded SO(3) turns each with scan damage (or
+    as each kind): {"evidence" (N, 21, F), "near" (N, 21) bool, "subjects" (N,),
+    "weights" (N,)}."""
     from .eval import is_synthetic, load_cases
 
-    cases = load_cases(folder, rotate_mode="so3", damage="scan", repeats=turns, seed=seed, split="val", posed=posed)
+    cases = load_cases(folder, rotate_mode="so3", damage="scan", repeats=turns, seed=seed, split="val", posed=posed,
+                       kinds=kinds)
     return as_fitting_set(rigged_evidence(cases, cache, progress=progress), synthetic=is_synthetic(folder))
 
 

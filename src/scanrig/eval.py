@@ -52,7 +52,7 @@ def is_synthetic(folder) -> bool:
 
 def load_cases(folder, *, rotate_mode: str = "so3", damage: str = "scan", repeats: int = 1,
                seed: int = 0, limit: int | None = None, subjects: str = "*", split: str = "test",
-               posed: bool = False):
+               posed: bool = False, kinds: tuple | None = None):
     """Yield the cases of a dataset folder, each scan `repeats` times, differently turned.
 
     Synthetic samples are already damaged and placed (units mixed); `so3` turns each
@@ -63,15 +63,18 @@ def load_cases(folder, *, rotate_mode: str = "so3", damage: str = "scan", repeat
     Of a synthetic dataset, `split` is the one taken (test, val). `posed`: each copy of
     a realval mesh is first put in a pose the data engine draws, skinned at its true
     joints (synth.sample.pose_mesh; other copies than the rest pose's, seeded apart).
+    `kinds` (names of synth.damage.INPUT_KINDS): each copy of a realval mesh is given
+    as each of these kinds of input instead of `damage`, as the robustness matrix
+    gives them (benchmarks/robustness.py).
     """
     if rotate_mode not in ROTATIONS or damage not in DAMAGES:
         raise ValueError(f"rotate must be one of {ROTATIONS}, damage one of {DAMAGES}")
     if is_synthetic(folder):
-        if posed:
-            raise ValueError("a synthetic dataset's scans are posed already")
+        if posed or kinds:
+            raise ValueError("a synthetic dataset's scans are posed and damaged already")
         found = _synthetic_cases(Path(folder), rotate_mode, damage, repeats, seed, split)
     else:
-        found = _realval_cases(Path(folder), rotate_mode, damage, repeats, seed, subjects, posed)
+        found = _realval_cases(Path(folder), rotate_mode, damage, repeats, seed, subjects, posed, kinds)
     count = 0
     for case in found:
         if limit is not None and count >= limit:
@@ -111,9 +114,14 @@ def _angle_of(rotation) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1, 1))))
 
 
-def _realval_cases(folder, mode, damage, repeats, seed, pattern="*", posed=False):
+def _realval_cases(folder, mode, damage, repeats, seed, pattern="*", posed=False, kinds=None):
     import trimesh
 
+    from .synth.damage import INPUT_KINDS, damage_scan, input_kind
+
+    unknown = sorted(set(kinds or ()) - set(INPUT_KINDS))
+    if unknown:
+        raise ValueError(f"unknown input kinds {unknown}; known: {', '.join(INPUT_KINDS)}")
     if posed:
         from .synth.sample import MOTIONS, _clips, pose_mesh, skin_at_joints
     subjects = sorted(p for p in folder.iterdir() if p.is_dir())
@@ -128,6 +136,7 @@ def _realval_cases(folder, mode, damage, repeats, seed, pattern="*", posed=False
             rest_joints = np.array([joints21[n] for n in JOINT_NAMES], float)
             mesh = trimesh.load(mesh_path, process=False)
             rest, faces = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
+            height = float(np.ptp(rest[:, 1]))
             skin = skin_at_joints(rest, faces, rest_joints) if posed else None
             for r in range(repeats):
                 rng = np.random.default_rng([seed, k, r] + ([1] if posed else []))
@@ -135,17 +144,22 @@ def _realval_cases(folder, mode, damage, repeats, seed, pattern="*", posed=False
                 if posed:
                     vertices, joints, pose = pose_mesh(rest, rest_joints, skin, rng, _clips(str(MOTIONS)))
                     name = mesh_path.stem + "-" + "".join(c if c.isalnum() or c in "._" else "-" for c in pose)
-                v, f = vertices, faces
-                if damage == "scan":
-                    from .synth.damage import damage_scan
-                    v, f, _, _ = damage_scan(vertices, faces, joints, rng)
-                turn = _turn(rng, mode, [0.0, 1.0, 0.0])
-                units = ("m", "cm", "mm")[rng.integers(3)]
-                shift = rng.uniform(-1.0, 1.0, 3)
-                scale = UNIT_SCALE[units]
-                yield Case(f"{subject.name}/{name}/{r}", (v @ turn.T + shift) / scale, f, units,
-                           (joints @ turn.T + shift) / scale, turn[:, 1], turn[:, 2], float(np.ptp(rest[:, 1])),
-                           _angle_of(turn))
+                for kind in kinds or [None]:
+                    v, f, normals = vertices, faces, None
+                    kind_seed = [2 + list(INPUT_KINDS).index(kind)] if kind else []
+                    copy = np.random.default_rng([seed, k, r, *kind_seed]) if kind else rng
+                    if kind is not None:
+                        v, f, normals = input_kind(kind, vertices, faces, joints, copy)
+                    elif damage == "scan":
+                        v, f, _, _ = damage_scan(vertices, faces, joints, copy)
+                    turn = _turn(copy, mode, [0.0, 1.0, 0.0])
+                    units = ("m", "cm", "mm")[copy.integers(3)]
+                    shift = copy.uniform(-1.0, 1.0, 3)
+                    scale = UNIT_SCALE[units]
+                    yield Case(f"{subject.name}/{name}{'' if kind is None else '-' + kind}/{r}",
+                               (v @ turn.T + shift) / scale, f, units, (joints @ turn.T + shift) / scale,
+                               turn[:, 1], turn[:, 2], height, _angle_of(turn),
+                               None if normals is None else normals @ turn.T)
 
 
 def score(case: Case, rig) -> dict:
