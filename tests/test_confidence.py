@@ -65,7 +65,7 @@ def test_a_hand_folded_onto_the_belly_reads_as_unsure(body):
     wrong segmentation puts it): its bone runs outside the body, away from its points'
     votes and longer than its mirror's, and its confidence falls well below the right
     hand's. (The fitting scans hold few such hands, since limbs.limb_ends now moves
-    them back, so the fall is learnt from the other joints: 0.99 to 0.67 as shipped.)"""
+    them back, so the fall is learnt from the other joints: 0.99 to 0.24 as shipped.)"""
     from conftest import segmented_upright
 
     centers, radii, parts, joints, attention, refined = segmented_upright(body)
@@ -137,6 +137,10 @@ def test_train_confidence_fits_on_the_meshes_posed_too(tmp_path, body, capsys):
     meta = Calibration.from_json(json.loads(out.read_text())).meta
     assert meta["scans"] == [2, 2] and meta["posed_turns"] == 1
     assert len(list((tmp_path / "fit" / "confidence.json.cases" / "data-posed").glob("*.npz"))) == 2
+    assert main(["train", "confidence", "--data", str(tmp_path / "data"), "--posed-turns", "1", "--posed-kinds",
+                 "mesh,photo", "--out", str(tmp_path / "x.json"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--posed-kinds" in err[0] and not (tmp_path / "x.json").exists()
 
 
 def test_train_confidence_without_scans_fails_in_one_line(tmp_path, capsys):

@@ -63,9 +63,16 @@ def test_posed_cases_are_the_meshes_in_seeded_poses(tmp_path, fixed_scans):
         moved = np.linalg.norm((a.vertices - a.joints[0]) - (b.vertices - b.joints[0]), axis=1) * UNIT_SCALE[a.units]
         assert np.percentile(moved, 90) > 0.02  # posed, not merely moved
         assert np.allclose(bones(a), bones(b), atol=1e-6)
+    # each copy as each kind of input: a soup has a vertex per corner, surface points no faces
+    given = list(load_cases(folder, repeats=1, seed=3, posed=True, kinds=("mesh", "soup", "points")))
+    assert [c.name.rsplit("/", 2)[1].rsplit("-", 1)[1] for c in given] == ["mesh", "soup", "points"] * 2
+    assert np.array_equal(given[0].vertices.shape, posed[0].vertices.shape)
+    assert len(given[1].vertices) == 3 * len(given[1].faces) and given[2].faces is None
+    with pytest.raises(ValueError, match="unknown input kinds"):
+        list(load_cases(folder, kinds=("mesh", "photo")))
     (tmp_path / "synth").mkdir()
     (tmp_path / "synth" / "manifest.json").write_text("{}")  # a synthetic dataset's mark
-    with pytest.raises(ValueError, match="posed already"):
+    with pytest.raises(ValueError, match="posed and damaged already"):
         list(load_cases(tmp_path / "synth", posed=True))
 
 
