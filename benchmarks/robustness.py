@@ -39,7 +39,7 @@ from scanrig.geometry import random_rotation  # noqa: E402
 from scanrig.pipeline import RigOptions, check_cloud, rig_cloud  # noqa: E402
 from scanrig.report import POSED, ROBUSTNESS, with_section  # noqa: E402
 from scanrig.skeleton import JOINT_NAMES  # noqa: E402
-from scanrig.synth.damage import INPUT_KINDS, input_kind  # noqa: E402
+from scanrig.synth.damage import INPUT_KINDS, check_input_kinds, input_kind  # noqa: E402
 from scanrig.synth.pose import bvh_poses  # noqa: E402
 from scanrig.synth.sample import MOTIONS, pose_mesh, skin_at_joints  # noqa: E402
 from scanrig.units import UNIT_SCALE  # noqa: E402
@@ -123,9 +123,10 @@ def main():
     parser.add_argument("--report", help="a Markdown file (docs/RESULTS.md) whose robustness section to write")
     args = parser.parse_args()
     kinds = args.kinds.split(",")
-    unknown = sorted(set(kinds) - set(INPUT_KINDS))
-    if unknown:
-        sys.exit(f"robustness: unknown kinds {unknown}; known: {', '.join(INPUT_KINDS)}")
+    try:
+        check_input_kinds(kinds)
+    except ValueError as error:
+        sys.exit(f"robustness: {error}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log = out / "cases.jsonl"

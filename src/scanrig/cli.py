@@ -381,15 +381,17 @@ def _train_confidence(args) -> int:
     from .confidence import calibration_error, fit_sets, fitting_set
     from .eval import is_synthetic
     from .io import atomic_write
-    from .synth.damage import INPUT_KINDS
+    from .synth.damage import check_input_kinds
 
     if len(args.turns) not in (1, len(args.data)):
         print("scanrig: error: train confidence takes one --turns, or one per --data folder", file=sys.stderr)
         return EXIT_USAGE
     turns = args.turns * len(args.data) if len(args.turns) == 1 else args.turns
     kinds = tuple(args.posed_kinds.split(",")) if args.posed_kinds else None
-    if kinds and not set(kinds) <= set(INPUT_KINDS):
-        print(f"scanrig: error: --posed-kinds takes names of {', '.join(INPUT_KINDS)}", file=sys.stderr)
+    try:
+        check_input_kinds(kinds or ())
+    except ValueError as error:
+        print(f"scanrig: error: --posed-kinds: {error}", file=sys.stderr)
         return EXIT_USAGE
     sets, names = [], []
     for folder, turn_count in zip(args.data, turns):

@@ -117,11 +117,9 @@ def _angle_of(rotation) -> float:
 def _realval_cases(folder, mode, damage, repeats, seed, pattern="*", posed=False, kinds=None):
     import trimesh
 
-    from .synth.damage import INPUT_KINDS, damage_scan, input_kind
+    from .synth.damage import INPUT_KINDS, check_input_kinds, damage_scan, input_kind
 
-    unknown = sorted(set(kinds or ()) - set(INPUT_KINDS))
-    if unknown:
-        raise ValueError(f"unknown input kinds {unknown}; known: {', '.join(INPUT_KINDS)}")
+    check_input_kinds(kinds or ())
     if posed:
         from .synth.sample import MOTIONS, _clips, pose_mesh, skin_at_joints
     subjects = sorted(p for p in folder.iterdir() if p.is_dir())
@@ -145,10 +143,9 @@ def _realval_cases(folder, mode, damage, repeats, seed, pattern="*", posed=False
                     vertices, joints, pose = pose_mesh(rest, rest_joints, skin, rng, _clips(str(MOTIONS)))
                     name = mesh_path.stem + "-" + "".join(c if c.isalnum() or c in "._" else "-" for c in pose)
                 for kind in kinds or [None]:
-                    v, f, normals = vertices, faces, None
-                    kind_seed = [2 + list(INPUT_KINDS).index(kind)] if kind else []
-                    copy = np.random.default_rng([seed, k, r, *kind_seed]) if kind else rng
-                    if kind is not None:
+                    v, f, normals, copy = vertices, faces, None, rng
+                    if kind is not None:  # each kind seeded on its own, as the robustness matrix seeds them
+                        copy = np.random.default_rng([seed, k, r, 2 + list(INPUT_KINDS).index(kind)])
                         v, f, normals = input_kind(kind, vertices, faces, joints, copy)
                     elif damage == "scan":
                         v, f, _, _ = damage_scan(vertices, faces, joints, copy)

@@ -453,3 +453,10 @@ INPUT_KINDS = {
     "scanner_4": lambda v, f, j, rng: scanner_views(v, f, rng, views=4),
     "front_view": lambda v, f, j, rng: scanner_views(v, f, rng, views=1),
 }
+
+
+def check_input_kinds(kinds) -> None:
+    """ValueError naming those of `kinds` that are not INPUT_KINDS (and the known ones)."""
+    unknown = sorted(set(kinds) - set(INPUT_KINDS))
+    if unknown:
+        raise ValueError(f"unknown input kinds {unknown}; known: {', '.join(INPUT_KINDS)}")
