@@ -99,9 +99,10 @@ def test_a_joint_placed_from_its_neighbours_reads_as_a_guess(rigged):
 def test_train_confidence_fits_on_rigged_meshes(tmp_path, body, capsys):
     """`scanrig train confidence` on a folder shaped like realval: two subjects, four
     turns each, whose truth puts the knees 8 cm from scanrig's: the knees come out the
-    least likely, by far (8 scans move the joints' shared prior only so much; with 4,
-    the knees' and hips' probabilities moved by up to 0.08 between two versions of the
-    pipeline whose joints differ by millimetres)."""
+    least likely, by far, the hip joints (whose bones end at the knees) next (8 scans
+    move the joints' shared prior only so much; with 4, the knees' and hips'
+    probabilities moved by up to 0.08 between two versions of the pipeline whose joints
+    differ by millimetres)."""
     from conftest import write_rigged_subjects
     from scanrig.cli import main
 
@@ -118,7 +119,7 @@ def test_train_confidence_fits_on_rigged_meshes(tmp_path, body, capsys):
     calibration = Calibration.from_json(json.loads(out.read_text()))
     assert calibration.meta["scans"] == [8]
     p = calibration.probability(found.evidence)
-    assert p[knees].max() < 0.6 and np.delete(p, knees).min() > p[knees].max() + 0.3
+    assert p[knees].max() < 0.6 and np.delete(p, knees).min() > p[knees].max() + 0.25
 
 
 def test_train_confidence_fits_on_the_meshes_posed_too(tmp_path, body, capsys):

@@ -2,12 +2,14 @@
 layers, point clouds; a single view is refused (the robustness matrix's kinds)."""
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial import cKDTree
 
 import scanrig
 from scanrig.geometry import volume_centroid
 from scanrig.interior import _MeshSurface, _PointSurface
-from scanrig.synth.damage import INPUT_KINDS, cracked_seams, inner_layer, input_kind, scanner_views, triangle_soup
+from scanrig.synth.damage import (INPUT_KINDS, cracked_seams, inner_layer, input_kind, scanner_views, triangle_soup,
+                                  truncated)
 
 from conftest import winding
 
@@ -60,7 +62,6 @@ def test_a_cracked_copy_and_a_soup_load_as_the_same_body(upright):
 
 
 def winding_inside(vertices, faces, points):
-    import trimesh
     return winding(trimesh.Trimesh(vertices, faces, process=False), points) > 0.5
 
 
@@ -109,3 +110,41 @@ def test_a_single_view_is_refused_with_a_clear_message(upright):
         scanrig.rig(front, units="m")
     eight, _, _ = scanner_views(vertices, faces, np.random.default_rng(0), views=8)
     assert scanrig.interior_cloud(eight).coverage > 0.95
+
+
+@pytest.mark.parametrize("as_points", [False, True])
+def test_a_scan_that_missed_the_feet_sees_out_of_the_cut(upright, as_points):
+    """The body cut across the shins (truncated: the mesh past the cut gone, the cut left
+    open): rays from the joints by the cut leave through it, though the mesh's hole cap
+    closes it for the inside test; the whole body's joints see (nearly) no way out, and
+    the rig's confidence says the feet are a guess."""
+    from scanrig.confidence import FEATURES
+    from scanrig.skeleton import JOINT_INDEX
+
+    vertices, faces, joints = upright
+    cut, cut_faces, _ = truncated(vertices, faces, joints, np.random.default_rng(0), part="feet")
+    feet = [JOINT_INDEX[n] for n in ("l_ankle", "r_ankle", "l_toe", "r_toe")]
+    assert (cut[:, 1] < joints[feet, 1].max()).sum() == 0  # the feet are gone
+    whole = scanrig.interior_cloud(scanrig.load_scan((vertices, faces), units="m"))
+    assert whole.open_share(joints).max() < 0.05
+    source = (cut, cut_faces)
+    if as_points:
+        source = trimesh.Trimesh(cut, cut_faces, process=False).sample(60_000, seed=0)
+    rig = scanrig.rig(source, units="m", skin=False)
+    cloud = scanrig.interior_cloud(scanrig.load_scan(source, units="m"))
+    ankles = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]
+    assert cloud.open_share(rig.joints[ankles]).min() > 0.05
+    assert rig.evidence[ankles, FEATURES.index("open_rays")].min() > 0.05
+    assert rig.confidence[feet].max() < 0.5
+
+
+def test_a_truncated_scan_loses_the_part_past_its_cut(upright):
+    vertices, faces, joints = upright
+    from scanrig.skeleton import JOINT_INDEX
+
+    for part, gone in (("head", "head"), ("hand", None)):
+        cut, cut_faces, _ = truncated(vertices, faces, joints, np.random.default_rng(3), part=part)
+        assert 0.5 * len(faces) < len(cut_faces) < len(faces) and cut_faces.max() < len(cut)
+        if gone:  # the head keeps its joint, but not its crown
+            assert cut[:, 1].max() < vertices[:, 1].max() - 0.02
+            assert cut[:, 1].max() > joints[JOINT_INDEX[gone], 1]

@@ -26,11 +26,12 @@ from .limbs import outside_share
 from .skeleton import CHILDREN, MIRROR, N_JOINTS, PARENTS
 
 FEATURES = ("attention", "points", "certainty", "vote_spread", "refine_move", "bone_outside",
-            "bone_asymmetry", "bone_length", "joint_outside", "scan_attention", "votes_near", "thickness")
+            "bone_asymmetry", "bone_length", "joint_outside", "scan_attention", "votes_near", "thickness",
+            "open_rays")
 # which way each feature may move the probability (+1 up, -1 down, 0 either): a bone
 # through the air or votes far apart never make a joint more likely right, even where
 # the fitting scans hold too few such joints to say so
-SIGNS = (1, 0, 1, -1, -1, -1, -1, -1, -1, 1, 1, 0)
+SIGNS = (1, 0, 1, -1, -1, -1, -1, -1, -1, 1, 1, 0, -1)
 LENGTH = FEATURES.index("bone_length")  # standardised per joint (a bone too long or too short is suspect)
 NEAR_M = 0.05              # the confidence is the probability of being this near
 # in the fit, a synthetic scan weighs this much against a real one: real scans miss in
@@ -48,12 +49,16 @@ def _bone_lengths(joints) -> np.ndarray:
     return np.linalg.norm(joints - joints[other], axis=1)
 
 
-def evidence(centers, radii, parts, extracted, attention_confidence, refined, attention_threshold=0.3) -> np.ndarray:
+def evidence(centers, radii, parts, extracted, attention_confidence, refined, attention_threshold=0.3,
+             open_rays=None) -> np.ndarray:
     """(21, len(FEATURES)) what tells each joint's reliability; canonical metres.
 
     parts: the segmentation (labels, probabilities, attention, votes); extracted: the
     joints before the refinement, refined: after it (and after the limb ends);
-    attention_confidence: joints.extract_joints's confidence from the attention."""
+    attention_confidence: joints.extract_joints's confidence from the attention;
+    open_rays (21,): InteriorCloud.open_share at the refined joints (a joint by a cut
+    that left the scan open, where a scanner missed the feet or a hand, is placed from
+    a limb the cut shortened; None: all enclosed)."""
     labels = parts.labels
     tree = cKDTree(centers)
     spread, near, certainty, outside = np.full(N_JOINTS, 2.0), np.zeros(N_JOINTS), np.zeros(N_JOINTS), np.zeros(N_JOINTS)
@@ -86,8 +91,24 @@ def evidence(centers, radii, parts, extracted, attention_confidence, refined, at
         "votes_near": near,
         # the body's thickness there, against its size (clothing and hair make it thicker)
         "thickness": radii[index[:, :8]].mean(axis=1) / length.sum(),
+        "open_rays": np.zeros(N_JOINTS) if open_rays is None else _down_the_limb(np.asarray(open_rays, float)),
     }
     return np.stack([columns[name] for name in FEATURES], axis=1).astype(float)
+
+
+def _down_the_limb(values) -> np.ndarray:
+    """(21,) each joint's value or, along a limb (a joint with one child), the largest
+    of its own and those below it: a limb cut short shortens every bone of it, so its
+    knee is as much a guess as the ankle by the cut."""
+    out = np.array(values, float)
+    for k in sorted(range(N_JOINTS), key=_depth, reverse=True):  # the deepest first
+        if len(CHILDREN[k]) == 1:
+            out[k] = max(out[k], out[CHILDREN[k][0]])
+    return out
+
+
+def _depth(k) -> int:
+    return 0 if PARENTS[k] < 0 else 1 + _depth(PARENTS[k])
 
 
 def _lengths_scored(features, length_mean, length_scale) -> np.ndarray:

@@ -92,7 +92,7 @@ def read(cloud, frame, options, clock, *, refine_facing: bool, given_up: bool = 
         if moved.any():
             refined = np.where(moved[:, None], refine_joints(canonical, cloud.radii, parts, ended), refined)
     joint_evidence = evidence(canonical, cloud.radii, parts, joints, confidence, refined,
-                              options.joints.attention_threshold)
+                              options.joints.attention_threshold, cloud.open_share(frame.to_input(refined)))
     clock.lap("joints")
     return Reading(frame, joints, confidence, parts, refined, joint_evidence,
                    reading_signs(cloud, frame, joints, confidence, refined, joint_evidence, given_up))

@@ -61,11 +61,23 @@ class InteriorCloud:
     scale : float, metres per input unit: input coordinates = centers / scale
     coverage : float, the share of directions from inside the body in which a ray
       meets the surface (1 for a closed scan, about 0.8 for a single view)
+    surface : SurfaceRays, the surface's samples that rays meet (None for a cloud
+      made from stored spheres alone: every point then reads as enclosed)
     """
     centers: np.ndarray
     radii: np.ndarray
     scale: float = 1.0
     coverage: float = 1.0
+    surface: "SurfaceRays | None" = dataclasses.field(default=None, repr=False, compare=False)
+
+    def open_share(self, points) -> np.ndarray:
+        """(k,) for points in the centres' frame: the share of OPEN_DIRECTIONS in which a
+        ray from the point meets no surface within SurfaceRays.reach, a mesh's hole caps
+        left out (a joint by a cut the scan left open sees out of it; 0 without a surface)."""
+        points = np.asarray(points, float).reshape(-1, 3)
+        if self.surface is None:
+            return np.zeros(len(points))
+        return 1.0 - self.surface.hits(points, OPEN_DIRECTIONS).mean(axis=1)
 
     @property
     def to_input(self) -> np.ndarray:
@@ -126,37 +138,78 @@ def interior_cloud(scan, options: InteriorOptions | None = None, **overrides) ->
         surface = _MeshSurface(points_m, scan.faces, options)
     centers, radii = _leaf_cells(surface, cell_size)
     keep = _pack_spheres(centers, radii, n_spheres)
+    rays = SurfaceRays(surface.tree, surface.rotation, surface.origin, surface.first_cap)
     centers_m = centers[keep] @ surface.rotation.T + surface.origin
     return InteriorCloud(centers=centers_m, radii=radii[keep], scale=scan.scale,
-                         coverage=_coverage(surface.tree, centers[keep]))
+                         coverage=_coverage(rays, centers_m), surface=rays)
 
 
-def _coverage(tree, centers, reach=0.6, samples=150):
-    """The share of (centre, direction) rays, from `samples` of the centres along the 26
-    directions of a cube's faces, edges and corners, that meet a surface sample within
-    `reach` metres: a ray passes it when it comes within twice the samples' spacing."""
+def _coverage(rays, centers, samples=150) -> float:
+    """The share of (centre, direction) rays from `samples` of the centres that meet the
+    surface (SurfaceRays.hits)."""
     if len(centers) == 0:
         return 0.0
-    spacing, _ = tree.query(tree.data[:: max(1, tree.n // 2000)], k=2)
-    step = max(0.012, 2 * float(np.median(spacing[:, 1])))
-    steps = np.arange(step, reach, step)
-    directions = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
+    return float(rays.hits(centers[:: max(1, len(centers) // samples)], caps=True).mean())
+
+
+# the coverage's rays: the 26 directions of a cube's faces, edges and corners
+RAY_DIRECTIONS = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
                            if (x, y, z) != (0, 0, 0)], float)
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    starts = centers[:: max(1, len(centers) // samples)]
-    origins = np.repeat(starts, len(directions), axis=0)
-    ways = np.tile(directions, (len(starts), 1))
-    hit = np.zeros(len(origins), bool)
-    open_rays = np.arange(len(origins))
-    for chunk in np.array_split(steps, max(1, len(steps) // 8)):  # most rays meet the skin in the first chunks
-        points = origins[open_rays, None] + ways[open_rays, None] * chunk[None, :, None]
-        gap, _ = tree.query(points.reshape(-1, 3), distance_upper_bound=step, workers=-1)
-        met = np.isfinite(gap).reshape(len(open_rays), len(chunk)).any(axis=1)
-        hit[open_rays[met]] = True
-        open_rays = open_rays[~met]
-        if len(open_rays) == 0:
-            break
-    return float(hit.mean())
+RAY_DIRECTIONS /= np.linalg.norm(RAY_DIRECTIONS, axis=1, keepdims=True)
+
+
+def sphere_directions(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
+    z = 1.0 - (2.0 * np.arange(n) + 1.0) / n
+    angle = np.pi * (3.0 - np.sqrt(5.0)) * np.arange(n)
+    ring = np.sqrt(1.0 - z * z)
+    return np.column_stack([ring * np.cos(angle), ring * np.sin(angle), z])
+
+
+# open_share's rays: fine enough that the share open is the solid angle of a hole as
+# seen from the point (the cube's 26 see a limb's cut 4 cm away through 2 of them)
+OPEN_DIRECTIONS = sphere_directions(96)
+
+
+@dataclasses.dataclass
+class SurfaceRays:
+    """Rays against a surface's samples: tree, a cKDTree of them in the frame of
+    `rotation` (columns: its axes) and `origin` (the centres' frame = tree frame @
+    rotation.T + origin), those from first_cap on from the caps over a mesh's holes.
+    A ray meets the surface when it passes within twice the samples' spacing of one,
+    within `reach` metres."""
+    tree: object
+    rotation: np.ndarray
+    origin: np.ndarray
+    first_cap: int
+    reach: float = 0.6
+
+    @functools.cached_property
+    def step(self) -> float:
+        spacing, _ = self.tree.query(self.tree.data[:: max(1, self.tree.n // 2000)], k=2)
+        return max(0.012, 2 * float(np.median(spacing[:, 1])))
+
+    def hits(self, points, directions=RAY_DIRECTIONS, caps: bool = False) -> np.ndarray:
+        """(k, d) bool: whether the ray from each point (the centres' frame, metres)
+        along each of the d directions (of the tree's frame) meets the surface; the caps
+        count only with `caps` (else a ray passes through a hole)."""
+        step = self.step
+        steps = np.arange(step, self.reach, step)
+        starts = (np.asarray(points, float) - self.origin) @ self.rotation
+        origins = np.repeat(starts, len(directions), axis=0)
+        ways = np.tile(directions, (len(starts), 1))
+        hit = np.zeros(len(origins), bool)
+        open_rays = np.arange(len(origins))
+        for chunk in np.array_split(steps, max(1, len(steps) // 8)):  # most rays meet the skin in the first chunks
+            if len(open_rays) == 0:
+                break
+            points = origins[open_rays, None] + ways[open_rays, None] * chunk[None, :, None]
+            gap, index = self.tree.query(points.reshape(-1, 3), distance_upper_bound=step, workers=-1)
+            met = np.isfinite(gap) & (caps | (index < self.first_cap))
+            met = met.reshape(len(open_rays), len(chunk)).any(axis=1)
+            hit[open_rays[met]] = True
+            open_rays = open_rays[~met]
+        return hit.reshape(len(starts), len(directions))
 
 
 # ---------------------------------------------------------------- surfaces
@@ -220,6 +273,7 @@ class _MeshSurface(_Surface):
         _, nearest = cKDTree(centres[:len(wn_faces)]).query(samples, workers=-1)
         samples = samples[~inner[nearest]]
         outer_caps = self.cap_faces[~inner[len(wn_faces):]]
+        self.first_cap = len(samples)  # the samples from here on lie on the caps
         samples = np.vstack([samples, _face_samples(self.wn_vertices, outer_caps, spacing=0.004)])
         self.tree = cKDTree(samples, balanced_tree=False)  # builds in half the time; queries as fast
         self.extent = np.abs(samples).max()
@@ -268,6 +322,7 @@ class _PointSurface(_Surface):
         else:
             distance_points = points
         self.tree = cKDTree(distance_points)
+        self.first_cap = self.tree.n  # no caps
         self.extent = np.abs(distance_points).max()
         estimated = normals is None
         if estimated:

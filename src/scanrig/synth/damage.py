@@ -415,6 +415,31 @@ def scanner_views(vertices, faces, rng, views=8, spacing=0.006, distance=2.5):
     return np.vstack(found), None, None
 
 
+def truncated(vertices, faces, joints, rng, part=None):
+    """A scan that missed a part of the body (a scanner's field of view, a booth too
+    small): the feet (cut level between the lowest ankle and the knees), the top of the
+    head, or one hand with some of its forearm (cut across the arm). The mesh past the
+    cut is gone and the cut left open; `part` ('feet', 'head', 'hand') or drawn."""
+    part = ("feet", "head", "hand")[rng.integers(3)] if part is None else part
+    cut = np.ones(len(vertices), bool)  # what the cut may take
+    if part == "feet":
+        ankle = min(joints[J["l_ankle"], 1], joints[J["r_ankle"], 1])
+        knee = 0.5 * (joints[J["l_knee"], 1] + joints[J["r_knee"], 1])
+        normal, point = np.array([0.0, -1.0, 0.0]), np.array([0.0, ankle + rng.uniform(0.2, 0.7) * (knee - ankle), 0.0])
+    elif part == "head":
+        top = vertices[:, 1].max()
+        level = top - rng.uniform(0.3, 0.6) * (top - joints[J["head"], 1])
+        normal, point = np.array([0.0, 1.0, 0.0]), np.array([0.0, level, 0.0])
+    else:
+        side = "lr"[rng.integers(2)]
+        hand, elbow = joints[J[f"{side}_hand"]], joints[J[f"{side}_elbow"]]
+        normal = (hand - elbow) / max(np.linalg.norm(hand - elbow), 1e-9)
+        point = hand + rng.uniform(0.0, 0.5) * (elbow - hand)
+        cut = np.isin(nearest_bone(vertices, joints)[0], [J[f"{side}_elbow"], J[f"{side}_hand"]])  # that arm alone
+    kept = ~(((vertices - point) @ normal > 0) & cut)[faces].any(axis=1)
+    return (*_compact(vertices, faces[kept]), None)
+
+
 def _compact(vertices, faces):
     """The vertices that faces use, renumbered."""
     used, inverse = np.unique(faces, return_inverse=True)
@@ -452,6 +477,7 @@ INPUT_KINDS = {
     "scanner_8": lambda v, f, j, rng: scanner_views(v, f, rng, views=8),
     "scanner_4": lambda v, f, j, rng: scanner_views(v, f, rng, views=4),
     "front_view": lambda v, f, j, rng: scanner_views(v, f, rng, views=1),
+    "truncated": truncated,
 }
 
 
