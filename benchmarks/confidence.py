@@ -4,7 +4,7 @@ turns with scan damage, as `scanrig eval` makes its cases.
     python benchmarks/confidence.py [--data ../shared/data/realval] [--repeats 10] [--seed 0]
                                     [--cache data/confidence] [--calibration FILE]
                                     [--fit-data SYNTH_DIR --fit-turns 2 --fit-posed-turns 3
-                                     --fit-posed-kinds mesh,holes,noise,soup]
+                                     --fit-posed-kinds mesh,holes,noise,soup,truncated,points,scanner_4]
 
 Per case it keeps each joint's error and evidence (resumable: one file per case in
 --cache, named by the code's git commit, so a re-run after a change starts afresh).
@@ -81,7 +81,7 @@ def main():
     parser.add_argument("--fit-posed-turns", type=int, default=3,
                         help="with --fit-data: each mesh of --data in this many of the data engine's poses too, "
                              "fitted on and scored leaving each subject out")
-    parser.add_argument("--fit-posed-kinds", default="mesh,holes,noise,soup",
+    parser.add_argument("--fit-posed-kinds", default="mesh,holes,noise,soup,truncated,points,scanner_4",
                         help="the posed meshes as these kinds of input (synth.damage.INPUT_KINDS); "
                              "'scan': with scan damage")
     args = parser.parse_args()
