@@ -5,6 +5,7 @@ turns with scan damage, as `scanrig eval` makes its cases.
                                     [--cache data/confidence] [--calibration FILE]
                                     [--fit-data SYNTH_DIR --fit-turns 2 --fit-posed-turns 3
                                      --fit-posed-kinds mesh,holes,noise,soup,truncated,points,scanner_4]
+                                    (the posed defaults: the shipped calibration's own, from its meta)
 
 Per case it keeps each joint's error and evidence (resumable: one file per case in
 --cache, named by the code's git commit, so a re-run after a change starts afresh).
@@ -78,10 +79,11 @@ def main():
     parser.add_argument("--fit-data", help="a synthetic dataset: score calibrations fitted on its val split and "
                         "the other subjects of --data, leaving each subject out")
     parser.add_argument("--fit-turns", type=int, default=2, help="--fit-data's turns per scan")
-    parser.add_argument("--fit-posed-turns", type=int, default=3,
+    shipped = shipped_calibration().meta  # the defaults: the shipped calibration's recipe
+    parser.add_argument("--fit-posed-turns", type=int, default=shipped["posed_turns"],
                         help="with --fit-data: each mesh of --data in this many of the data engine's poses too, "
                              "fitted on and scored leaving each subject out")
-    parser.add_argument("--fit-posed-kinds", default="mesh,holes,noise,soup,truncated,points,scanner_4",
+    parser.add_argument("--fit-posed-kinds", default=",".join(shipped["posed_kinds"]),
                         help="the posed meshes as these kinds of input (synth.damage.INPUT_KINDS); "
                              "'scan': with scan damage")
     args = parser.parse_args()

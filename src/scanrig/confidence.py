@@ -23,7 +23,7 @@ from scipy.special import expit
 from scipy.spatial import cKDTree
 
 from .limbs import outside_share
-from .skeleton import CHILDREN, MIRROR, N_JOINTS, PARENTS
+from .skeleton import CHILDREN, DEPTH_ORDER, MIRROR, N_JOINTS, PARENTS
 
 FEATURES = ("attention", "points", "certainty", "vote_spread", "refine_move", "bone_outside",
             "bone_asymmetry", "bone_length", "joint_outside", "scan_attention", "votes_near", "thickness",
@@ -101,14 +101,10 @@ def _down_the_limb(values) -> np.ndarray:
     of its own and those below it: a limb cut short shortens every bone of it, so its
     knee is as much a guess as the ankle by the cut."""
     out = np.array(values, float)
-    for k in sorted(range(N_JOINTS), key=_depth, reverse=True):  # the deepest first
+    for k in reversed(DEPTH_ORDER):  # children first
         if len(CHILDREN[k]) == 1:
             out[k] = max(out[k], out[CHILDREN[k][0]])
     return out
-
-
-def _depth(k) -> int:
-    return 0 if PARENTS[k] < 0 else 1 + _depth(PARENTS[k])
 
 
 def _lengths_scored(features, length_mean, length_scale) -> np.ndarray:

@@ -39,6 +39,22 @@ def _mirror(name: str) -> str:
 CHILDREN = tuple(tuple(c for c, p in enumerate(PARENTS) if p == k) for k in range(N_JOINTS))
 
 
+def _subtrees() -> np.ndarray:
+    """(21, 21) bool: row j marks joint j and every joint below it."""
+    below = np.eye(N_JOINTS, dtype=bool)
+    for k in range(N_JOINTS):
+        j = PARENTS[k]
+        while j >= 0:
+            below[j, k] = True
+            j = PARENTS[j]
+    return below
+
+
+SUBTREE = _subtrees()
+# parents before children (a joint's depth: how many subtrees hold it)
+DEPTH_ORDER = sorted(range(N_JOINTS), key=lambda k: int(SUBTREE[:, k].sum()))
+
+
 # index of each joint's left/right counterpart (itself on the midline)
 MIRROR = tuple(JOINT_INDEX[_mirror(n)] for n in JOINT_NAMES)
 

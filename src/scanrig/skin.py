@@ -85,7 +85,7 @@ from scipy.spatial import cKDTree
 
 from .geometry import face_edges, grid_cells, same_position
 from .runtime import threads
-from .skeleton import JOINT_INDEX, N_JOINTS, PARENTS, bone_distances, bone_segments
+from .skeleton import DEPTH_ORDER, JOINT_INDEX, N_JOINTS, PARENTS, SUBTREE, bone_distances, bone_segments
 
 WEIGHTS = Path(__file__).parent / "weights" / "skin.onnx"
 CAPS = Path(__file__).parent / "weights" / "skin_caps.json"
@@ -160,20 +160,6 @@ def _neighbourhood() -> np.ndarray:
 NEIGHBOURHOOD = _neighbourhood()
 
 
-def _subtrees() -> np.ndarray:
-    """(21, 21) bool: row j marks joint j and every joint below it."""
-    below = np.eye(N_JOINTS, dtype=bool)
-    for k in range(N_JOINTS):
-        j = PARENTS[k]
-        while j >= 0:
-            below[j, k] = True
-            j = PARENTS[j]
-    return below
-
-
-SUBTREE = _subtrees()
-# parents before children, so that a joint's reach test can include its parent's
-DEPTH_ORDER = sorted(range(N_JOINTS), key=lambda k: int(SUBTREE[:, k].sum()))
 
 
 def _part_distances(gap, first, last) -> np.ndarray:
